@@ -1,0 +1,56 @@
+//! Localisation results.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{finite, Message, MessageKind};
+use crate::header::{Frame, Header};
+
+/// A planar pose: position and heading (counter-clockwise from the frame's x axis).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Pose2 {
+    pub x_m: f64,
+    pub y_m: f64,
+    pub yaw_rad: f64,
+}
+
+/// What the localiser is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum LocaliserStatus {
+    /// Waiting for a map, a first scan or an initial pose.
+    Initialising,
+    /// Matching scans to the map near the predicted pose.
+    Tracking,
+    /// Searching the whole map for the pose.
+    Relocalising,
+    /// Matches have been poor for too long; the pose is not to be trusted.
+    Lost,
+}
+
+/// The robot's pose in `frame` with its uncertainty.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseEstimate {
+    pub header: Header,
+    pub frame: Frame,
+    pub pose: Pose2,
+    /// Row-major 3x3 covariance of (x_m, y_m, yaw_rad).
+    pub covariance: [f64; 9],
+    /// Match quality in [0, 1]: the fraction of scan points that fit the map within tolerance.
+    pub match_quality: f32,
+    pub status: LocaliserStatus,
+}
+
+impl Message for PoseEstimate {
+    const KIND: MessageKind = MessageKind::PoseEstimate;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.header.validate()?;
+        finite("pose", &[self.pose.x_m, self.pose.y_m, self.pose.yaw_rad])?;
+        finite("covariance", &self.covariance)?;
+        if !(0.0..=1.0).contains(&self.match_quality) {
+            return Err(format!("match_quality {} is outside [0, 1]", self.match_quality));
+        }
+        Ok(())
+    }
+}
