@@ -1,0 +1,203 @@
+//! Point clouds between processes on one host, through iceoryx2 shared memory, without copies.
+//!
+//! The producer loans a sample of [`ShmCloud`] from its shared-memory segment, writes the header
+//! and points into it in place ([`CloudPublisher::publish`]) and sends it; iceoryx2 hands each
+//! subscriber a pointer to the same sample. [`CloudSubscriber::recv_timeout`] returns a
+//! [`CloudSample`] that dereferences into the producer's pages. An event service next to each
+//! cloud service wakes subscribers, so they sleep instead of polling.
+//!
+//! Who uses this channel and who uses Zenoh is decided by where the consumer runs: a consumer
+//! started on the same host (same IPC namespace; in Compose, the same robot's container group)
+//! opens the iceoryx2 service for the cloud's key; a consumer elsewhere subscribes to the Zenoh
+//! key. The producer always writes to shared memory, and serialises a copy for Zenoh only while
+//! Zenoh reports a matching subscriber.
+//!
+//! A process that crashes leaves its ports and segments behind; [`open_node`] removes the
+//! resources of every dead node before creating its own, so a restarted process starts clean.
+
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as ShmPublisher;
+use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use lidarfleet_proto::keys;
+use lidarfleet_proto::shm::{ShmCloud, ShmCloudHeader};
+use lidarfleet_proto::{Frame, Header};
+
+use crate::{BusError, Metrics};
+
+/// The iceoryx2 service flavour: inter-process, ports usable from any thread.
+pub type ShmService = ipc_threadsafe::Service;
+
+/// Samples a subscriber holds before the oldest is overwritten; clouds are superseded, not queued.
+const SUBSCRIBER_BUFFER: usize = 2;
+const MAX_SUBSCRIBERS: usize = 4;
+
+/// Creates this process's iceoryx2 node named `name`, after removing what dead processes left.
+pub fn open_node(name: &str, metrics: &Metrics) -> Result<Node<ShmService>, BusError> {
+    let cleaned = cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed shared-memory resources of dead processes");
+        metrics.shm_stale_nodes_cleaned.inc_by(cleaned);
+    }
+    let node_name = NodeName::new(name).map_err(|e| BusError::shm("node name", e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        // tokio owns SIGINT and SIGTERM.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ShmService>()
+        .map_err(|e| BusError::shm("create node", e))
+}
+
+/// Removes the resources of every dead iceoryx2 node; returns how many nodes were cleaned.
+pub fn cleanup_dead_nodes() -> u64 {
+    let mut cleaned = 0;
+    let _ = Node::<ShmService>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            match view.try_remove_stale_resources() {
+                Ok(_) => cleaned += 1,
+                Err(e) => tracing::warn!("could not remove stale shared-memory resources: {e:?}"),
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
+    let data = keys::shm_service(key);
+    let event = format!("{data}/ready");
+    Ok((
+        ServiceName::new(&data).map_err(|e| BusError::shm("service name", e))?,
+        ServiceName::new(&event).map_err(|e| BusError::shm("service name", e))?,
+    ))
+}
+
+type CloudPort = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, ShmCloud, ()>;
+
+fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort, BusError> {
+    node.service_builder(name)
+        .publish_subscribe::<ShmCloud>()
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .history_size(0)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_publishers(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| BusError::shm("open cloud service", e))
+}
+
+/// Writes clouds into shared memory for subscribers on this host.
+#[derive(Debug)]
+pub struct CloudPublisher {
+    publisher: ShmPublisher<ShmService, ShmCloud, ()>,
+    notifier: Notifier<ShmService>,
+}
+
+impl CloudPublisher {
+    /// A publisher for the cloud on Zenoh key `key` (the service is named after it).
+    pub fn create(node: &Node<ShmService>, key: &str) -> Result<Self, BusError> {
+        let (data, event) = service_names(key)?;
+        let publisher = open_service(node, &data)?
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| BusError::shm("create publisher", e))?;
+        let notifier = node
+            .service_builder(&event)
+            .event()
+            .open_or_create()
+            .map_err(|e| BusError::shm("open event service", e))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::shm("create notifier", e))?;
+        Ok(Self { publisher, notifier })
+    }
+
+    /// Loans a sample, writes the header, lets `fill` push points into it in place, sends it
+    /// and wakes the subscribers. Returns how many subscribers received it.
+    pub fn publish(&self, header: &Header, frame: Frame, fill: impl FnOnce(&mut ShmCloud)) -> Result<usize, BusError> {
+        let mut sample = self.publisher.loan_uninit().map_err(|e| BusError::shm("loan", e))?;
+        fill(ShmCloud::init_in_place(sample.payload_mut(), ShmCloudHeader::new(header, frame)));
+        // SAFETY: init_in_place wrote every field that needs initialising (the point storage
+        // is MaybeUninit), so the payload is a valid ShmCloud.
+        let sample = unsafe { sample.assume_init() };
+        let delivered = sample.send().map_err(|e| BusError::shm("send", e))?;
+        if delivered > 0 {
+            self.notifier.notify().map_err(|e| BusError::shm("notify", e))?;
+        }
+        Ok(delivered)
+    }
+}
+
+/// A received cloud, still in the producer's shared memory.
+pub type CloudSample = Sample<ShmService, ShmCloud, ()>;
+
+/// Reads clouds that a process on this host wrote.
+#[derive(Debug)]
+pub struct CloudSubscriber {
+    subscriber: ShmSubscriber<ShmService, ShmCloud, ()>,
+    listener: Listener<ShmService>,
+}
+
+impl CloudSubscriber {
+    pub fn create(node: &Node<ShmService>, key: &str) -> Result<Self, BusError> {
+        let (data, event) = service_names(key)?;
+        let subscriber = open_service(node, &data)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| BusError::shm("create subscriber", e))?;
+        let listener = node
+            .service_builder(&event)
+            .event()
+            .open_or_create()
+            .map_err(|e| BusError::shm("open event service", e))?
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::shm("create listener", e))?;
+        Ok(Self { subscriber, listener })
+    }
+
+    /// The next cloud, waiting up to `timeout` for one; `None` if none came.
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<CloudSample>, BusError> {
+        if let Some(sample) = self.subscriber.receive().map_err(|e| BusError::shm("receive", e))? {
+            return Ok(Some(sample));
+        }
+        self.listener.timed_wait(|_| {}, timeout).map_err(|e| BusError::shm("wait", e))?;
+        self.subscriber.receive().map_err(|e| BusError::shm("receive", e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use lidarfleet_proto::shm::ShmPoint;
+
+    use super::*;
+
+    #[test]
+    fn a_cloud_written_in_place_is_read_in_place() {
+        let metrics = Metrics::new("test", "r1");
+        let node = open_node("shm_unit_test", &metrics).unwrap();
+        let key = format!("fleet/test{}/lidar/top/cloud", std::process::id());
+        let publisher = CloudPublisher::create(&node, &key).unwrap();
+        let subscriber = CloudSubscriber::create(&node, &key).unwrap();
+        let header = Header::new("r1", "lidar/top", 3, 99);
+        let delivered = publisher
+            .publish(&header, Frame::Sensor, |cloud| {
+                for i in 0..50_000 {
+                    let p = ShmPoint { x_m: i as f32, y_m: 0.0, z_m: 1.0, intensity: 0.0, ring: 1, label: 0, reserved: 0 };
+                    cloud.push(p).unwrap();
+                }
+            })
+            .unwrap();
+        assert_eq!(delivered, 1);
+        let sample = subscriber.recv_timeout(Duration::from_secs(1)).unwrap().expect("a cloud");
+        let cloud = sample.payload();
+        assert_eq!(cloud.len(), 50_000);
+        assert_eq!(cloud.points()[49_999].x_m, 49_999.0);
+        assert_eq!(cloud.header.to_header().unwrap(), header);
+    }
+}
