@@ -1,0 +1,317 @@
+//! ROS map_server maps: a YAML file naming an image and how to read it.
+//!
+//! ```yaml
+//! image: willow.pgm
+//! resolution: 0.05          # metres per pixel
+//! origin: [-10.0, -20.0, 0.0]  # map frame pose of the lower-left pixel: x, y, yaw
+//! negate: 0
+//! occupied_thresh: 0.65
+//! free_thresh: 0.196
+//! mode: trinary             # optional: trinary (default), scale, raw
+//! ```
+//!
+//! As in map_server, a pixel's occupancy probability is `p = (255 - v) / 255` (or `v / 255`
+//! with `negate: 1`); in trinary mode `p > occupied_thresh` is occupied, `p < free_thresh` is
+//! free, anything between is unknown. Row 0 of the image is the top (largest y) of the map.
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+/// What one cell is known to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cell {
+    Free,
+    Occupied,
+    Unknown,
+}
+
+/// How pixel values map to occupancy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapMode {
+    Trinary,
+    Scale,
+    Raw,
+}
+
+/// A 2D occupancy map. Cell (column `i`, row `j`) covers
+/// `[origin_x + i * res, origin_x + (i + 1) * res) x [origin_y + j * res, ...)`: row 0 is the
+/// bottom of the map (the last image row).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OccupancyMap {
+    pub width: usize,
+    pub height: usize,
+    pub resolution_m: f64,
+    /// Map-frame position of the lower-left corner of cell (0, 0).
+    pub origin_x_m: f64,
+    pub origin_y_m: f64,
+    /// Yaw of the map origin; map_server allows it, most maps leave it 0.
+    pub origin_yaw_rad: f64,
+    /// Row-major from the bottom row.
+    pub cells: Vec<Cell>,
+}
+
+/// Why a map could not be read or written.
+#[derive(Debug, Error)]
+pub enum MapError {
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: line {line}: {reason}")]
+    Yaml { path: PathBuf, line: usize, reason: String },
+    #[error("{path}: field {field} is {reason}")]
+    Field { path: PathBuf, field: &'static str, reason: String },
+    #[error("cannot decode image {path}: {source}")]
+    Image { path: PathBuf, source: image::ImageError },
+}
+
+impl OccupancyMap {
+    /// A map of `width` x `height` free cells.
+    pub fn new_free(width: usize, height: usize, resolution_m: f64, origin_x_m: f64, origin_y_m: f64) -> Self {
+        Self {
+            width,
+            height,
+            resolution_m,
+            origin_x_m,
+            origin_y_m,
+            origin_yaw_rad: 0.0,
+            cells: vec![Cell::Free; width * height],
+        }
+    }
+
+    pub fn get(&self, column: usize, row: usize) -> Cell {
+        self.cells[row * self.width + column]
+    }
+
+    pub fn set(&mut self, column: usize, row: usize, cell: Cell) {
+        self.cells[row * self.width + column] = cell;
+    }
+
+    /// The cell holding map point (x, y), if inside the map.
+    pub fn cell_of(&self, x_m: f64, y_m: f64) -> Option<(usize, usize)> {
+        let i = ((x_m - self.origin_x_m) / self.resolution_m).floor();
+        let j = ((y_m - self.origin_y_m) / self.resolution_m).floor();
+        (i >= 0.0 && j >= 0.0 && (i as usize) < self.width && (j as usize) < self.height)
+            .then(|| (i as usize, j as usize))
+    }
+
+    /// Centre of cell (column, row) in the map frame.
+    pub fn cell_centre(&self, column: usize, row: usize) -> (f64, f64) {
+        (
+            self.origin_x_m + (column as f64 + 0.5) * self.resolution_m,
+            self.origin_y_m + (row as f64 + 0.5) * self.resolution_m,
+        )
+    }
+
+    /// Marks every cell whose centre lies in the axis-aligned rectangle as `cell`.
+    pub fn fill_rect(&mut self, x0_m: f64, y0_m: f64, x1_m: f64, y1_m: f64, cell: Cell) {
+        for row in 0..self.height {
+            for column in 0..self.width {
+                let (x, y) = self.cell_centre(column, row);
+                if x >= x0_m.min(x1_m) && x <= x0_m.max(x1_m) && y >= y0_m.min(y1_m) && y <= y0_m.max(y1_m) {
+                    self.set(column, row, cell);
+                }
+            }
+        }
+    }
+
+    /// Reads a map_server YAML file and the image it names (relative to the YAML's folder).
+    pub fn load(yaml_path: &Path) -> Result<Self, MapError> {
+        let text = std::fs::read_to_string(yaml_path)
+            .map_err(|source| MapError::Io { path: yaml_path.into(), source })?;
+        let meta = MapYaml::parse(&text, yaml_path)?;
+        let image_path = yaml_path.parent().unwrap_or(Path::new(".")).join(&meta.image);
+        let image = image::open(&image_path)
+            .map_err(|source| MapError::Image { path: image_path.clone(), source })?
+            .to_luma8();
+        let (width, height) = (image.width() as usize, image.height() as usize);
+        let mut map = Self::new_free(width, height, meta.resolution, meta.origin[0], meta.origin[1]);
+        map.origin_yaw_rad = meta.origin[2];
+        for (u, v, pixel) in image.enumerate_pixels() {
+            let value = f64::from(pixel.0[0]);
+            let occupancy = if meta.negate { value / 255.0 } else { (255.0 - value) / 255.0 };
+            let cell = match meta.mode {
+                // Raw: the pixel value is the occupancy in percent; values over 100 are unknown.
+                MapMode::Raw if pixel.0[0] > 100 => Cell::Unknown,
+                MapMode::Raw => threshold(f64::from(pixel.0[0]) / 100.0, &meta),
+                // Scale keeps graded values between the thresholds in map_server; a three-state
+                // cell reads them as unknown, as trinary does.
+                MapMode::Trinary | MapMode::Scale => threshold(occupancy, &meta),
+            };
+            map.set(u as usize, height - 1 - v as usize, cell);
+        }
+        Ok(map)
+    }
+
+    /// Writes `<stem>.yaml` and `<stem>.pgm` (trinary: 0 occupied, 254 free, 205 unknown, as
+    /// map_saver does).
+    pub fn save(&self, yaml_path: &Path) -> Result<(), MapError> {
+        let pgm_path = yaml_path.with_extension("pgm");
+        let mut image = image::GrayImage::new(self.width as u32, self.height as u32);
+        for row in 0..self.height {
+            for column in 0..self.width {
+                let value = match self.get(column, row) {
+                    Cell::Occupied => 0,
+                    Cell::Free => 254,
+                    Cell::Unknown => 205,
+                };
+                image.put_pixel(column as u32, (self.height - 1 - row) as u32, image::Luma([value]));
+            }
+        }
+        image
+            .save_with_format(&pgm_path, image::ImageFormat::Pnm)
+            .map_err(|source| MapError::Image { path: pgm_path.clone(), source })?;
+        let image_name = pgm_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let yaml = format!(
+            "image: {image_name}\nresolution: {}\norigin: [{}, {}, {}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+            self.resolution_m, self.origin_x_m, self.origin_y_m, self.origin_yaw_rad
+        );
+        std::fs::write(yaml_path, yaml).map_err(|source| MapError::Io { path: yaml_path.into(), source })
+    }
+}
+
+fn threshold(occupancy: f64, meta: &MapYaml) -> Cell {
+    if occupancy > meta.occupied_thresh {
+        Cell::Occupied
+    } else if occupancy < meta.free_thresh {
+        Cell::Free
+    } else {
+        Cell::Unknown
+    }
+}
+
+/// The fields of a map_server YAML file.
+#[derive(Debug, Clone, PartialEq)]
+struct MapYaml {
+    image: String,
+    resolution: f64,
+    origin: [f64; 3],
+    negate: bool,
+    occupied_thresh: f64,
+    free_thresh: f64,
+    mode: MapMode,
+}
+
+impl MapYaml {
+    /// map_server files are flat `key: value` lines; this reads exactly that subset of YAML and
+    /// refuses anything it does not understand rather than guessing.
+    fn parse(text: &str, path: &Path) -> Result<Self, MapError> {
+        let mut image = None;
+        let mut resolution = None;
+        let mut origin = None;
+        let (mut negate, mut occupied_thresh, mut free_thresh, mut mode) = (false, 0.65, 0.196, MapMode::Trinary);
+        let yaml_error = |line: usize, reason: String| MapError::Yaml { path: path.into(), line, reason };
+        for (index, raw) in text.lines().enumerate() {
+            let line_number = index + 1;
+            let line = raw.split('#').next().unwrap_or("").trim();
+            if line.is_empty() {
+                continue;
+            }
+            let (key, value) = line
+                .split_once(':')
+                .ok_or_else(|| yaml_error(line_number, format!("expected `key: value`, got {line:?}")))?;
+            let value = value.trim().trim_matches(|c| c == '"' || c == '\'');
+            let number = |field: &'static str| {
+                value.parse::<f64>().map_err(|_| MapError::Field {
+                    path: path.into(),
+                    field,
+                    reason: format!("not a number: {value:?}"),
+                })
+            };
+            match key.trim() {
+                "image" => image = Some(value.to_string()),
+                "resolution" => resolution = Some(number("resolution")?),
+                "negate" => negate = number("negate")? != 0.0,
+                "occupied_thresh" => occupied_thresh = number("occupied_thresh")?,
+                "free_thresh" => free_thresh = number("free_thresh")?,
+                "mode" => {
+                    mode = match value {
+                        "trinary" => MapMode::Trinary,
+                        "scale" => MapMode::Scale,
+                        "raw" => MapMode::Raw,
+                        other => {
+                            return Err(MapError::Field {
+                                path: path.into(),
+                                field: "mode",
+                                reason: format!("{other:?}, not trinary, scale or raw"),
+                            })
+                        }
+                    }
+                }
+                "origin" => {
+                    let inner = value.trim_start_matches('[').trim_end_matches(']');
+                    let parts: Result<Vec<f64>, _> = inner.split(',').map(|p| p.trim().parse::<f64>()).collect();
+                    match parts.as_deref() {
+                        Ok([x, y, yaw]) => origin = Some([*x, *y, *yaw]),
+                        _ => {
+                            return Err(MapError::Field {
+                                path: path.into(),
+                                field: "origin",
+                                reason: format!("{value:?}, not [x, y, yaw]"),
+                            })
+                        }
+                    }
+                }
+                other => return Err(yaml_error(line_number, format!("unknown field {other:?}"))),
+            }
+        }
+        let missing = |field: &'static str| MapError::Field { path: path.into(), field, reason: "missing".into() };
+        let resolution = resolution.ok_or_else(|| missing("resolution"))?;
+        if !(resolution.is_finite() && resolution > 0.0) {
+            return Err(MapError::Field { path: path.into(), field: "resolution", reason: format!("{resolution}, not > 0") });
+        }
+        if !(0.0..=1.0).contains(&free_thresh) || !(0.0..=1.0).contains(&occupied_thresh) || free_thresh > occupied_thresh {
+            return Err(MapError::Field {
+                path: path.into(),
+                field: "free_thresh",
+                reason: format!("{free_thresh} with occupied_thresh {occupied_thresh}: need 0 <= free <= occupied <= 1"),
+            });
+        }
+        Ok(Self {
+            image: image.ok_or_else(|| missing("image"))?,
+            resolution,
+            origin: origin.ok_or_else(|| missing("origin"))?,
+            negate,
+            occupied_thresh,
+            free_thresh,
+            mode,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_saved_map_reads_back_identically() {
+        let dir = std::env::temp_dir().join(format!("rosmap-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut map = OccupancyMap::new_free(40, 30, 0.05, -1.0, 2.0);
+        map.fill_rect(0.0, 2.0, 0.3, 3.4, Cell::Occupied);
+        map.set(0, 0, Cell::Unknown);
+        let yaml = dir.join("m.yaml");
+        map.save(&yaml).unwrap();
+        assert_eq!(OccupancyMap::load(&yaml).unwrap(), map);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn bad_yaml_names_the_field() {
+        let path = Path::new("x.yaml");
+        let error = MapYaml::parse("image: a.pgm\nresolution: -1\norigin: [0,0,0]\n", path).unwrap_err();
+        assert!(error.to_string().contains("resolution"), "{error}");
+        let error = MapYaml::parse("image: a.pgm\nresolution: 0.05\norigin: [0,0]\n", path).unwrap_err();
+        assert!(error.to_string().contains("origin"), "{error}");
+        let error = MapYaml::parse("image: a.pgm\nresolution: 0.05\norigin: [0,0,0]\nbogus: 1\n", path).unwrap_err();
+        assert!(error.to_string().contains("bogus"), "{error}");
+    }
+
+    #[test]
+    fn the_real_lse_arena_map_reads() {
+        let Some(dir) = crate::shared_data_dir() else { return };
+        let map = OccupancyMap::load(&dir.join("maps/lse_arena.yaml")).unwrap();
+        let occupied = map.cells.iter().filter(|c| **c == Cell::Occupied).count();
+        let free = map.cells.iter().filter(|c| **c == Cell::Free).count();
+        assert!(occupied > 100 && free > occupied, "occupied {occupied}, free {free}");
+    }
+}

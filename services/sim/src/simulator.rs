@@ -1,0 +1,377 @@
+//! The simulation loop: robots drive, sensors measure on their own schedules.
+//!
+//! [`Simulator::advance`] steps physics at `physics_hz` up to a simulated time and returns every
+//! measurement that fell due, stamped with its acquisition time (`epoch_ns` + simulated time).
+//! 3D LiDAR frames come back as [`CloudDue`] and are cast only when the caller asks
+//! ([`Simulator::render_cloud`]), straight into the caller's storage. Every measurement draws its
+//! noise from a generator seeded by (seed, robot, sensor, sequence number), so a run is the same
+//! for the same seed whatever the caller does in between.
+
+use lidarfleet_proto::localisation::Pose2;
+use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, Point, WheelOdometry};
+use lidarfleet_proto::sim::GroundTruthPose;
+use lidarfleet_proto::{Header, RobotId};
+use nalgebra::{Point3, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+
+use crate::motion::{integrate, DriveLimits, RouteFollower};
+use crate::raycast::SolidBox;
+use crate::sensors::{CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, OdometryConfig};
+use crate::world::{World, WorldConfig};
+use crate::SimError;
+
+/// Everything a simulation needs besides the robots' names.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub seed: u64,
+    pub physics_hz: f64,
+    pub world: WorldConfig,
+    pub drive: DriveLimits,
+    /// Length, width, height of each robot's body (seen by the other robots' sensors).
+    pub body_size_m: [f64; 3],
+    pub lidar2d: Option<Lidar2dConfig>,
+    pub lidar3d: Option<Lidar3dConfig>,
+    pub odometry: OdometryConfig,
+    pub imu: ImuConfig,
+    pub camera: Option<CameraConfig>,
+    /// Ground truth rate.
+    pub truth_hz: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            physics_hz: 200.0,
+            world: WorldConfig::office(),
+            drive: DriveLimits::default(),
+            body_size_m: [0.6, 0.45, 0.45],
+            lidar2d: Some(Lidar2dConfig::default()),
+            lidar3d: Some(Lidar3dConfig::default()),
+            odometry: OdometryConfig::default(),
+            imu: ImuConfig::default(),
+            camera: Some(CameraConfig::default()),
+            truth_hz: 50.0,
+        }
+    }
+}
+
+impl SimConfig {
+    pub fn validate(&self) -> Result<(), SimError> {
+        if !(self.physics_hz >= 10.0 && self.physics_hz <= 10_000.0) {
+            return Err(SimError::Config { field: "physics_hz", reason: format!("{} is not in 10..=10000", self.physics_hz) });
+        }
+        if !(self.truth_hz > 0.0 && self.truth_hz <= self.physics_hz) {
+            return Err(SimError::Config { field: "truth_hz", reason: format!("{} must be in (0, physics_hz]", self.truth_hz) });
+        }
+        if self.body_size_m.iter().any(|s| !(*s > 0.0)) {
+            return Err(SimError::Config { field: "body_size_m", reason: format!("{:?} must be positive", self.body_size_m) });
+        }
+        self.world.validate()?;
+        if let Some(c) = &self.lidar2d {
+            c.validate()?;
+        }
+        if let Some(c) = &self.lidar3d {
+            c.validate()?;
+        }
+        if let Some(c) = &self.camera {
+            c.validate()?;
+        }
+        self.odometry.validate()?;
+        self.imu.validate()
+    }
+}
+
+/// A measurement that fell due.
+#[derive(Debug, Clone)]
+pub enum Event {
+    Scan(LaserScan),
+    Cloud(CloudDue),
+    Imu(Imu),
+    Odometry(WheelOdometry),
+    Detections(CameraDetections),
+    Truth(GroundTruthPose),
+}
+
+/// A 3D frame to be cast with [`Simulator::render_cloud`].
+#[derive(Debug, Clone)]
+pub struct CloudDue {
+    pub robot: usize,
+    pub header: Header,
+    pose: Pose2,
+    time_s: f64,
+    bodies: Vec<(usize, SolidBox)>,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Sensor {
+    Lidar2d = 0,
+    Lidar3d = 1,
+    Imu = 2,
+    Odometry = 3,
+    Camera = 4,
+    Truth = 5,
+    OdometryStep = 6,
+}
+
+#[derive(Debug, Clone)]
+struct Schedule {
+    period_ns: u64,
+    next_ns: u64,
+    seq: u64,
+}
+
+impl Schedule {
+    fn every(rate_hz: f64) -> Self {
+        let period_ns = (1e9 / rate_hz).round() as u64;
+        Self { period_ns, next_ns: period_ns, seq: 0 }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct SimRobot {
+    id: RobotId,
+    motion: RouteFollower,
+    odometry_pose: Pose2,
+    measured_linear_mps: f64,
+    measured_angular_radps: f64,
+    schedules: Vec<(Sensor, Schedule)>,
+}
+
+/// The simulation of a fleet in one world.
+#[derive(Debug)]
+pub struct Simulator {
+    config: SimConfig,
+    world: World,
+    robots: Vec<SimRobot>,
+    time_ns: u64,
+    epoch_ns: u64,
+    step_ns: u64,
+    steps: u64,
+}
+
+/// A well-mixed 64-bit seed from several numbers (SplitMix64 finaliser).
+fn mix(values: &[u64]) -> u64 {
+    let mut z = 0x9E37_79B9_7F4A_7C15u64;
+    for v in values {
+        z = (z ^ v).wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+    }
+    z
+}
+
+impl Simulator {
+    /// A simulation of `robots` whose time 0 is wall-clock `epoch_ns`.
+    pub fn new(config: SimConfig, robots: &[RobotId], epoch_ns: u64) -> Result<Self, SimError> {
+        config.validate()?;
+        if robots.is_empty() {
+            return Err(SimError::Config { field: "robots", reason: "at least one robot is needed".into() });
+        }
+        let world = World::from_config(&config.world)?;
+        let robots = robots
+            .iter()
+            .enumerate()
+            .map(|(index, id)| {
+                let route = world.routes[index % world.routes.len()].clone();
+                // Spread robots sharing a route over its waypoints.
+                let start = index / world.routes.len() * 2;
+                let motion = RouteFollower::new(route, start, config.drive);
+                let mut schedules = vec![
+                    (Sensor::Imu, Schedule::every(config.imu.rate_hz)),
+                    (Sensor::Odometry, Schedule::every(config.odometry.rate_hz)),
+                    (Sensor::Truth, Schedule::every(config.truth_hz)),
+                ];
+                if let Some(c) = &config.lidar2d {
+                    schedules.push((Sensor::Lidar2d, Schedule::every(c.rate_hz)));
+                }
+                if let Some(c) = &config.lidar3d {
+                    schedules.push((Sensor::Lidar3d, Schedule::every(c.rate_hz)));
+                }
+                if let Some(c) = &config.camera {
+                    schedules.push((Sensor::Camera, Schedule::every(c.rate_hz)));
+                }
+                SimRobot {
+                    id: id.clone(),
+                    odometry_pose: Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 },
+                    motion,
+                    measured_linear_mps: 0.0,
+                    measured_angular_radps: 0.0,
+                    schedules,
+                }
+            })
+            .collect();
+        let step_ns = (1e9 / config.physics_hz).round() as u64;
+        Ok(Self { config, world, robots, time_ns: 0, epoch_ns, step_ns, steps: 0 })
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// Simulated time since the start.
+    pub fn time_ns(&self) -> u64 {
+        self.time_ns
+    }
+
+    /// The true pose of robot `index`.
+    pub fn true_pose(&self, index: usize) -> Pose2 {
+        self.robots[index].motion.pose
+    }
+
+    /// Places robot `index` at `pose` (for tests and experiments).
+    pub fn place_robot(&mut self, index: usize, pose: Pose2) {
+        self.robots[index].motion.pose = pose;
+    }
+
+    fn rng(&self, robot: usize, sensor: Sensor, seq: u64) -> ChaCha8Rng {
+        ChaCha8Rng::seed_from_u64(mix(&[self.config.seed, robot as u64, sensor as u64, seq]))
+    }
+
+    fn bodies(&self) -> Vec<(usize, SolidBox)> {
+        let [length, width, height] = self.config.body_size_m;
+        self.robots
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let p = r.motion.pose;
+                (i, SolidBox {
+                    center: Point3::new(p.x_m, p.y_m, height / 2.0),
+                    half_extents: Vector3::new(length / 2.0, width / 2.0, height / 2.0),
+                    yaw_rad: p.yaw_rad,
+                })
+            })
+            .collect()
+    }
+
+    /// Steps to simulated time `until_ns` and returns what the sensors measured on the way.
+    pub fn advance(&mut self, until_ns: u64) -> Vec<Event> {
+        let mut events = Vec::new();
+        while self.time_ns + self.step_ns <= until_ns {
+            self.time_ns += self.step_ns;
+            self.steps += 1;
+            let dt = self.step_ns as f64 * 1e-9;
+            for index in 0..self.robots.len() {
+                let mut rng = self.rng(index, Sensor::OdometryStep, self.steps);
+                let robot = &mut self.robots[index];
+                robot.motion.step(dt);
+                let (v, w) = self.config.odometry.measure(robot.motion.linear_mps, robot.motion.angular_radps, &mut rng);
+                robot.measured_linear_mps = v;
+                robot.measured_angular_radps = w;
+                integrate(&mut robot.odometry_pose, v, w, dt);
+            }
+            self.emit_due(&mut events);
+        }
+        events
+    }
+
+    /// Wall-clock time of the next physics step.
+    pub fn next_step_wall_ns(&self) -> u64 {
+        self.epoch_ns + self.time_ns + self.step_ns
+    }
+
+    fn emit_due(&mut self, events: &mut Vec<Event>) {
+        let now = self.time_ns;
+        let time_s = now as f64 * 1e-9;
+        let mut bodies = None;
+        for index in 0..self.robots.len() {
+            for k in 0..self.robots[index].schedules.len() {
+                let (sensor, schedule) = &mut self.robots[index].schedules[k];
+                if schedule.next_ns > now {
+                    continue;
+                }
+                let sensor = *sensor;
+                let seq = schedule.seq;
+                let stamp_ns = self.epoch_ns + schedule.next_ns;
+                schedule.seq += 1;
+                // Catch up without a burst if the caller skipped time.
+                while schedule.next_ns <= now {
+                    schedule.next_ns += schedule.period_ns;
+                }
+                let bodies = bodies.get_or_insert_with(|| self.bodies()).clone();
+                events.push(self.measure(index, sensor, seq, stamp_ns, time_s, bodies));
+            }
+        }
+    }
+
+    fn measure(&self, index: usize, sensor: Sensor, seq: u64, stamp_ns: u64, time_s: f64, bodies: Vec<(usize, SolidBox)>) -> Event {
+        let robot = &self.robots[index];
+        let id = robot.id.as_str();
+        let pose = robot.motion.pose;
+        let mut rng = self.rng(index, sensor, seq);
+        match sensor {
+            Sensor::Lidar2d => {
+                let config = self.config.lidar2d.as_ref().expect("scheduled only when configured");
+                let scene = self.world.scene(time_s, bodies);
+                let (ranges_m, intensities) = config.scan(&scene, &pose, index, &mut rng);
+                Event::Scan(LaserScan {
+                    header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
+                    angle_min_rad: config.angle_min_rad() as f32,
+                    angle_increment_rad: config.angle_increment_rad() as f32,
+                    time_increment_s: (config.field_of_view_deg / 360.0 / config.rate_hz / config.beams as f64) as f32,
+                    range_min_m: config.range_min_m as f32,
+                    range_max_m: config.range_max_m as f32,
+                    ranges_m,
+                    intensities,
+                })
+            }
+            Sensor::Lidar3d => {
+                let config = self.config.lidar3d.as_ref().expect("scheduled only when configured");
+                Event::Cloud(CloudDue {
+                    robot: index,
+                    header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
+                    pose,
+                    time_s,
+                    bodies,
+                })
+            }
+            Sensor::Imu => {
+                let m = &robot.motion;
+                let (linear_acceleration_mps2, angular_velocity_radps) =
+                    self.config.imu.measure(m.forward_accel_mps2, m.linear_mps, m.angular_radps, &mut rng);
+                Event::Imu(Imu { header: Header::new(id, "imu", seq, stamp_ns), linear_acceleration_mps2, angular_velocity_radps })
+            }
+            Sensor::Odometry | Sensor::OdometryStep => Event::Odometry(WheelOdometry {
+                header: Header::new(id, "odom", seq, stamp_ns),
+                x_m: robot.odometry_pose.x_m,
+                y_m: robot.odometry_pose.y_m,
+                yaw_rad: robot.odometry_pose.yaw_rad,
+                linear_mps: robot.measured_linear_mps,
+                angular_radps: robot.measured_angular_radps,
+            }),
+            Sensor::Camera => {
+                let config = self.config.camera.as_ref().expect("scheduled only when configured");
+                let people: Vec<_> = self.world.people.iter().map(|p| p.body_at(time_s)).collect();
+                let scene = self.world.scene(time_s, bodies);
+                Event::Detections(CameraDetections {
+                    header: Header::new(id, format!("camera/{}", config.name), seq, stamp_ns),
+                    intrinsics: config.intrinsics(),
+                    camera_in_base: config.pose_in_base(),
+                    detections: config.detect(&scene, &people, &pose, index, &mut rng),
+                })
+            }
+            Sensor::Truth => Event::Truth(GroundTruthPose {
+                header: Header::new(id, "sim/truth", seq, stamp_ns),
+                pose,
+                linear_mps: robot.motion.linear_mps,
+                angular_radps: robot.motion.angular_radps,
+            }),
+        }
+    }
+
+    /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
+    pub fn render_cloud(&self, due: &CloudDue, sink: impl FnMut(Point)) {
+        let Some(config) = &self.config.lidar3d else { return };
+        let scene = self.world.scene(due.time_s, due.bodies.clone());
+        let mut rng = self.rng(due.robot, Sensor::Lidar3d, due.header.seq ^ (1 << 63));
+        config.scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
+    }
+}
