@@ -1,1 +1,56 @@
-fn main() {}
+//! `lidarfleet`: every lidarfleet process, and the tools around them.
+//!
+//! One binary, one subcommand per process (`sim`, `monitor`, `router`, and each service as it
+//! lands), so a robot or a container image carries a single executable. Each process module
+//! under [`nodes`] is thin: it parses its options, wires a pure core from `services/` to the
+//! bus, and does nothing else. `main` only sets up logging and calls the subcommand.
+
+mod bench;
+mod demo;
+mod node;
+mod nodes;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "lidarfleet", version, about = "LiDAR perception for fleets of mobile robots")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a simulated fleet on this machine: simulators and a monitor, as separate processes.
+    Demo(demo::DemoArgs),
+    /// Simulate robots, their sensors and their world, and publish what the sensors measure.
+    Sim(nodes::sim::SimArgs),
+    /// Print every stream's rate, latency percentiles and losses once a second.
+    Monitor(nodes::monitor::MonitorArgs),
+    /// A Zenoh router (the base station's), built on the same zenoh as every process.
+    Router(nodes::router::RouterArgs),
+    /// Measure: transport latency and throughput, simulator ray rate.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("LIDARFLEET_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    init_logging();
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        match cli.command {
+            Command::Demo(args) => demo::run(args).await,
+            Command::Sim(args) => node::serve("sim", args.node.clone(), |ctx| nodes::sim::run(ctx, args)).await,
+            Command::Monitor(args) => node::serve("monitor", args.node.clone(), |ctx| nodes::monitor::run(ctx, args)).await,
+            Command::Router(args) => nodes::router::run(args).await,
+            Command::Bench(command) => bench::run(command).await,
+        }
+    })
+}

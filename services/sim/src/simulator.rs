@@ -39,6 +39,9 @@ pub struct SimConfig {
     pub camera: Option<CameraConfig>,
     /// Ground truth rate.
     pub truth_hz: f64,
+    /// Fleet index of the first robot of this simulation: robots simulated by separate
+    /// processes (one per robot, as on real robots) start at different places on the routes.
+    pub first_robot_index: usize,
 }
 
 impl Default for SimConfig {
@@ -55,6 +58,7 @@ impl Default for SimConfig {
             imu: ImuConfig::default(),
             camera: Some(CameraConfig::default()),
             truth_hz: 50.0,
+            first_robot_index: 0,
         }
     }
 }
@@ -176,7 +180,8 @@ impl Simulator {
         let robots = robots
             .iter()
             .enumerate()
-            .map(|(index, id)| {
+            .map(|(local, id)| {
+                let index = local + config.first_robot_index;
                 let route = world.routes[index % world.routes.len()].clone();
                 // Spread robots sharing a route over its waypoints.
                 let start = index / world.routes.len() * 2;
@@ -271,6 +276,30 @@ impl Simulator {
             self.emit_due(&mut events);
         }
         events
+    }
+
+    /// Steps to `until_ns` without measuring anything: for a caller that fell behind real
+    /// time and must not publish a burst of stale measurements. Returns how many measurements
+    /// were skipped.
+    pub fn skip(&mut self, until_ns: u64) -> u64 {
+        let mut skipped = 0;
+        while self.time_ns + self.step_ns <= until_ns {
+            self.time_ns += self.step_ns;
+            self.steps += 1;
+            let dt = self.step_ns as f64 * 1e-9;
+            for robot in &mut self.robots {
+                robot.motion.step(dt);
+                integrate(&mut robot.odometry_pose, robot.motion.linear_mps, robot.motion.angular_radps, dt);
+                for (_, schedule) in &mut robot.schedules {
+                    while schedule.next_ns <= self.time_ns {
+                        schedule.next_ns += schedule.period_ns;
+                        schedule.seq += 1;
+                        skipped += 1;
+                    }
+                }
+            }
+        }
+        skipped
     }
 
     /// Wall-clock time of the next physics step.

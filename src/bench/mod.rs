@@ -1,0 +1,27 @@
+//! `lidarfleet bench ...`: measurements that go into docs/BENCHMARKS.md. Timings are printed,
+//! never asserted.
+
+use clap::Subcommand;
+
+mod sim;
+mod transport;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Latency and throughput of iceoryx2, Zenoh peer-to-peer and Zenoh through a router.
+    Transport(transport::TransportBenchArgs),
+    /// Rays per second of each simulated sensor, single thread.
+    Sim(sim::SimBenchArgs),
+}
+
+pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
+    match command {
+        BenchCommand::Transport(args) => transport::run(args).await,
+        BenchCommand::Sim(args) => sim::run(args),
+    }
+}
+
+/// Nearest-rank percentile of sorted values.
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    lidarfleet_monitor::percentile(sorted, q)
+}

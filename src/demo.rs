@@ -1,0 +1,147 @@
+//! `lidarfleet demo`: a simulated fleet on this machine, one process per robot plus a monitor.
+//!
+//! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
+//! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
+//! cleanly; with `--duration-s` the demo sends SIGTERM itself. A child that dies ends the demo
+//! with an error.
+
+use std::process::Stdio;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use tokio::process::{Child, Command};
+
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Robots to simulate (r1, r2, ...).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=32))]
+    pub robots: u16,
+    /// Stop after this many seconds (run until Ctrl-C otherwise).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// The monitor prints JSON lines instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Metrics ports: the monitor on this one, robot i's processes above it.
+    #[arg(long, default_value_t = 9100)]
+    pub metrics_base_port: u16,
+    /// Loopback port the monitor's Zenoh peer listens on (0 picks a free one).
+    #[arg(long, default_value_t = 0)]
+    pub zenoh_port: u16,
+    /// Leave out the 3D LiDAR (lighter on small machines).
+    #[arg(long)]
+    pub no_lidar3d: bool,
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    Ok(listener.local_addr()?.port())
+}
+
+struct Children(Vec<(String, Child)>);
+
+impl Children {
+    fn spawn(&mut self, name: String, args: &[String]) -> anyhow::Result<()> {
+        let exe = std::env::current_exe().context("locating the lidarfleet binary")?;
+        let child = Command::new(exe)
+            .args(args)
+            .stdin(Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| format!("starting {name}"))?;
+        tracing::info!(name, pid = child.id(), "started");
+        self.0.push((name, child));
+        Ok(())
+    }
+
+    /// SIGTERM to every child still running, then wait up to 5 s each before killing it.
+    async fn stop(&mut self) {
+        for (_, child) in &self.0 {
+            if let Some(pid) = child.id() {
+                // SAFETY: kill(2) on a pid we own, with a valid signal number; no memory involved.
+                unsafe {
+                    libc::kill(pid as libc::pid_t, libc::SIGTERM);
+                }
+            }
+        }
+        for (name, child) in &mut self.0 {
+            match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
+                Ok(Ok(status)) => tracing::info!(name = name.as_str(), %status, "stopped"),
+                _ => {
+                    tracing::warn!(name = name.as_str(), "did not stop within 5 s; killing it");
+                    let _ = child.kill().await;
+                }
+            }
+        }
+    }
+
+    /// Resolves with the name of the first child that exits.
+    async fn first_exit(&mut self) -> (String, std::io::Result<std::process::ExitStatus>) {
+        let waits = self.0.iter_mut().map(|(name, child)| {
+            let name = name.clone();
+            Box::pin(async move { (name, child.wait().await) })
+        });
+        futures_select_all(waits).await
+    }
+}
+
+async fn futures_select_all<F: std::future::Future + Unpin>(futures: impl Iterator<Item = F>) -> F::Output {
+    let mut futures: Vec<F> = futures.collect();
+    std::future::poll_fn(move |cx| {
+        for future in &mut futures {
+            if let std::task::Poll::Ready(output) = std::pin::Pin::new(future).poll(cx) {
+                return std::task::Poll::Ready(output);
+            }
+        }
+        std::task::Poll::Pending
+    })
+    .await
+}
+
+pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let port = if args.zenoh_port == 0 { free_port()? } else { args.zenoh_port };
+    let rendezvous = format!("tcp/127.0.0.1:{port}");
+    let mut children = Children(Vec::new());
+    let mut monitor = vec![
+        "monitor".to_string(),
+        "--listen".into(),
+        rendezvous.clone(),
+        "--metrics-addr".into(),
+        format!("127.0.0.1:{}", args.metrics_base_port),
+    ];
+    if args.json {
+        monitor.push("--json".into());
+    }
+    children.spawn("monitor".into(), &monitor)?;
+    for index in 0..args.robots {
+        let robot = format!("r{}", index + 1);
+        let mut sim = vec![
+            "sim".to_string(),
+            "--robot".into(),
+            robot.clone(),
+            "--fleet-index".into(),
+            index.to_string(),
+            "--connect".into(),
+            rendezvous.clone(),
+            "--metrics-addr".into(),
+            format!("127.0.0.1:{}", args.metrics_base_port + 1 + index),
+        ];
+        if args.no_lidar3d {
+            sim.push("--no-lidar3d".into());
+        }
+        children.spawn(format!("sim {robot}"), &sim)?;
+    }
+    eprintln!(
+        "lidarfleet demo: {} robot(s); monitor metrics on http://127.0.0.1:{}/metrics, robot i's on port {} + i; Ctrl-C stops",
+        args.robots, args.metrics_base_port, args.metrics_base_port
+    );
+    let duration = args.duration_s.map(Duration::from_secs_f64).unwrap_or(Duration::MAX);
+    let outcome = tokio::select! {
+        _ = tokio::time::sleep(duration) => Ok(()),
+        _ = lidarfleet_bus::lifecycle::shutdown_signal() => Ok(()),
+        (name, status) = children.first_exit() => Err(anyhow::anyhow!("{name} exited early: {status:?}")),
+    };
+    children.stop().await;
+    outcome
+}

@@ -1,0 +1,5 @@
+//! The processes. Each is thin: options, wiring of a core from `services/` to the bus.
+
+pub mod monitor;
+pub mod router;
+pub mod sim;

@@ -1,0 +1,102 @@
+//! `lidarfleet monitor`: watches every stream under `fleet/**` and every process's liveliness
+//! token, and prints once a second each stream's rate, latency percentiles and losses.
+
+use std::collections::BTreeSet;
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use lidarfleet_bus::clock::age_s;
+use lidarfleet_bus::metrics::{ReasonLabel, StreamLabel};
+use lidarfleet_bus::typed::RawSubscriber;
+use lidarfleet_monitor::{format_table, Monitor, MonitorConfig};
+use lidarfleet_proto::{keys, peek_header};
+use zenoh::sample::SampleKind;
+
+use crate::node::{NodeArgs, NodeContext};
+
+#[derive(Debug, Clone, Args)]
+pub struct MonitorArgs {
+    #[command(flatten)]
+    pub node: NodeArgs,
+    /// Seconds between reports.
+    #[arg(long, default_value_t = 1.0)]
+    pub interval_s: f64,
+    /// Seconds of history behind each rate and percentile.
+    #[arg(long, default_value_t = 2.0)]
+    pub window_s: f64,
+    /// Print JSON lines instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+}
+
+pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
+    if !(args.interval_s > 0.0 && args.window_s > 0.0) {
+        anyhow::bail!("--interval-s and --window-s must be positive");
+    }
+    let mut streams = RawSubscriber::declare(&ctx.session, &keys::everything(), 4096, &ctx.metrics).await?;
+    let liveliness = ctx
+        .session
+        .liveliness()
+        .declare_subscriber(keys::all_health())
+        .history(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+    let mut monitor = Monitor::new(MonitorConfig { window_s: args.window_s, stale_after_s: args.window_s });
+    let mut alive = BTreeSet::new();
+    let started = Instant::now();
+    let mut ticker = tokio::time::interval(Duration::from_secs_f64(args.interval_s));
+    ticker.tick().await;
+    loop {
+        tokio::select! {
+            raw = streams.recv() => {
+                let raw = raw?;
+                let now_s = started.elapsed().as_secs_f64();
+                let label = StreamLabel { stream: raw.key.clone() };
+                match peek_header(&raw.sample.payload().to_bytes()) {
+                    Ok((_, header)) => {
+                        let latency = age_s(header.stamp_ns);
+                        monitor.record(&raw.key, now_s, latency, header.seq);
+                        ctx.metrics.messages_in.get_or_create(&label).inc();
+                        ctx.metrics.latency.get_or_create(&label).observe(latency);
+                    }
+                    Err(error) => {
+                        monitor.record_error(&raw.key, now_s);
+                        ctx.metrics.decode_errors.get_or_create(&ReasonLabel { stream: raw.key.clone(), reason: error.reason().into() }).inc();
+                        tracing::debug!(stream = raw.key, "undecodable payload: {error}");
+                    }
+                }
+            }
+            token = liveliness.recv_async() => {
+                let Ok(token) = token else { anyhow::bail!("liveliness subscription closed") };
+                let key = token.key_expr().as_str().to_string();
+                match token.kind() {
+                    SampleKind::Put => alive.insert(key),
+                    SampleKind::Delete => alive.remove(&key),
+                };
+            }
+            _ = ticker.tick() => {
+                let reports = monitor.report(started.elapsed().as_secs_f64());
+                if args.json {
+                    for r in &reports {
+                        println!(
+                            "{}",
+                            serde_json::json!({
+                                "stream": r.stream, "rate_hz": r.rate_hz, "p50_ms": r.p50_ms, "p95_ms": r.p95_ms,
+                                "p99_ms": r.p99_ms, "received": r.received, "lost": r.lost, "errors": r.errors,
+                            })
+                        );
+                    }
+                    println!("{}", serde_json::json!({ "alive": alive.iter().collect::<Vec<_>>() }));
+                } else {
+                    println!("{}alive: {}", format_table(&reports), alive.iter().map(String::as_str).collect::<Vec<_>>().join(", "));
+                }
+                if args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
+                    return Ok(());
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,178 @@
+//! `lidarfleet sim`: one simulated robot, publishing what its sensors measure in real time.
+//!
+//! Streams (see docs/ARCHITECTURE.md): the 2D scan, the 3D cloud (iceoryx2 on this host, Zenoh
+//! for remote subscribers), IMU, wheel odometry, camera detections and, on its own key, the
+//! ground-truth pose.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use lidarfleet_bus::clock::now_ns;
+use lidarfleet_bus::metrics::StreamLabel;
+use lidarfleet_bus::shm::{open_node, CloudPublisher};
+use lidarfleet_bus::Publisher;
+use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, PointCloud, WheelOdometry};
+use lidarfleet_proto::shm::ShmPoint;
+use lidarfleet_proto::sim::GroundTruthPose;
+use lidarfleet_proto::{topics, Frame, RobotId};
+use lidarfleet_sim::simulator::CloudDue;
+use lidarfleet_sim::world::WorldConfig;
+use lidarfleet_sim::{Event, SimConfig, Simulator};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+
+use crate::node::{NodeArgs, NodeContext};
+
+#[derive(Debug, Clone, Args)]
+pub struct SimArgs {
+    #[command(flatten)]
+    pub node: NodeArgs,
+    /// This robot's place in the fleet (0, 1, ...): where on the routes it starts.
+    #[arg(long, default_value_t = 0)]
+    pub fleet_index: usize,
+    /// Simulation settings (TOML: seed, sensors, drive limits, world); defaults otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// A world file (TOML) replacing the config's world; the built-in office otherwise.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Leave out the 3D LiDAR.
+    #[arg(long)]
+    pub no_lidar3d: bool,
+    /// Leave out the camera.
+    #[arg(long)]
+    pub no_camera: bool,
+}
+
+impl SimArgs {
+    fn sim_config(&self) -> anyhow::Result<SimConfig> {
+        let mut config = match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                toml::from_str(&text).with_context(|| format!("{}", path.display()))?
+            }
+            None => SimConfig::default(),
+        };
+        if let Some(path) = &self.world {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            config.world = WorldConfig::from_toml(&text).with_context(|| format!("{}", path.display()))?;
+        }
+        if let Some(seed) = self.seed {
+            config.seed = seed;
+        }
+        if self.no_lidar3d {
+            config.lidar3d = None;
+        }
+        if self.no_camera {
+            config.camera = None;
+        }
+        config.first_robot_index = self.fleet_index;
+        Ok(config)
+    }
+}
+
+/// The robot's publishers.
+struct Ports {
+    scan: Publisher<LaserScan>,
+    cloud: Publisher<PointCloud>,
+    cloud_shm: Option<CloudPublisher>,
+    imu: Publisher<Imu>,
+    odometry: Publisher<WheelOdometry>,
+    detections: Publisher<CameraDetections>,
+    truth: Publisher<GroundTruthPose>,
+}
+
+/// How far behind real time the simulation may fall before it skips ahead.
+const MAX_LAG: Duration = Duration::from_millis(100);
+
+pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
+    let config = args.sim_config()?;
+    let robot: RobotId = args.node.member("sim").parse().context("--robot")?;
+    let epoch = now_ns();
+    let mut sim = Simulator::new(config.clone(), std::slice::from_ref(&robot), epoch)?;
+    let metrics = &ctx.metrics;
+    let rays: Family<StreamLabel, Counter> = Family::default();
+    metrics.register("lidarfleet_sim_rays", "Rays cast, per sensor stream", rays.clone());
+    let shm_node = open_node(&format!("sim_{robot}"), metrics)?;
+    let lidar3d_name = config.lidar3d.as_ref().map_or("top".to_string(), |c| c.name.clone());
+    let cloud_topic = topics::cloud(&robot, &lidar3d_name);
+    let ports = Ports {
+        scan: Publisher::declare(&ctx.session, &topics::scan(&robot, config.lidar2d.as_ref().map_or("front", |c| &c.name)), metrics).await?,
+        cloud_shm: match &config.lidar3d {
+            Some(_) => Some(CloudPublisher::create(&shm_node, cloud_topic.key())?),
+            None => None,
+        },
+        cloud: Publisher::declare(&ctx.session, &cloud_topic, metrics).await?,
+        imu: Publisher::declare(&ctx.session, &topics::imu(&robot), metrics).await?,
+        odometry: Publisher::declare(&ctx.session, &topics::odometry(&robot), metrics).await?,
+        detections: Publisher::declare(&ctx.session, &topics::camera_detections(&robot, config.camera.as_ref().map_or("front", |c| &c.name)), metrics).await?,
+        truth: Publisher::declare(&ctx.session, &topics::ground_truth(&robot), metrics).await?,
+    };
+    let scan_rays = rays.get_or_create(&StreamLabel { stream: ports.scan.key().to_string() }).clone();
+    let cloud_rays = rays.get_or_create(&StreamLabel { stream: cloud_topic.key().to_string() }).clone();
+    tracing::info!(%robot, "simulating; world {}", args.world.as_ref().map_or("built-in office".into(), |p| p.display().to_string()));
+
+    let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
+    let mut ticker = tokio::time::interval(step);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        ticker.tick().await;
+        let target = now_ns().saturating_sub(epoch);
+        if target > sim.time_ns() + MAX_LAG.as_nanos() as u64 {
+            let skipped = sim.skip(target - step.as_nanos() as u64);
+            metrics.drops.get_or_create(&lidarfleet_bus::metrics::ReasonLabel { stream: "sim".into(), reason: "behind_real_time".into() }).inc_by(skipped);
+            tracing::warn!(skipped, "simulation fell behind real time; skipped measurements");
+        }
+        for event in sim.advance(target) {
+            match event {
+                Event::Scan(scan) => {
+                    scan_rays.inc_by(scan.ranges_m.len() as u64);
+                    ports.scan.put(&scan).await?;
+                }
+                Event::Cloud(due) => {
+                    let started = Instant::now();
+                    let points = publish_cloud(&sim, &due, &ports).await?;
+                    cloud_rays.inc_by(config.lidar3d.as_ref().map_or(0, |c| c.rays_per_frame()) as u64);
+                    metrics.observe_stage("sim_cloud", started);
+                    tracing::trace!(points, "cloud");
+                }
+                Event::Imu(imu) => ports.imu.put(&imu).await?,
+                Event::Odometry(odometry) => ports.odometry.put(&odometry).await?,
+                Event::Detections(detections) => ports.detections.put(&detections).await?,
+                Event::Truth(truth) => ports.truth.put(&truth).await?,
+            }
+        }
+    }
+}
+
+/// Casts the frame straight into a loaned shared-memory sample; serialises a copy for Zenoh only
+/// when a subscriber elsewhere wants it.
+async fn publish_cloud(sim: &Simulator, due: &CloudDue, ports: &Ports) -> anyhow::Result<usize> {
+    let remote = ports.cloud.has_subscribers().await;
+    let mut message = None;
+    let mut count = 0;
+    let fill = |cloud: &mut lidarfleet_proto::shm::ShmCloud| {
+        sim.render_cloud(due, |p| {
+            // The capacity holds any configured sensor (validated), so a push cannot fail.
+            let _ = cloud.push(ShmPoint::from(&p));
+        });
+        count = cloud.len();
+        if remote {
+            message = cloud.to_message();
+        }
+    };
+    match &ports.cloud_shm {
+        Some(shm) => {
+            shm.publish(&due.header, Frame::Sensor, fill)?;
+        }
+        None => return Ok(0),
+    }
+    if let Some(message) = message {
+        ports.cloud.put(&message).await?;
+    }
+    Ok(count)
+}
