@@ -248,3 +248,58 @@ impl<M: Message> Subscriber<M> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use lidarfleet_proto::sensors::Imu;
+    use lidarfleet_proto::{topics, Header, RobotId};
+
+    use super::*;
+    use crate::{open_session, TransportOptions};
+
+    fn imu(seq: u64) -> Imu {
+        Imu {
+            header: Header::new("u1", "imu", seq, crate::clock::now_ns()),
+            linear_acceleration_mps2: [0.0, 0.0, 9.81],
+            angular_velocity_radps: [0.0; 3],
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_subscriber_fed_garbage_counts_it_and_keeps_receiving() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let a = open_session(&TransportOptions::peer(&[&endpoint], &[])).await.unwrap();
+        let b = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint])).await.unwrap();
+        let metrics = Metrics::new("test", "u1");
+        let topic = topics::imu(&RobotId::new("u1").unwrap());
+        let mut subscriber = Subscriber::declare(&b, &topic, &metrics).await.unwrap();
+        let publisher = Publisher::declare(&a, &topic, &metrics).await.unwrap();
+        // Same priority as the typed publisher, so both share one queue and arrive in order.
+        let raw = a.declare_publisher(topic.key().to_string()).priority(Priority::DataHigh).await.unwrap();
+        while !publisher.has_subscribers().await {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let mut nan = encode(&imu(0)).unwrap();
+        // The last 8 bytes are the z angular rate (f64 little-endian): make it NaN.
+        let at = nan.len() - 8;
+        nan[at..].copy_from_slice(&f64::NAN.to_le_bytes());
+        for seq in 0..5 {
+            raw.put(vec![1, 2, 3]).await.unwrap();
+            raw.put(nan.clone()).await.unwrap();
+            publisher.put(&imu(seq)).await.unwrap();
+        }
+        for seq in 0..5 {
+            let received = tokio::time::timeout(Duration::from_secs(10), subscriber.recv()).await.unwrap().unwrap();
+            assert_eq!(received.message.header.seq, seq);
+            assert_eq!(received.key, topic.key());
+        }
+        let text = metrics.render();
+        let key = topic.key();
+        assert!(text.contains(&format!("lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"too_short\"}} 5")), "{text}");
+        assert!(text.contains(&format!("lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"invalid\"}} 5")), "{text}");
+        assert!(text.contains(&format!("lidarfleet_messages_in_total{{stream=\"{key}\"}} 5")), "{text}");
+    }
+}

@@ -1,0 +1,66 @@
+//! `lidarfleet demo` runs a simulated robot and a monitor as separate processes, and the
+//! monitor sees every simulator stream at a nonzero rate.
+
+mod common;
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use common::{free_port, lidarfleet, scrape, wait_for, Process};
+
+#[test]
+fn the_demo_monitor_reports_every_simulator_stream() {
+    let base = free_port().saturating_sub(10).max(20_000);
+    let mut demo = Process::start(
+        lidarfleet()
+            .args(["demo", "--duration-s", "12", "--json", "--metrics-base-port", &base.to_string()])
+            .stdout(std::process::Stdio::piped()),
+    );
+    // While it runs, the simulator's endpoint serves its metrics.
+    let sim_metrics = wait_for("the simulator's metrics", Duration::from_secs(30), || {
+        scrape(base + 1).filter(|body| body.contains("lidarfleet_messages_out_total{stream=\"fleet/r1/imu\"}"))
+    });
+    assert!(sim_metrics.contains("lidarfleet_process_info{process=\"sim\",robot=\"r1\"} 1"));
+    let output = demo.0.wait_with_output_ref();
+    let mut last: HashMap<String, f64> = HashMap::new();
+    let mut alive = Vec::new();
+    for line in output.lines() {
+        let value: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+        if let Some(stream) = value["stream"].as_str() {
+            last.insert(stream.to_string(), value["rate_hz"].as_f64().unwrap());
+        } else if let Some(list) = value["alive"].as_array() {
+            alive = list.iter().filter_map(|v| v.as_str().map(String::from)).collect();
+        }
+    }
+    for (stream, expected_hz) in [
+        ("fleet/r1/lidar/front/scan", 40.0),
+        ("fleet/r1/lidar/top/cloud", 10.0),
+        ("fleet/r1/imu", 100.0),
+        ("fleet/r1/odom", 50.0),
+        ("fleet/r1/camera/front/detections", 15.0),
+        ("fleet/r1/sim/truth", 50.0),
+    ] {
+        let rate = last.get(stream).copied().unwrap_or_else(|| panic!("{stream} never reported: {last:?}"));
+        // Nonzero, and not above the sensor's rate (debug builds on 2 cores may run slower).
+        assert!(rate > 0.0 && rate <= expected_hz * 1.2, "{stream}: {rate} Hz");
+    }
+    assert!(alive.iter().any(|k| k == "fleet/r1/health/sim"), "{alive:?}");
+    assert!(alive.iter().any(|k| k == "fleet/base/health/monitor"), "{alive:?}");
+}
+
+trait WaitOutput {
+    fn wait_with_output_ref(&mut self) -> String;
+}
+
+impl WaitOutput for std::process::Child {
+    fn wait_with_output_ref(&mut self) -> String {
+        use std::io::Read;
+        let mut text = String::new();
+        if let Some(mut stdout) = self.stdout.take() {
+            stdout.read_to_string(&mut text).unwrap();
+        }
+        let status = self.wait().unwrap();
+        assert!(status.success(), "demo exited with {status}");
+        text
+    }
+}
