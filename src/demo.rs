@@ -3,13 +3,15 @@
 //! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
 //! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
 //! cleanly; with `--duration-s` the demo sends SIGTERM itself. A child that dies ends the demo
-//! with an error.
+//! with an error. At the end it prints each child's CPU use and peak resident memory (shared
+//! memory counted apart), sampled once a second after the first second.
 
 use std::process::Stdio;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
+use lidarfleet_bus::metrics::ProcessUsage;
 use tokio::process::{Child, Command};
 
 #[derive(Debug, Args)]
@@ -40,6 +42,58 @@ fn free_port() -> anyhow::Result<u16> {
 }
 
 struct Children(Vec<(String, Child)>);
+
+/// What a child used while the demo ran.
+#[derive(Debug, Default, Clone)]
+struct Usage {
+    first: Option<(Instant, ProcessUsage)>,
+    last: Option<(Instant, ProcessUsage)>,
+    peak_resident_bytes: u64,
+    peak_private_bytes: u64,
+    peak_shared_bytes: u64,
+}
+
+impl Usage {
+    fn sample(&mut self, pid: u32) {
+        let Some(now) = ProcessUsage::read_pid(&pid.to_string()) else { return };
+        let at = Instant::now();
+        self.first.get_or_insert((at, now));
+        self.last = Some((at, now));
+        self.peak_resident_bytes = self.peak_resident_bytes.max(now.resident_bytes);
+        self.peak_shared_bytes = self.peak_shared_bytes.max(now.shared_bytes);
+        self.peak_private_bytes = self.peak_private_bytes.max(now.resident_bytes.saturating_sub(now.shared_bytes));
+    }
+
+    /// CPU use between the first and last sample, in percent of one core.
+    fn cpu_percent(&self) -> f64 {
+        match (self.first, self.last) {
+            (Some((t0, u0)), Some((t1, u1))) if t1 > t0 => 100.0 * (u1.cpu_seconds - u0.cpu_seconds) / (t1 - t0).as_secs_f64(),
+            _ => 0.0,
+        }
+    }
+}
+
+fn print_usage(names: &[String], usage: &[Usage], json: bool) {
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    eprintln!("| process | CPU (% of a core) | peak resident (MiB) | of it shared memory (MiB) | peak private (MiB) |");
+    eprintln!("|---|---:|---:|---:|---:|");
+    for (name, u) in names.iter().zip(usage) {
+        eprintln!(
+            "| {name} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            u.cpu_percent(),
+            mib(u.peak_resident_bytes),
+            mib(u.peak_shared_bytes),
+            mib(u.peak_private_bytes)
+        );
+        if json {
+            println!(
+                "{}",
+                serde_json::json!({"process": name, "cpu_percent": u.cpu_percent(), "resident_mib": mib(u.peak_resident_bytes),
+                    "shared_memory_mib": mib(u.peak_shared_bytes), "private_mib": mib(u.peak_private_bytes)})
+            );
+        }
+    }
+}
 
 impl Children {
     fn spawn(&mut self, name: String, args: &[String]) -> anyhow::Result<()> {
@@ -100,6 +154,7 @@ async fn futures_select_all<F: std::future::Future + Unpin>(futures: impl Iterat
 }
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let mut shutdown = lidarfleet_bus::lifecycle::Shutdown::install().context("installing signal handlers")?;
     let port = if args.zenoh_port == 0 { free_port()? } else { args.zenoh_port };
     let rendezvous = format!("tcp/127.0.0.1:{port}");
     let mut children = Children(Vec::new());
@@ -137,11 +192,30 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.robots, args.metrics_base_port, args.metrics_base_port
     );
     let duration = args.duration_s.map(Duration::from_secs_f64).unwrap_or(Duration::MAX);
-    let outcome = tokio::select! {
-        _ = tokio::time::sleep(duration) => Ok(()),
-        _ = lidarfleet_bus::lifecycle::shutdown_signal() => Ok(()),
-        (name, status) = children.first_exit() => Err(anyhow::anyhow!("{name} exited early: {status:?}")),
+    let deadline = tokio::time::sleep(duration);
+    tokio::pin!(deadline);
+    let names: Vec<String> = children.0.iter().map(|(name, _)| name.clone()).collect();
+    let pids: Vec<Option<u32>> = children.0.iter().map(|(_, child)| child.id()).collect();
+    let mut usage = vec![Usage::default(); names.len()];
+    let mut sampler = tokio::time::interval(Duration::from_secs(1));
+    // The first second is start-up (session, shared memory); measure steady state after it.
+    sampler.tick().await;
+    sampler.tick().await;
+    let outcome = loop {
+        tokio::select! {
+            _ = &mut deadline => break Ok(()),
+            _ = shutdown.wait() => break Ok(()),
+            (name, status) = children.first_exit() => break Err(anyhow::anyhow!("{name} exited early: {status:?}")),
+            _ = sampler.tick() => {
+                for (u, pid) in usage.iter_mut().zip(&pids) {
+                    if let Some(pid) = pid {
+                        u.sample(*pid);
+                    }
+                }
+            }
+        }
     };
     children.stop().await;
+    print_usage(&names, &usage, args.json);
     outcome
 }

@@ -47,6 +47,7 @@ where
     F: FnOnce(NodeContext) -> Fut,
     Fut: Future<Output = anyhow::Result<()>>,
 {
+    let mut shutdown = lifecycle::Shutdown::install().context("installing signal handlers")?;
     let member = args.member(process);
     let metrics = Metrics::new(process, &member);
     let (addr, serving) = metrics::serve(metrics.clone(), &args.metrics_addr).await?;
@@ -62,7 +63,7 @@ where
     let ctx = NodeContext { session: session.clone(), metrics };
     let result = tokio::select! {
         result = run(ctx) => result,
-        _ = lifecycle::shutdown_signal() => Ok(()),
+        _ = shutdown.wait() => Ok(()),
     };
     drop(token);
     if let Err(e) = session.close().await {

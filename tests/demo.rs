@@ -24,9 +24,12 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     let output = demo.0.wait_with_output_ref();
     let mut last: HashMap<String, f64> = HashMap::new();
     let mut alive = Vec::new();
+    let mut usage = HashMap::new();
     for line in output.lines() {
         let value: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
-        if let Some(stream) = value["stream"].as_str() {
+        if let Some(process) = value["process"].as_str() {
+            usage.insert(process.to_string(), value["resident_mib"].as_f64().unwrap());
+        } else if let Some(stream) = value["stream"].as_str() {
             last.insert(stream.to_string(), value["rate_hz"].as_f64().unwrap());
         } else if let Some(list) = value["alive"].as_array() {
             alive = list.iter().filter_map(|v| v.as_str().map(String::from)).collect();
@@ -46,6 +49,11 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     }
     assert!(alive.iter().any(|k| k == "fleet/r1/health/sim"), "{alive:?}");
     assert!(alive.iter().any(|k| k == "fleet/base/health/monitor"), "{alive:?}");
+    // The closing usage report names every child with a plausible resident size.
+    for process in ["monitor", "sim r1"] {
+        let resident = usage.get(process).copied().unwrap_or_else(|| panic!("no usage for {process}: {usage:?}"));
+        assert!(resident > 1.0, "{process}: {resident} MiB");
+    }
 }
 
 trait WaitOutput {
@@ -63,4 +71,24 @@ impl WaitOutput for std::process::Child {
         assert!(status.success(), "demo exited with {status}");
         text
     }
+}
+
+#[test]
+fn sigint_stops_the_demo_and_every_child_cleanly() {
+    let base = free_port().saturating_sub(10).max(20_000);
+    let mut demo = Process::start(
+        lidarfleet()
+            .args(["demo", "--no-lidar3d", "--metrics-base-port", &base.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null()),
+    );
+    wait_for("the simulator", Duration::from_secs(30), || scrape(base + 1));
+    // SAFETY: kill(2) on our own child with a valid signal.
+    unsafe {
+        libc::kill(demo.pid() as libc::pid_t, libc::SIGINT);
+    }
+    let status = wait_for("the demo to exit", Duration::from_secs(20), || demo.0.try_wait().unwrap());
+    assert!(status.success(), "demo exited with {status}");
+    // Its children are gone with it: nothing serves their metrics any more.
+    assert!(scrape(base).is_none() && scrape(base + 1).is_none());
 }

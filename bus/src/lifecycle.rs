@@ -1,21 +1,30 @@
-//! Process lifecycle: shutdown on SIGINT / SIGTERM, and health as a Zenoh liveliness token.
+//! Process lifecycle: shutdown on SIGINT / SIGTERM ([`Shutdown`]), and health as a Zenoh
+//! liveliness token ([`declare_alive`]).
 
+use tokio::signal::unix::{signal, Signal, SignalKind};
 use zenoh::Session;
 
 use crate::BusError;
 
-/// Resolves when the process is asked to stop (SIGINT or SIGTERM).
-pub async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    let (Ok(mut interrupt), Ok(mut terminate)) = (signal(SignalKind::interrupt()), signal(SignalKind::terminate()))
-    else {
-        // Without signal handlers there is nothing to wait for but Ctrl-C through tokio.
-        let _ = tokio::signal::ctrl_c().await;
-        return;
-    };
-    tokio::select! {
-        _ = interrupt.recv() => tracing::info!("SIGINT: shutting down"),
-        _ = terminate.recv() => tracing::info!("SIGTERM: shutting down"),
+/// SIGINT and SIGTERM handlers. Install them first thing, so that a signal arriving while the
+/// process is still starting is not fatal.
+#[derive(Debug)]
+pub struct Shutdown {
+    interrupt: Signal,
+    terminate: Signal,
+}
+
+impl Shutdown {
+    pub fn install() -> std::io::Result<Self> {
+        Ok(Self { interrupt: signal(SignalKind::interrupt())?, terminate: signal(SignalKind::terminate())? })
+    }
+
+    /// Resolves when the process is asked to stop.
+    pub async fn wait(&mut self) {
+        tokio::select! {
+            _ = self.interrupt.recv() => tracing::info!("SIGINT: shutting down"),
+            _ = self.terminate.recv() => tracing::info!("SIGTERM: shutting down"),
+        }
     }
 }
 

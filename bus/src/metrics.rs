@@ -13,7 +13,7 @@
 //! | `lidarfleet_drops_total` | `stream`, `reason` | messages dropped (queue full, no consumer, ...) |
 //! | `lidarfleet_shm_stale_nodes_cleaned_total` | | iceoryx2 resources of dead processes removed |
 //! | `lidarfleet_process_resident_memory_bytes` | | resident set size, shared memory included |
-//! | `lidarfleet_process_shared_memory_bytes` | | resident pages shared with other processes |
+//! | `lidarfleet_process_resident_shared_memory_bytes` | | resident shared-memory pages (iceoryx2) |
 //! | `lidarfleet_process_cpu_seconds_total` | | user + system CPU time |
 //! | `lidarfleet_process_info` | `process`, `robot` | always 1 |
 
@@ -119,8 +119,8 @@ impl Metrics {
             metrics.resident_memory.clone(),
         );
         registry.register(
-            "lidarfleet_process_shared_memory_bytes",
-            "Resident pages shared with other processes (file and shared-memory mappings)",
+            "lidarfleet_process_resident_shared_memory_bytes",
+            "Resident shared-memory pages (iceoryx2 segments), part of the resident set",
             metrics.shared_memory.clone(),
         );
         registry.register("lidarfleet_process_cpu_seconds", "User and system CPU time", metrics.cpu_seconds.clone());
@@ -161,33 +161,41 @@ impl Metrics {
     }
 }
 
-/// Memory and CPU of this process, from `/proc/self`.
-#[derive(Debug, Clone, Copy)]
+/// Memory and CPU of a process, from `/proc/<pid>/status` and `/proc/<pid>/stat`.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ProcessUsage {
+    /// Resident set size (VmRSS), shared-memory pages included.
     pub resident_bytes: u64,
+    /// Resident shared-memory pages (RssShmem): iceoryx2 segments and other shm mappings.
     pub shared_bytes: u64,
+    /// User + system CPU time.
     pub cpu_seconds: f64,
 }
 
 impl ProcessUsage {
-    /// Reads the figures; `None` where `/proc` is not there.
+    /// This process's figures; `None` where `/proc` is not there.
     pub fn read() -> Option<Self> {
         Self::read_pid("self")
     }
 
-    /// Reads the figures of process `pid` (`self` for this one).
+    /// The figures of process `pid` (`self` for this one).
     pub fn read_pid(pid: &str) -> Option<Self> {
-        let page = 4096u64;
-        let statm = std::fs::read_to_string(format!("/proc/{pid}/statm")).ok()?;
-        let mut fields = statm.split_whitespace().skip(1).map(|f| f.parse::<u64>().ok());
-        let resident = fields.next()??;
-        let shared = fields.next()??;
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let kib = |field: &str| {
+            status.lines().find_map(|line| line.strip_prefix(field)?.trim().strip_suffix("kB")?.trim().parse::<u64>().ok())
+        };
         let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
         // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
         let after_name = stat.rsplit_once(')')?.1;
         let mut times = after_name.split_whitespace().skip(11).map(|f| f.parse::<u64>().ok());
         let ticks = times.next()?? + times.next()??;
-        Some(Self { resident_bytes: resident * page, shared_bytes: shared * page, cpu_seconds: ticks as f64 / 100.0 })
+        // SAFETY: sysconf has no preconditions; it only reads a system constant.
+        let ticks_per_second = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+        Some(Self {
+            resident_bytes: kib("VmRSS:")? * 1024,
+            shared_bytes: kib("RssShmem:").unwrap_or(0) * 1024,
+            cpu_seconds: ticks as f64 / ticks_per_second,
+        })
     }
 }
 

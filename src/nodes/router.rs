@@ -14,6 +14,7 @@ pub struct RouterArgs {
 }
 
 pub async fn run(mut args: RouterArgs) -> anyhow::Result<()> {
+    let mut shutdown = lifecycle::Shutdown::install().context("installing signal handlers")?;
     args.transport.mode = Mode::Router;
     if args.transport.listen.is_empty() && args.transport.config_file.is_none() {
         args.transport.listen = vec!["tcp/127.0.0.1:7447".into()];
@@ -23,7 +24,7 @@ pub async fn run(mut args: RouterArgs) -> anyhow::Result<()> {
     let metrics_task = tokio::spawn(serving);
     let session = open_session(&args.transport).await.context("starting the router")?;
     tracing::info!(listen = ?args.transport.listen, metrics = %addr, zid = %session.zid(), "router up");
-    lifecycle::shutdown_signal().await;
+    shutdown.wait().await;
     session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     metrics_task.abort();
     Ok(())

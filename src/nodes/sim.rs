@@ -5,19 +5,20 @@
 //! ground-truth pose.
 
 use std::path::PathBuf;
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
 use lidarfleet_bus::clock::now_ns;
-use lidarfleet_bus::metrics::StreamLabel;
+use lidarfleet_bus::metrics::{ReasonLabel, StreamLabel};
 use lidarfleet_bus::shm::{open_node, CloudPublisher};
 use lidarfleet_bus::Publisher;
 use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, PointCloud, WheelOdometry};
-use lidarfleet_proto::shm::ShmPoint;
+use lidarfleet_proto::shm::{ShmCloud, ShmPoint};
 use lidarfleet_proto::sim::GroundTruthPose;
 use lidarfleet_proto::{topics, Frame, RobotId};
-use lidarfleet_sim::simulator::CloudDue;
+use lidarfleet_sim::simulator::{CloudDue, CloudRenderer};
 use lidarfleet_sim::world::WorldConfig;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
 use prometheus_client::metrics::counter::Counter;
@@ -75,11 +76,9 @@ impl SimArgs {
     }
 }
 
-/// The robot's publishers.
+/// The robot's publishers; 3D clouds have their own thread ([`spawn_cloud_thread`]).
 struct Ports {
     scan: Publisher<LaserScan>,
-    cloud: Publisher<PointCloud>,
-    cloud_shm: Option<CloudPublisher>,
     imu: Publisher<Imu>,
     odometry: Publisher<WheelOdometry>,
     detections: Publisher<CameraDetections>,
@@ -97,23 +96,23 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     let metrics = &ctx.metrics;
     let rays: Family<StreamLabel, Counter> = Family::default();
     metrics.register("lidarfleet_sim_rays", "Rays cast, per sensor stream", rays.clone());
-    let shm_node = open_node(&format!("sim_{robot}"), metrics)?;
-    let lidar3d_name = config.lidar3d.as_ref().map_or("top".to_string(), |c| c.name.clone());
-    let cloud_topic = topics::cloud(&robot, &lidar3d_name);
+    let clouds = match (sim.cloud_renderer(), &config.lidar3d) {
+        (Some(renderer), Some(lidar)) => {
+            let topic = topics::cloud(&robot, &lidar.name);
+            let cloud_rays = rays.get_or_create(&StreamLabel { stream: topic.key().to_string() }).clone();
+            let key = topic.key().to_string();
+            Some((spawn_cloud_thread(&ctx, &robot, renderer, topic, cloud_rays).await?, key))
+        }
+        _ => None,
+    };
     let ports = Ports {
         scan: Publisher::declare(&ctx.session, &topics::scan(&robot, config.lidar2d.as_ref().map_or("front", |c| &c.name)), metrics).await?,
-        cloud_shm: match &config.lidar3d {
-            Some(_) => Some(CloudPublisher::create(&shm_node, cloud_topic.key())?),
-            None => None,
-        },
-        cloud: Publisher::declare(&ctx.session, &cloud_topic, metrics).await?,
         imu: Publisher::declare(&ctx.session, &topics::imu(&robot), metrics).await?,
         odometry: Publisher::declare(&ctx.session, &topics::odometry(&robot), metrics).await?,
         detections: Publisher::declare(&ctx.session, &topics::camera_detections(&robot, config.camera.as_ref().map_or("front", |c| &c.name)), metrics).await?,
         truth: Publisher::declare(&ctx.session, &topics::ground_truth(&robot), metrics).await?,
     };
     let scan_rays = rays.get_or_create(&StreamLabel { stream: ports.scan.key().to_string() }).clone();
-    let cloud_rays = rays.get_or_create(&StreamLabel { stream: cloud_topic.key().to_string() }).clone();
     tracing::info!(%robot, "simulating; world {}", args.world.as_ref().map_or("built-in office".into(), |p| p.display().to_string()));
 
     let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
@@ -124,7 +123,7 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
         let target = now_ns().saturating_sub(epoch);
         if target > sim.time_ns() + MAX_LAG.as_nanos() as u64 {
             let skipped = sim.skip(target - step.as_nanos() as u64);
-            metrics.drops.get_or_create(&lidarfleet_bus::metrics::ReasonLabel { stream: "sim".into(), reason: "behind_real_time".into() }).inc_by(skipped);
+            metrics.drops.get_or_create(&ReasonLabel { stream: "sim".into(), reason: "behind_real_time".into() }).inc_by(skipped);
             tracing::warn!(skipped, "simulation fell behind real time; skipped measurements");
         }
         for event in sim.advance(target) {
@@ -134,11 +133,13 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
                     ports.scan.put(&scan).await?;
                 }
                 Event::Cloud(due) => {
-                    let started = Instant::now();
-                    let points = publish_cloud(&sim, &due, &ports).await?;
-                    cloud_rays.inc_by(config.lidar3d.as_ref().map_or(0, |c| c.rays_per_frame()) as u64);
-                    metrics.observe_stage("sim_cloud", started);
-                    tracing::trace!(points, "cloud");
+                    if let Some((clouds, key)) = &clouds {
+                        if let Err(TrySendError::Full(_)) = clouds.try_send(due) {
+                            // The renderer is still casting the last frame: this one is dropped,
+                            // as a real driver drops a revolution nobody read.
+                            metrics.count_drop(key, "renderer_busy");
+                        }
+                    }
                 }
                 Event::Imu(imu) => ports.imu.put(&imu).await?,
                 Event::Odometry(odometry) => ports.odometry.put(&odometry).await?,
@@ -149,30 +150,49 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     }
 }
 
-/// Casts the frame straight into a loaned shared-memory sample; serialises a copy for Zenoh only
-/// when a subscriber elsewhere wants it.
-async fn publish_cloud(sim: &Simulator, due: &CloudDue, ports: &Ports) -> anyhow::Result<usize> {
-    let remote = ports.cloud.has_subscribers().await;
-    let mut message = None;
-    let mut count = 0;
-    let fill = |cloud: &mut lidarfleet_proto::shm::ShmCloud| {
-        sim.render_cloud(due, |p| {
-            // The capacity holds any configured sensor (validated), so a push cannot fail.
-            let _ = cloud.push(ShmPoint::from(&p));
-        });
-        count = cloud.len();
-        if remote {
-            message = cloud.to_message();
+/// Starts the thread that casts 3D frames straight into loaned shared-memory samples, and
+/// serialises a copy for Zenoh only while a subscriber elsewhere wants one. A slow frame never
+/// delays the other sensors.
+async fn spawn_cloud_thread(
+    ctx: &NodeContext,
+    robot: &RobotId,
+    renderer: CloudRenderer,
+    topic: lidarfleet_proto::Topic<PointCloud>,
+    rays: Counter,
+) -> anyhow::Result<SyncSender<CloudDue>> {
+    let shm_node = open_node(&format!("sim_{robot}"), &ctx.metrics)?;
+    let shm = CloudPublisher::create(&shm_node, topic.key())?;
+    let zenoh = Publisher::declare(&ctx.session, &topic, &ctx.metrics).await?;
+    let metrics = ctx.metrics.clone();
+    let runtime = tokio::runtime::Handle::current();
+    let (sender, receiver) = sync_channel::<CloudDue>(1);
+    std::thread::Builder::new().name("cloud".into()).spawn(move || {
+        let _node = shm_node;
+        while let Ok(due) = receiver.recv() {
+            let started = Instant::now();
+            let remote = runtime.block_on(zenoh.has_subscribers());
+            let mut message = None;
+            let fill = |cloud: &mut ShmCloud| {
+                renderer.render(&due, |p| {
+                    // The capacity holds any configured sensor (validated), so a push cannot fail.
+                    let _ = cloud.push(ShmPoint::from(&p));
+                });
+                if remote {
+                    message = cloud.to_message();
+                }
+            };
+            if let Err(e) = shm.publish(&due.header, Frame::Sensor, fill) {
+                tracing::warn!("shared-memory cloud not published: {e}");
+                metrics.count_drop(topic.key(), "shm_error");
+            }
+            if let Some(message) = message {
+                if let Err(e) = runtime.block_on(zenoh.put(&message)) {
+                    tracing::warn!("cloud not published over Zenoh: {e}");
+                }
+            }
+            rays.inc_by(renderer.rays_per_frame() as u64);
+            metrics.observe_stage("sim_cloud", started);
         }
-    };
-    match &ports.cloud_shm {
-        Some(shm) => {
-            shm.publish(&due.header, Frame::Sensor, fill)?;
-        }
-        None => return Ok(0),
-    }
-    if let Some(message) = message {
-        ports.cloud.put(&message).await?;
-    }
-    Ok(count)
+    })?;
+    Ok(sender)
 }

@@ -7,6 +7,8 @@
 //! noise from a generator seeded by (seed, robot, sensor, sequence number), so a run is the same
 //! for the same seed whatever the caller does in between.
 
+use std::sync::Arc;
+
 use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, Point, WheelOdometry};
 use lidarfleet_proto::sim::GroundTruthPose;
@@ -149,7 +151,7 @@ struct SimRobot {
 #[derive(Debug)]
 pub struct Simulator {
     config: SimConfig,
-    world: World,
+    world: Arc<World>,
     robots: Vec<SimRobot>,
     time_ns: u64,
     epoch_ns: u64,
@@ -176,7 +178,7 @@ impl Simulator {
         if robots.is_empty() {
             return Err(SimError::Config { field: "robots", reason: "at least one robot is needed".into() });
         }
-        let world = World::from_config(&config.world)?;
+        let world = Arc::new(World::from_config(&config.world)?);
         let robots = robots
             .iter()
             .enumerate()
@@ -398,9 +400,35 @@ impl Simulator {
 
     /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
     pub fn render_cloud(&self, due: &CloudDue, sink: impl FnMut(Point)) {
-        let Some(config) = &self.config.lidar3d else { return };
+        if let Some(renderer) = self.cloud_renderer() {
+            renderer.render(due, sink);
+        }
+    }
+
+    /// What it takes to cast 3D frames on another thread, while the simulation goes on.
+    pub fn cloud_renderer(&self) -> Option<CloudRenderer> {
+        Some(CloudRenderer { world: Arc::clone(&self.world), lidar: self.config.lidar3d.clone()?, seed: self.config.seed })
+    }
+}
+
+/// Casts [`CloudDue`] frames; independent of the [`Simulator`] that scheduled them.
+#[derive(Debug, Clone)]
+pub struct CloudRenderer {
+    world: Arc<World>,
+    lidar: Lidar3dConfig,
+    seed: u64,
+}
+
+impl CloudRenderer {
+    /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
+    pub fn render(&self, due: &CloudDue, sink: impl FnMut(Point)) {
         let scene = self.world.scene(due.time_s, due.bodies.clone());
-        let mut rng = self.rng(due.robot, Sensor::Lidar3d, due.header.seq ^ (1 << 63));
-        config.scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
+        let seed = mix(&[self.seed, due.robot as u64, Sensor::Lidar3d as u64, due.header.seq, 1]);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        self.lidar.scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
+    }
+
+    pub fn rays_per_frame(&self) -> usize {
+        self.lidar.rays_per_frame()
     }
 }
