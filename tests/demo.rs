@@ -1,6 +1,8 @@
 //! `lidarfleet demo` runs a simulated robot and a monitor as separate processes, and the
 //! monitor sees every simulator stream at a nonzero rate.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::collections::HashMap;

@@ -2,6 +2,8 @@
 //! read from another process's shared memory in place, a monitor that survives garbage, and a
 //! restart after a crash that left shared memory behind.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::time::Duration;

@@ -91,7 +91,7 @@ const MAX_LAG: Duration = Duration::from_millis(100);
 pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     let config = args.sim_config()?;
     let robot: RobotId = args.node.member("sim").parse().context("--robot")?;
-    let epoch = now_ns();
+    let (epoch, started) = (now_ns(), tokio::time::Instant::now());
     let mut sim = Simulator::new(config.clone(), std::slice::from_ref(&robot), epoch)?;
     let metrics = &ctx.metrics;
     let rays: Family<StreamLabel, Counter> = Family::default();
@@ -115,8 +115,10 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     let scan_rays = rays.get_or_create(&StreamLabel { stream: ports.scan.key().to_string() }).clone();
     tracing::info!(%robot, "simulating; world {}", args.world.as_ref().map_or("built-in office".into(), |p| p.display().to_string()));
 
+    // Wake at each physics step's wall-clock time, so that a measurement leaves as soon as the
+    // step that took it is done.
     let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
-    let mut ticker = tokio::time::interval(step);
+    let mut ticker = tokio::time::interval_at(started + step, step);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
         ticker.tick().await;

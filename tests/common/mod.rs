@@ -1,6 +1,6 @@
 //! Helpers of the end-to-end tests: start `lidarfleet` processes, scrape their metrics.
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::io::{Read, Write};
 use std::process::{Child, Command, Stdio};

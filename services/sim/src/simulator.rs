@@ -321,7 +321,10 @@ impl Simulator {
                 }
                 let sensor = *sensor;
                 let seq = schedule.seq;
-                let stamp_ns = self.epoch_ns + schedule.next_ns;
+                // Measured now, at this physics step, from this step's state: the stamp is the
+                // step's time (a rate that is not a multiple of the step jitters by one step, as
+                // real sensors' clocks do against the host's).
+                let stamp_ns = self.epoch_ns + now;
                 schedule.seq += 1;
                 // Catch up without a burst if the caller skipped time.
                 while schedule.next_ns <= now {

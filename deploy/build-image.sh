@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Builds the `lidarfleet:latest` image from this checkout's release binary, FROM scratch: the
+# binary, the shared libraries `ldd` says it needs, and an empty /tmp (iceoryx2 keeps its node
+# files there). Every role (router, simulator, monitor, ...) runs from this one image.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/lidarfleet/target}"
+cargo build --release --locked
+binary="$CARGO_TARGET_DIR/release/lidarfleet"
+build=deploy/build
+rm -rf "$build"
+mkdir -p "$build/rootfs/bin" "$build/rootfs/tmp" "$build/rootfs/dev/shm"
+chmod 1777 "$build/rootfs/tmp"
+cp "$binary" "$build/rootfs/bin/lidarfleet"
+# The dynamic loader and every library, at the paths the binary looks for them.
+for library in $(ldd "$binary" | awk '/=>/ { print $3 } /^\s*\/lib/ { print $1 }' | sort -u); do
+  cp --parents -L "$library" "$build/rootfs/"
+done
+cp deploy/Dockerfile "$build/Dockerfile"
+docker build --quiet -t lidarfleet:latest "$build"
+echo "built lidarfleet:latest ($(du -sh "$build/rootfs" | cut -f1) root file system)"
