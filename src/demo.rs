@@ -55,19 +55,25 @@ struct Usage {
 
 impl Usage {
     fn sample(&mut self, pid: u32) {
-        let Some(now) = ProcessUsage::read_pid(&pid.to_string()) else { return };
+        let Some(now) = ProcessUsage::read_pid(&pid.to_string()) else {
+            return;
+        };
         let at = Instant::now();
         self.first.get_or_insert((at, now));
         self.last = Some((at, now));
         self.peak_resident_bytes = self.peak_resident_bytes.max(now.resident_bytes);
         self.peak_shared_bytes = self.peak_shared_bytes.max(now.shared_bytes);
-        self.peak_private_bytes = self.peak_private_bytes.max(now.resident_bytes.saturating_sub(now.shared_bytes));
+        self.peak_private_bytes = self
+            .peak_private_bytes
+            .max(now.resident_bytes.saturating_sub(now.shared_bytes));
     }
 
     /// CPU use between the first and last sample, in percent of one core.
     fn cpu_percent(&self) -> f64 {
         match (self.first, self.last) {
-            (Some((t0, u0)), Some((t1, u1))) if t1 > t0 => 100.0 * (u1.cpu_seconds - u0.cpu_seconds) / (t1 - t0).as_secs_f64(),
+            (Some((t0, u0)), Some((t1, u1))) if t1 > t0 => {
+                100.0 * (u1.cpu_seconds - u0.cpu_seconds) / (t1 - t0).as_secs_f64()
+            }
             _ => 0.0,
         }
     }
@@ -140,7 +146,9 @@ impl Children {
     }
 }
 
-async fn futures_select_all<F: std::future::Future + Unpin>(futures: impl Iterator<Item = F>) -> F::Output {
+async fn futures_select_all<F: std::future::Future + Unpin>(
+    futures: impl Iterator<Item = F>,
+) -> F::Output {
     let mut futures: Vec<F> = futures.collect();
     std::future::poll_fn(move |cx| {
         for future in &mut futures {
@@ -154,8 +162,13 @@ async fn futures_select_all<F: std::future::Future + Unpin>(futures: impl Iterat
 }
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let mut shutdown = lidarfleet_bus::lifecycle::Shutdown::install().context("installing signal handlers")?;
-    let port = if args.zenoh_port == 0 { free_port()? } else { args.zenoh_port };
+    let mut shutdown =
+        lidarfleet_bus::lifecycle::Shutdown::install().context("installing signal handlers")?;
+    let port = if args.zenoh_port == 0 {
+        free_port()?
+    } else {
+        args.zenoh_port
+    };
     let rendezvous = format!("tcp/127.0.0.1:{port}");
     let mut children = Children(Vec::new());
     let mut monitor = vec![
@@ -191,7 +204,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         "lidarfleet demo: {} robot(s); monitor metrics on http://127.0.0.1:{}/metrics, robot i's on port {} + i; Ctrl-C stops",
         args.robots, args.metrics_base_port, args.metrics_base_port
     );
-    let duration = args.duration_s.map(Duration::from_secs_f64).unwrap_or(Duration::MAX);
+    let duration = args
+        .duration_s
+        .map(Duration::from_secs_f64)
+        .unwrap_or(Duration::MAX);
     let deadline = tokio::time::sleep(duration);
     tokio::pin!(deadline);
     let names: Vec<String> = children.0.iter().map(|(name, _)| name.clone()).collect();

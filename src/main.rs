@@ -13,7 +13,11 @@ mod nodes;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "lidarfleet", version, about = "LiDAR perception for fleets of mobile robots")]
+#[command(
+    name = "lidarfleet",
+    version,
+    about = "LiDAR perception for fleets of mobile robots"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -35,9 +39,14 @@ enum Command {
 }
 
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("LIDARFLEET_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_env("LIDARFLEET_LOG").unwrap_or_else(|_| {
+            tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+        });
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 fn main() -> anyhow::Result<()> {
@@ -45,12 +54,21 @@ fn main() -> anyhow::Result<()> {
     init_logging();
     // iceoryx2 logs to stderr on its own; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     runtime.block_on(async move {
         match cli.command {
             Command::Demo(args) => demo::run(args).await,
-            Command::Sim(args) => node::serve("sim", args.node.clone(), |ctx| nodes::sim::run(ctx, args)).await,
-            Command::Monitor(args) => node::serve("monitor", args.node.clone(), |ctx| nodes::monitor::run(ctx, args)).await,
+            Command::Sim(args) => {
+                node::serve("sim", args.node.clone(), |ctx| nodes::sim::run(ctx, args)).await
+            }
+            Command::Monitor(args) => {
+                node::serve("monitor", args.node.clone(), |ctx| {
+                    nodes::monitor::run(ctx, args)
+                })
+                .await
+            }
             Command::Router(args) => nodes::router::run(args).await,
             Command::Bench(command) => bench::run(command).await,
         }

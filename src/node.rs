@@ -29,7 +29,11 @@ impl NodeArgs {
     /// `--robot`, or the process's default.
     pub fn member(&self, process: &str) -> String {
         self.robot.clone().unwrap_or_else(|| {
-            if BASE_PROCESSES.contains(&process) { keys::BASE.to_string() } else { "r1".to_string() }
+            if BASE_PROCESSES.contains(&process) {
+                keys::BASE.to_string()
+            } else {
+                "r1".to_string()
+            }
         })
     }
 }
@@ -53,14 +57,19 @@ where
     let (addr, serving) = metrics::serve(metrics.clone(), &args.metrics_addr).await?;
     tracing::info!(process, metrics = %format!("http://{addr}/metrics"), "serving metrics");
     let metrics_task = tokio::spawn(serving);
-    let session = open_session(&args.transport).await.context("opening the Zenoh session")?;
+    let session = open_session(&args.transport)
+        .await
+        .context("opening the Zenoh session")?;
     let health_key = if member == keys::BASE {
         keys::base_health(process)
     } else {
         keys::health(&member.parse().context("--robot")?, process)
     };
     let token = lifecycle::declare_alive(&session, &health_key).await?;
-    let ctx = NodeContext { session: session.clone(), metrics };
+    let ctx = NodeContext {
+        session: session.clone(),
+        metrics,
+    };
     let result = tokio::select! {
         result = run(ctx) => result,
         _ = shutdown.wait() => Ok(()),

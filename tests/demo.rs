@@ -15,12 +15,20 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     let base = free_port().saturating_sub(10).max(20_000);
     let mut demo = Process::start(
         lidarfleet()
-            .args(["demo", "--duration-s", "12", "--json", "--metrics-base-port", &base.to_string()])
+            .args([
+                "demo",
+                "--duration-s",
+                "12",
+                "--json",
+                "--metrics-base-port",
+                &base.to_string(),
+            ])
             .stdout(std::process::Stdio::piped()),
     );
     // While it runs, the simulator's endpoint serves its metrics.
     let sim_metrics = wait_for("the simulator's metrics", Duration::from_secs(30), || {
-        scrape(base + 1).filter(|body| body.contains("lidarfleet_messages_out_total{stream=\"fleet/r1/imu\"}"))
+        scrape(base + 1)
+            .filter(|body| body.contains("lidarfleet_messages_out_total{stream=\"fleet/r1/imu\"}"))
     });
     assert!(sim_metrics.contains("lidarfleet_process_info{process=\"sim\",robot=\"r1\"} 1"));
     let output = demo.0.wait_with_output_ref();
@@ -28,13 +36,17 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     let mut alive = Vec::new();
     let mut usage = HashMap::new();
     for line in output.lines() {
-        let value: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+        let value: serde_json::Value =
+            serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
         if let Some(process) = value["process"].as_str() {
             usage.insert(process.to_string(), value["resident_mib"].as_f64().unwrap());
         } else if let Some(stream) = value["stream"].as_str() {
             last.insert(stream.to_string(), value["rate_hz"].as_f64().unwrap());
         } else if let Some(list) = value["alive"].as_array() {
-            alive = list.iter().filter_map(|v| v.as_str().map(String::from)).collect();
+            alive = list
+                .iter()
+                .filter_map(|v| v.as_str().map(String::from))
+                .collect();
         }
     }
     for (stream, expected_hz) in [
@@ -45,15 +57,30 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         ("fleet/r1/camera/front/detections", 15.0),
         ("fleet/r1/sim/truth", 50.0),
     ] {
-        let rate = last.get(stream).copied().unwrap_or_else(|| panic!("{stream} never reported: {last:?}"));
+        let rate = last
+            .get(stream)
+            .copied()
+            .unwrap_or_else(|| panic!("{stream} never reported: {last:?}"));
         // Nonzero, and not above the sensor's rate (debug builds on 2 cores may run slower).
-        assert!(rate > 0.0 && rate <= expected_hz * 1.2, "{stream}: {rate} Hz");
+        assert!(
+            rate > 0.0 && rate <= expected_hz * 1.2,
+            "{stream}: {rate} Hz"
+        );
     }
-    assert!(alive.iter().any(|k| k == "fleet/r1/health/sim"), "{alive:?}");
-    assert!(alive.iter().any(|k| k == "fleet/base/health/monitor"), "{alive:?}");
+    assert!(
+        alive.iter().any(|k| k == "fleet/r1/health/sim"),
+        "{alive:?}"
+    );
+    assert!(
+        alive.iter().any(|k| k == "fleet/base/health/monitor"),
+        "{alive:?}"
+    );
     // The closing usage report names every child with a plausible resident size.
     for process in ["monitor", "sim r1"] {
-        let resident = usage.get(process).copied().unwrap_or_else(|| panic!("no usage for {process}: {usage:?}"));
+        let resident = usage
+            .get(process)
+            .copied()
+            .unwrap_or_else(|| panic!("no usage for {process}: {usage:?}"));
         assert!(resident > 1.0, "{process}: {resident} MiB");
     }
 }
@@ -80,16 +107,25 @@ fn sigint_stops_the_demo_and_every_child_cleanly() {
     let base = free_port().saturating_sub(10).max(20_000);
     let mut demo = Process::start(
         lidarfleet()
-            .args(["demo", "--no-lidar3d", "--metrics-base-port", &base.to_string()])
+            .args([
+                "demo",
+                "--no-lidar3d",
+                "--metrics-base-port",
+                &base.to_string(),
+            ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null()),
     );
-    wait_for("the simulator", Duration::from_secs(30), || scrape(base + 1));
+    wait_for("the simulator", Duration::from_secs(30), || {
+        scrape(base + 1)
+    });
     // SAFETY: kill(2) on our own child with a valid signal.
     unsafe {
         libc::kill(demo.pid() as libc::pid_t, libc::SIGINT);
     }
-    let status = wait_for("the demo to exit", Duration::from_secs(20), || demo.0.try_wait().unwrap());
+    let status = wait_for("the demo to exit", Duration::from_secs(20), || {
+        demo.0.try_wait().unwrap()
+    });
     assert!(status.success(), "demo exited with {status}");
     // Its children are gone with it: nothing serves their metrics any more.
     assert!(scrape(base).is_none() && scrape(base + 1).is_none());

@@ -18,7 +18,13 @@ use lidarfleet_proto::{encode, keys, topics, Header, RobotId};
 fn sim(robot: &str, zenoh: [&str; 2], metrics_port: u16, extra: &[&str]) -> Process {
     Process::start(
         lidarfleet()
-            .args(["sim", "--robot", robot, "--metrics-addr", &format!("127.0.0.1:{metrics_port}")])
+            .args([
+                "sim",
+                "--robot",
+                robot,
+                "--metrics-addr",
+                &format!("127.0.0.1:{metrics_port}"),
+            ])
             .args(zenoh)
             .args(extra),
     )
@@ -27,15 +33,27 @@ fn sim(robot: &str, zenoh: [&str; 2], metrics_port: u16, extra: &[&str]) -> Proc
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn scans_from_the_simulator_process_arrive_typed_and_see_the_floor() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let session = open_session(&TransportOptions::peer(&[&endpoint], &[])).await.unwrap();
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
     let metrics = Metrics::new("test", "base");
     let robot = RobotId::new("t1").unwrap();
-    let mut scans = Subscriber::declare(&session, &topics::scan(&robot, "front"), &metrics).await.unwrap();
-    let _sim = sim("t1", ["--connect", &endpoint], free_port(), &["--no-lidar3d", "--no-camera"]);
+    let mut scans = Subscriber::declare(&session, &topics::scan(&robot, "front"), &metrics)
+        .await
+        .unwrap();
+    let _sim = sim(
+        "t1",
+        ["--connect", &endpoint],
+        free_port(),
+        &["--no-lidar3d", "--no-camera"],
+    );
     let mut centre_ranges = Vec::new();
     let mut last_seq = None;
     while centre_ranges.len() < 40 {
-        let received = tokio::time::timeout(Duration::from_secs(30), scans.recv()).await.expect("a scan within 30 s").unwrap();
+        let received = tokio::time::timeout(Duration::from_secs(30), scans.recv())
+            .await
+            .expect("a scan within 30 s")
+            .unwrap();
         let scan: LaserScan = received.message;
         assert_eq!(scan.header.robot, "t1");
         assert_eq!(scan.ranges_m.len(), 1081);
@@ -48,7 +66,10 @@ async fn scans_from_the_simulator_process_arrive_typed_and_see_the_floor() {
     // The push-broom centre beam meets the corridor floor 0.38 / sin(25 deg) = 0.899 m away.
     centre_ranges.sort_by(f32::total_cmp);
     let median = centre_ranges[centre_ranges.len() / 2];
-    assert!((median - 0.899).abs() < 0.03, "median centre range {median}");
+    assert!(
+        (median - 0.899).abs() < 0.03,
+        "median centre range {median}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -58,10 +79,18 @@ async fn a_cloud_is_read_in_place_from_the_simulators_shared_memory() {
     let metrics = Metrics::new("test", "t2");
     let node = open_node("e2e_cloud_reader", &metrics).unwrap();
     let key = keys::cloud(&RobotId::new("t2").unwrap(), "top");
-    let subscriber = wait_for("the cloud service", Duration::from_secs(30), || CloudSubscriber::create(&node, &key).ok());
-    let sample = wait_for("a cloud", Duration::from_secs(30), || subscriber.recv_timeout(Duration::from_millis(200)).unwrap());
+    let subscriber = wait_for("the cloud service", Duration::from_secs(30), || {
+        CloudSubscriber::create(&node, &key).ok()
+    });
+    let sample = wait_for("a cloud", Duration::from_secs(30), || {
+        subscriber.recv_timeout(Duration::from_millis(200)).unwrap()
+    });
     let cloud = sample.payload();
-    assert!(cloud.len() > 20_000 && cloud.len() <= 28_800, "{} points", cloud.len());
+    assert!(
+        cloud.len() > 20_000 && cloud.len() <= 28_800,
+        "{} points",
+        cloud.len()
+    );
     assert_eq!(cloud.header.to_header().unwrap().robot, "t2");
     assert!(cloud.points().iter().all(|p| p.ring < 16));
     // Zero copy: the points lie in a shared-memory mapping, not in this process's heap.
@@ -72,7 +101,10 @@ async fn a_cloud_is_read_in_place_from_the_simulators_shared_memory() {
         .find(|line| {
             let range = line.split_whitespace().next().unwrap();
             let (start, end) = range.split_once('-').unwrap();
-            let (start, end) = (usize::from_str_radix(start, 16).unwrap(), usize::from_str_radix(end, 16).unwrap());
+            let (start, end) = (
+                usize::from_str_radix(start, 16).unwrap(),
+                usize::from_str_radix(end, 16).unwrap(),
+            );
             (start..end).contains(&address)
         })
         .expect("the sample's address is mapped");
@@ -83,21 +115,38 @@ async fn a_cloud_is_read_in_place_from_the_simulators_shared_memory() {
 async fn the_monitor_counts_garbage_and_keeps_receiving_good_messages() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let metrics_port = free_port();
-    let mut monitor = Process::start(lidarfleet().args([
-        "monitor",
-        "--listen",
-        &endpoint,
-        "--metrics-addr",
-        &format!("127.0.0.1:{metrics_port}"),
-        "--json",
-    ]).stdout(std::process::Stdio::null()));
-    wait_for("the monitor's metrics", Duration::from_secs(30), || scrape(metrics_port));
-    let session = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint])).await.unwrap();
+    let mut monitor = Process::start(
+        lidarfleet()
+            .args([
+                "monitor",
+                "--listen",
+                &endpoint,
+                "--metrics-addr",
+                &format!("127.0.0.1:{metrics_port}"),
+                "--json",
+            ])
+            .stdout(std::process::Stdio::null()),
+    );
+    wait_for("the monitor's metrics", Duration::from_secs(30), || {
+        scrape(metrics_port)
+    });
+    let session = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint]))
+        .await
+        .unwrap();
     let metrics = Metrics::new("test", "t3");
     let robot = RobotId::new("t3").unwrap();
-    let imu = Publisher::declare(&session, &topics::imu(&robot), &metrics).await.unwrap();
-    let junk = session.declare_publisher(keys::stream(&robot, "junk")).await.unwrap();
-    let good = |seq| Imu { header: Header::new("t3", "imu", seq, lidarfleet_bus::clock::now_ns()), linear_acceleration_mps2: [0.0, 0.0, 9.8], angular_velocity_radps: [0.0; 3] };
+    let imu = Publisher::declare(&session, &topics::imu(&robot), &metrics)
+        .await
+        .unwrap();
+    let junk = session
+        .declare_publisher(keys::stream(&robot, "junk"))
+        .await
+        .unwrap();
+    let good = |seq| Imu {
+        header: Header::new("t3", "imu", seq, lidarfleet_bus::clock::now_ns()),
+        linear_acceleration_mps2: [0.0, 0.0, 9.8],
+        angular_velocity_radps: [0.0; 3],
+    };
     let mut wrong_version = encode(&good(0)).unwrap();
     wrong_version[2] = 9;
     let mut trailing = encode(&good(0)).unwrap();
@@ -106,17 +155,33 @@ async fn the_monitor_counts_garbage_and_keeps_receiving_good_messages() {
         futures_block(imu.has_subscribers()).then_some(())
     });
     for seq in 0..20u64 {
-        junk.put(b"not a lidarfleet message".to_vec()).await.unwrap();
+        junk.put(b"not a lidarfleet message".to_vec())
+            .await
+            .unwrap();
         junk.put(wrong_version.clone()).await.unwrap();
         junk.put(trailing.clone()).await.unwrap();
         imu.put(&good(seq)).await.unwrap();
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let body = wait_for("the counts", Duration::from_secs(30), || {
-        scrape(metrics_port).filter(|b| metric(b, "lidarfleet_messages_in_total{stream=\"fleet/t3/imu\"}") == Some(20.0))
+        scrape(metrics_port).filter(|b| {
+            metric(b, "lidarfleet_messages_in_total{stream=\"fleet/t3/imu\"}") == Some(20.0)
+        })
     });
-    assert_eq!(metric(&body, "lidarfleet_decode_errors_total{stream=\"fleet/t3/junk\",reason=\"bad_magic\"}"), Some(20.0));
-    assert_eq!(metric(&body, "lidarfleet_decode_errors_total{stream=\"fleet/t3/junk\",reason=\"wrong_version\"}"), Some(20.0));
+    assert_eq!(
+        metric(
+            &body,
+            "lidarfleet_decode_errors_total{stream=\"fleet/t3/junk\",reason=\"bad_magic\"}"
+        ),
+        Some(20.0)
+    );
+    assert_eq!(
+        metric(
+            &body,
+            "lidarfleet_decode_errors_total{stream=\"fleet/t3/junk\",reason=\"wrong_version\"}"
+        ),
+        Some(20.0)
+    );
     // The monitor reads only headers, so trailing bytes after a good header pass as a message.
     assert!(monitor.is_running(), "the monitor survived");
 }
@@ -131,14 +196,30 @@ fn a_simulator_killed_with_sigkill_restarts_over_its_stale_shared_memory() {
     let first_port = free_port();
     let mut first = sim("t4", ["--listen", &endpoint], first_port, &["--no-camera"]);
     wait_for("the first simulator", Duration::from_secs(30), || {
-        scrape(first_port).filter(|b| b.contains("lidarfleet_sim_rays_total{stream=\"fleet/t4/lidar/top/cloud\"}"))
+        scrape(first_port).filter(|b| {
+            b.contains("lidarfleet_sim_rays_total{stream=\"fleet/t4/lidar/top/cloud\"}")
+        })
     });
     first.kill_hard();
     let second_port = free_port();
     let _second = sim("t4", ["--listen", &endpoint], second_port, &["--no-camera"]);
-    let body = wait_for("the restarted simulator's clouds", Duration::from_secs(30), || {
-        scrape(second_port).filter(|b| metric(b, "lidarfleet_sim_rays_total{stream=\"fleet/t4/lidar/top/cloud\"}").unwrap_or(0.0) > 0.0)
-    });
+    let body = wait_for(
+        "the restarted simulator's clouds",
+        Duration::from_secs(30),
+        || {
+            scrape(second_port).filter(|b| {
+                metric(
+                    b,
+                    "lidarfleet_sim_rays_total{stream=\"fleet/t4/lidar/top/cloud\"}",
+                )
+                .unwrap_or(0.0)
+                    > 0.0
+            })
+        },
+    );
     let cleaned = metric(&body, "lidarfleet_shm_stale_nodes_cleaned_total").unwrap();
-    assert!(cleaned >= 1.0, "the dead simulator's node was cleaned up ({cleaned})");
+    assert!(
+        cleaned >= 1.0,
+        "the dead simulator's node was cleaned up ({cleaned})"
+    );
 }

@@ -31,10 +31,16 @@ use thiserror::Error;
 pub enum BusError {
     /// The transport options do not make a valid Zenoh configuration.
     #[error("invalid transport option {option}: {reason}")]
-    Config { option: &'static str, reason: String },
+    Config {
+        option: &'static str,
+        reason: String,
+    },
     /// Zenoh refused an operation.
     #[error("zenoh {operation} failed: {reason}")]
-    Zenoh { operation: &'static str, reason: String },
+    Zenoh {
+        operation: &'static str,
+        reason: String,
+    },
     /// An outgoing message broke its own invariants (a producer bug).
     #[error(transparent)]
     Encode(#[from] lidarfleet_proto::EncodeError),
@@ -43,17 +49,29 @@ pub enum BusError {
     Closed(String),
     /// iceoryx2 refused an operation.
     #[error("shared memory {operation} failed: {reason}")]
-    Shm { operation: &'static str, reason: String },
+    Shm {
+        operation: &'static str,
+        reason: String,
+    },
     /// The metrics endpoint could not be served.
     #[error("metrics endpoint on {addr}: {source}")]
-    Metrics { addr: String, source: std::io::Error },
+    Metrics {
+        addr: String,
+        source: std::io::Error,
+    },
 }
 
 impl BusError {
     pub(crate) fn zenoh(operation: &'static str, error: impl std::fmt::Display) -> Self {
-        BusError::Zenoh { operation, reason: error.to_string() }
+        BusError::Zenoh {
+            operation,
+            reason: error.to_string(),
+        }
     }
     pub(crate) fn shm(operation: &'static str, error: impl std::fmt::Debug) -> Self {
-        BusError::Shm { operation, reason: format!("{error:?}") }
+        BusError::Shm {
+            operation,
+            reason: format!("{error:?}"),
+        }
     }
 }

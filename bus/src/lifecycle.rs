@@ -16,7 +16,10 @@ pub struct Shutdown {
 
 impl Shutdown {
     pub fn install() -> std::io::Result<Self> {
-        Ok(Self { interrupt: signal(SignalKind::interrupt())?, terminate: signal(SignalKind::terminate())? })
+        Ok(Self {
+            interrupt: signal(SignalKind::interrupt())?,
+            terminate: signal(SignalKind::terminate())?,
+        })
     }
 
     /// Resolves when the process is asked to stop.
@@ -30,7 +33,10 @@ impl Shutdown {
 
 /// Declares `key` (from `keys::health`) as alive while the returned token is held. Other
 /// processes see it disappear when this one exits or loses its link.
-pub async fn declare_alive(session: &Session, key: &str) -> Result<zenoh::liveliness::LivelinessToken, BusError> {
+pub async fn declare_alive(
+    session: &Session,
+    key: &str,
+) -> Result<zenoh::liveliness::LivelinessToken, BusError> {
     session
         .liveliness()
         .declare_token(key.to_string())

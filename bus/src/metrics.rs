@@ -101,13 +101,41 @@ impl Metrics {
             "End-to-end latency from acquisition to receipt",
             metrics.latency.clone(),
         );
-        registry.register("lidarfleet_stage_seconds", "Processing time of one pipeline stage", metrics.stage_time.clone());
-        registry.register("lidarfleet_messages_in", "Messages received and decoded", metrics.messages_in.clone());
-        registry.register("lidarfleet_messages_out", "Messages published", metrics.messages_out.clone());
-        registry.register("lidarfleet_bytes_in", "Payload bytes received", metrics.bytes_in.clone());
-        registry.register("lidarfleet_bytes_out", "Payload bytes published", metrics.bytes_out.clone());
-        registry.register("lidarfleet_decode_errors", "Payloads refused, by reason", metrics.decode_errors.clone());
-        registry.register("lidarfleet_drops", "Messages dropped, by reason", metrics.drops.clone());
+        registry.register(
+            "lidarfleet_stage_seconds",
+            "Processing time of one pipeline stage",
+            metrics.stage_time.clone(),
+        );
+        registry.register(
+            "lidarfleet_messages_in",
+            "Messages received and decoded",
+            metrics.messages_in.clone(),
+        );
+        registry.register(
+            "lidarfleet_messages_out",
+            "Messages published",
+            metrics.messages_out.clone(),
+        );
+        registry.register(
+            "lidarfleet_bytes_in",
+            "Payload bytes received",
+            metrics.bytes_in.clone(),
+        );
+        registry.register(
+            "lidarfleet_bytes_out",
+            "Payload bytes published",
+            metrics.bytes_out.clone(),
+        );
+        registry.register(
+            "lidarfleet_decode_errors",
+            "Payloads refused, by reason",
+            metrics.decode_errors.clone(),
+        );
+        registry.register(
+            "lidarfleet_drops",
+            "Messages dropped, by reason",
+            metrics.drops.clone(),
+        );
         registry.register(
             "lidarfleet_shm_stale_nodes_cleaned",
             "iceoryx2 resources of dead processes removed at start",
@@ -123,9 +151,17 @@ impl Metrics {
             "Resident shared-memory pages (iceoryx2 segments), part of the resident set",
             metrics.shared_memory.clone(),
         );
-        registry.register("lidarfleet_process_cpu_seconds", "User and system CPU time", metrics.cpu_seconds.clone());
+        registry.register(
+            "lidarfleet_process_cpu_seconds",
+            "User and system CPU time",
+            metrics.cpu_seconds.clone(),
+        );
         let info: Family<ProcessLabel, Gauge> = Family::default();
-        info.get_or_create(&ProcessLabel { process: process.into(), robot: robot.into() }).set(1);
+        info.get_or_create(&ProcessLabel {
+            process: process.into(),
+            robot: robot.into(),
+        })
+        .set(1);
         registry.register("lidarfleet_process_info", "Which process this is", info);
         *metrics.registry.lock().unwrap_or_else(|e| e.into_inner()) = registry;
         metrics
@@ -133,17 +169,29 @@ impl Metrics {
 
     /// Registers a service's own metric next to the shared ones.
     pub fn register(&self, name: &str, help: &str, metric: impl Metric) {
-        self.registry.lock().unwrap_or_else(|e| e.into_inner()).register(name, help, metric);
+        self.registry
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .register(name, help, metric);
     }
 
     /// Records how long `stage` took since `started`.
     pub fn observe_stage(&self, stage: &str, started: Instant) {
-        self.stage_time.get_or_create(&StageLabel { stage: stage.into() }).observe(started.elapsed().as_secs_f64());
+        self.stage_time
+            .get_or_create(&StageLabel {
+                stage: stage.into(),
+            })
+            .observe(started.elapsed().as_secs_f64());
     }
 
     /// Counts one dropped message of `stream`.
     pub fn count_drop(&self, stream: &str, reason: &str) {
-        self.drops.get_or_create(&ReasonLabel { stream: stream.into(), reason: reason.into() }).inc();
+        self.drops
+            .get_or_create(&ReasonLabel {
+                stream: stream.into(),
+                reason: reason.into(),
+            })
+            .inc();
     }
 
     /// The registry in Prometheus text format, with process figures refreshed.
@@ -182,12 +230,22 @@ impl ProcessUsage {
     pub fn read_pid(pid: &str) -> Option<Self> {
         let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
         let kib = |field: &str| {
-            status.lines().find_map(|line| line.strip_prefix(field)?.trim().strip_suffix("kB")?.trim().parse::<u64>().ok())
+            status.lines().find_map(|line| {
+                line.strip_prefix(field)?
+                    .trim()
+                    .strip_suffix("kB")?
+                    .trim()
+                    .parse::<u64>()
+                    .ok()
+            })
         };
         let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
         // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
         let after_name = stat.rsplit_once(')')?.1;
-        let mut times = after_name.split_whitespace().skip(11).map(|f| f.parse::<u64>().ok());
+        let mut times = after_name
+            .split_whitespace()
+            .skip(11)
+            .map(|f| f.parse::<u64>().ok());
         let ticks = times.next()?? + times.next()??;
         // SAFETY: sysconf has no preconditions; it only reads a system constant.
         let ticks_per_second = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
@@ -205,12 +263,21 @@ pub async fn serve(
     metrics: Metrics,
     addr: &str,
 ) -> Result<(std::net::SocketAddr, impl std::future::Future<Output = ()>), BusError> {
-    let listener =
-        TcpListener::bind(addr).await.map_err(|source| BusError::Metrics { addr: addr.into(), source })?;
-    let bound = listener.local_addr().map_err(|source| BusError::Metrics { addr: addr.into(), source })?;
+    let listener = TcpListener::bind(addr)
+        .await
+        .map_err(|source| BusError::Metrics {
+            addr: addr.into(),
+            source,
+        })?;
+    let bound = listener.local_addr().map_err(|source| BusError::Metrics {
+        addr: addr.into(),
+        source,
+    })?;
     let serving = async move {
         loop {
-            let Ok((mut stream, _)) = listener.accept().await else { continue };
+            let Ok((mut stream, _)) = listener.accept().await else {
+                continue;
+            };
             let metrics = metrics.clone();
             tokio::spawn(async move {
                 let mut request = vec![0u8; 2048];
@@ -227,18 +294,27 @@ pub async fn serve(
                         }
                     }
                 };
-                if tokio::time::timeout(std::time::Duration::from_secs(2), read_head).await.is_err() {
+                if tokio::time::timeout(std::time::Duration::from_secs(2), read_head)
+                    .await
+                    .is_err()
+                {
                     return;
                 }
                 let head = String::from_utf8_lossy(&request[..filled]);
                 let path = head.split_whitespace().nth(1).unwrap_or("");
                 let (status, content_type, body) = match (head.starts_with("GET "), path) {
-                    (true, "/metrics") => {
-                        ("200 OK", "application/openmetrics-text; version=1.0.0; charset=utf-8", metrics.render())
-                    }
+                    (true, "/metrics") => (
+                        "200 OK",
+                        "application/openmetrics-text; version=1.0.0; charset=utf-8",
+                        metrics.render(),
+                    ),
                     (true, "/healthz") => ("200 OK", "text/plain", "ok\n".to_string()),
                     (true, _) => ("404 Not Found", "text/plain", "try /metrics\n".to_string()),
-                    (false, _) => ("405 Method Not Allowed", "text/plain", "GET only\n".to_string()),
+                    (false, _) => (
+                        "405 Method Not Allowed",
+                        "text/plain",
+                        "GET only\n".to_string(),
+                    ),
                 };
                 let response = format!(
                     "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
@@ -259,9 +335,19 @@ mod tests {
     #[test]
     fn render_names_every_family_and_the_process() {
         let metrics = Metrics::new("sim", "r1");
-        metrics.messages_in.get_or_create(&StreamLabel { stream: "fleet/r1/imu".into() }).inc();
+        metrics
+            .messages_in
+            .get_or_create(&StreamLabel {
+                stream: "fleet/r1/imu".into(),
+            })
+            .inc();
         metrics.count_drop("fleet/r1/imu", "queue_full");
-        metrics.latency.get_or_create(&StreamLabel { stream: "fleet/r1/imu".into() }).observe(0.002);
+        metrics
+            .latency
+            .get_or_create(&StreamLabel {
+                stream: "fleet/r1/imu".into(),
+            })
+            .observe(0.002);
         let text = metrics.render();
         for needle in [
             "lidarfleet_messages_in_total{stream=\"fleet/r1/imu\"} 1",
@@ -287,7 +373,10 @@ mod tests {
         let server = tokio::spawn(serving);
         let get = |path: &'static str| async move {
             let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
-            stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).await.unwrap();
+            stream
+                .write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())
+                .await
+                .unwrap();
             let mut response = String::new();
             stream.read_to_string(&mut response).await.unwrap();
             response

@@ -62,7 +62,13 @@ pub struct TransportOptions {
 
 impl Default for TransportOptions {
     fn default() -> Self {
-        Self { mode: Mode::Peer, listen: Vec::new(), connect: Vec::new(), config_file: None, multicast: false }
+        Self {
+            mode: Mode::Peer,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            config_file: None,
+            multicast: false,
+        }
     }
 }
 
@@ -89,22 +95,45 @@ impl TransportOptions {
         let set = |config: &mut zenoh::Config, option: &'static str, key: &str, value: String| {
             config
                 .insert_json5(key, &value)
-                .map_err(|e| BusError::Config { option, reason: format!("{value}: {e}") })
+                .map_err(|e| BusError::Config {
+                    option,
+                    reason: format!("{value}: {e}"),
+                })
         };
-        set(&mut config, "zenoh-mode", "mode", format!("{:?}", self.mode.as_str()))?;
+        set(
+            &mut config,
+            "zenoh-mode",
+            "mode",
+            format!("{:?}", self.mode.as_str()),
+        )?;
         let listen = if self.listen.is_empty() && self.config_file.is_none() {
             vec!["tcp/127.0.0.1:0".to_string()]
         } else {
             self.listen.clone()
         };
         if !listen.is_empty() {
-            set(&mut config, "listen", "listen/endpoints", json_list(&listen))?;
+            set(
+                &mut config,
+                "listen",
+                "listen/endpoints",
+                json_list(&listen),
+            )?;
         }
         if !self.connect.is_empty() {
-            set(&mut config, "connect", "connect/endpoints", json_list(&self.connect))?;
+            set(
+                &mut config,
+                "connect",
+                "connect/endpoints",
+                json_list(&self.connect),
+            )?;
         }
         if self.config_file.is_none() || self.multicast {
-            set(&mut config, "multicast", "scouting/multicast/enabled", self.multicast.to_string())?;
+            set(
+                &mut config,
+                "multicast",
+                "scouting/multicast/enabled",
+                self.multicast.to_string(),
+            )?;
         }
         Ok(config)
     }
@@ -118,7 +147,9 @@ fn json_list(items: &[String]) -> String {
 /// Opens a Zenoh session from `options`.
 pub async fn open_session(options: &TransportOptions) -> Result<zenoh::Session, BusError> {
     let config = options.to_config()?;
-    zenoh::open(config).await.map_err(|e| BusError::zenoh("open session", e))
+    zenoh::open(config)
+        .await
+        .map_err(|e| BusError::zenoh("open session", e))
 }
 
 #[cfg(test)]
@@ -136,7 +167,10 @@ mod tests {
 
     #[test]
     fn a_missing_config_file_is_named() {
-        let options = TransportOptions { config_file: Some("/nonexistent/z.json5".into()), ..Default::default() };
+        let options = TransportOptions {
+            config_file: Some("/nonexistent/z.json5".into()),
+            ..Default::default()
+        };
         let error = options.to_config().unwrap_err().to_string();
         assert!(error.contains("/nonexistent/z.json5"), "{error}");
     }

@@ -76,7 +76,8 @@ fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
     ))
 }
 
-type CloudPort = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, ShmCloud, ()>;
+type CloudPort =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, ShmCloud, ()>;
 
 fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort, BusError> {
     node.service_builder(name)
@@ -114,20 +115,36 @@ impl CloudPublisher {
             .notifier_builder()
             .create()
             .map_err(|e| BusError::shm("create notifier", e))?;
-        Ok(Self { publisher, notifier })
+        Ok(Self {
+            publisher,
+            notifier,
+        })
     }
 
     /// Loans a sample, writes the header, lets `fill` push points into it in place, sends it
     /// and wakes the subscribers. Returns how many subscribers received it.
-    pub fn publish(&self, header: &Header, frame: Frame, fill: impl FnOnce(&mut ShmCloud)) -> Result<usize, BusError> {
-        let mut sample = self.publisher.loan_uninit().map_err(|e| BusError::shm("loan", e))?;
-        fill(ShmCloud::init_in_place(sample.payload_mut(), ShmCloudHeader::new(header, frame)));
+    pub fn publish(
+        &self,
+        header: &Header,
+        frame: Frame,
+        fill: impl FnOnce(&mut ShmCloud),
+    ) -> Result<usize, BusError> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| BusError::shm("loan", e))?;
+        fill(ShmCloud::init_in_place(
+            sample.payload_mut(),
+            ShmCloudHeader::new(header, frame),
+        ));
         // SAFETY: init_in_place wrote every field that needs initialising (the point storage
         // is MaybeUninit), so the payload is a valid ShmCloud.
         let sample = unsafe { sample.assume_init() };
         let delivered = sample.send().map_err(|e| BusError::shm("send", e))?;
         if delivered > 0 {
-            self.notifier.notify().map_err(|e| BusError::shm("notify", e))?;
+            self.notifier
+                .notify()
+                .map_err(|e| BusError::shm("notify", e))?;
         }
         Ok(delivered)
     }
@@ -158,16 +175,27 @@ impl CloudSubscriber {
             .listener_builder()
             .create()
             .map_err(|e| BusError::shm("create listener", e))?;
-        Ok(Self { subscriber, listener })
+        Ok(Self {
+            subscriber,
+            listener,
+        })
     }
 
     /// The next cloud, waiting up to `timeout` for one; `None` if none came.
     pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<CloudSample>, BusError> {
-        if let Some(sample) = self.subscriber.receive().map_err(|e| BusError::shm("receive", e))? {
+        if let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| BusError::shm("receive", e))?
+        {
             return Ok(Some(sample));
         }
-        self.listener.timed_wait(|_| {}, timeout).map_err(|e| BusError::shm("wait", e))?;
-        self.subscriber.receive().map_err(|e| BusError::shm("receive", e))
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| BusError::shm("wait", e))?;
+        self.subscriber
+            .receive()
+            .map_err(|e| BusError::shm("receive", e))
     }
 }
 
@@ -188,13 +216,24 @@ mod tests {
         let delivered = publisher
             .publish(&header, Frame::Sensor, |cloud| {
                 for i in 0..50_000 {
-                    let p = ShmPoint { x_m: i as f32, y_m: 0.0, z_m: 1.0, intensity: 0.0, ring: 1, label: 0, reserved: 0 };
+                    let p = ShmPoint {
+                        x_m: i as f32,
+                        y_m: 0.0,
+                        z_m: 1.0,
+                        intensity: 0.0,
+                        ring: 1,
+                        label: 0,
+                        reserved: 0,
+                    };
                     cloud.push(p).unwrap();
                 }
             })
             .unwrap();
         assert_eq!(delivered, 1);
-        let sample = subscriber.recv_timeout(Duration::from_secs(1)).unwrap().expect("a cloud");
+        let sample = subscriber
+            .recv_timeout(Duration::from_secs(1))
+            .unwrap()
+            .expect("a cloud");
         let cloud = sample.payload();
         assert_eq!(cloud.len(), 50_000);
         assert_eq!(cloud.points()[49_999].x_m, 49_999.0);

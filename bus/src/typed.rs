@@ -17,7 +17,10 @@
 use std::collections::HashSet;
 use std::marker::PhantomData;
 
-use lidarfleet_proto::{decode_with_limit, encode, DecodeError, DeliveryClass, Message, Topic, DEFAULT_MAX_MESSAGE_BYTES};
+use lidarfleet_proto::{
+    decode_with_limit, encode, DecodeError, DeliveryClass, Message, Topic,
+    DEFAULT_MAX_MESSAGE_BYTES,
+};
 use prometheus_client::metrics::counter::Counter;
 use tokio::sync::mpsc;
 use zenoh::qos::{CongestionControl, Priority, Reliability};
@@ -45,7 +48,12 @@ fn qos(class: DeliveryClass) -> Qos {
         DeliveryClass::Lossless => (Reliability::Reliable, Priority::InteractiveHigh, false),
         DeliveryClass::Status => (Reliability::Reliable, Priority::Data, false),
     };
-    Qos { reliability, congestion: CongestionControl::Drop, priority, express }
+    Qos {
+        reliability,
+        congestion: CongestionControl::Drop,
+        priority,
+        express,
+    }
 }
 
 /// Publishes messages of type `M` on one topic.
@@ -65,7 +73,11 @@ impl<M> std::fmt::Debug for Publisher<M> {
 
 impl<M: Message> Publisher<M> {
     /// Declares a publisher for `topic` with the QoS of its delivery class.
-    pub async fn declare(session: &Session, topic: &Topic<M>, metrics: &Metrics) -> Result<Self, BusError> {
+    pub async fn declare(
+        session: &Session,
+        topic: &Topic<M>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
         let qos = qos(topic.class());
         let inner = session
             .declare_publisher(topic.key().to_string())
@@ -75,7 +87,9 @@ impl<M: Message> Publisher<M> {
             .express(qos.express)
             .await
             .map_err(|e| BusError::zenoh("declare publisher", e))?;
-        let label = StreamLabel { stream: topic.key().to_string() };
+        let label = StreamLabel {
+            stream: topic.key().to_string(),
+        };
         Ok(Self {
             inner,
             key: topic.key().to_string(),
@@ -94,7 +108,10 @@ impl<M: Message> Publisher<M> {
     /// Sends bytes that [`encode`] produced for this type.
     pub async fn put_encoded(&self, bytes: Vec<u8>) -> Result<(), BusError> {
         let len = bytes.len() as u64;
-        self.inner.put(bytes).await.map_err(|e| BusError::zenoh("put", e))?;
+        self.inner
+            .put(bytes)
+            .await
+            .map_err(|e| BusError::zenoh("put", e))?;
         self.messages_out.inc();
         self.bytes_out.inc_by(len);
         Ok(())
@@ -103,7 +120,11 @@ impl<M: Message> Publisher<M> {
     /// Whether any Zenoh subscriber (in another process, on any host) matches this key. Producers
     /// of large data skip encoding while this is false.
     pub async fn has_subscribers(&self) -> bool {
-        self.inner.matching_status().await.map(|s| s.matching()).unwrap_or(true)
+        self.inner
+            .matching_status()
+            .await
+            .map(|s| s.matching())
+            .unwrap_or(true)
     }
 
     pub fn key(&self) -> &str {
@@ -128,7 +149,9 @@ pub struct RawSubscriber {
 
 impl std::fmt::Debug for RawSubscriber {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RawSubscriber").field("key_expr", &self.key_expr).finish()
+        f.debug_struct("RawSubscriber")
+            .field("key_expr", &self.key_expr)
+            .finish()
     }
 }
 
@@ -150,13 +173,24 @@ impl RawSubscriber {
             })
             .await
             .map_err(|e| BusError::zenoh("declare subscriber", e))?;
-        Ok(Self { _inner: inner, receiver, key_expr: key_expr.to_string() })
+        Ok(Self {
+            _inner: inner,
+            receiver,
+            key_expr: key_expr.to_string(),
+        })
     }
 
     /// The next sample, or an error once the session is closed.
     pub async fn recv(&mut self) -> Result<RawSample, BusError> {
-        let sample = self.receiver.recv().await.ok_or_else(|| BusError::Closed(self.key_expr.clone()))?;
-        Ok(RawSample { key: sample.key_expr().as_str().to_string(), sample })
+        let sample = self
+            .receiver
+            .recv()
+            .await
+            .ok_or_else(|| BusError::Closed(self.key_expr.clone()))?;
+        Ok(RawSample {
+            key: sample.key_expr().as_str().to_string(),
+            sample,
+        })
     }
 }
 
@@ -181,18 +215,28 @@ pub struct Subscriber<M> {
 
 impl<M> std::fmt::Debug for Subscriber<M> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Subscriber").field("raw", &self.raw).finish()
+        f.debug_struct("Subscriber")
+            .field("raw", &self.raw)
+            .finish()
     }
 }
 
 impl<M: Message> Subscriber<M> {
     /// Subscribes to `topic` with the default queue.
-    pub async fn declare(session: &Session, topic: &Topic<M>, metrics: &Metrics) -> Result<Self, BusError> {
+    pub async fn declare(
+        session: &Session,
+        topic: &Topic<M>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
         Self::declare_key(session, topic.key(), metrics).await
     }
 
     /// Subscribes to any key expression that carries `M` (for example `fleet/*/safety/state`).
-    pub async fn declare_key(session: &Session, key_expr: &str, metrics: &Metrics) -> Result<Self, BusError> {
+    pub async fn declare_key(
+        session: &Session,
+        key_expr: &str,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
         let raw = RawSubscriber::declare(session, key_expr, DEFAULT_QUEUE, metrics).await?;
         Ok(Self {
             raw,
@@ -223,26 +267,48 @@ impl<M: Message> Subscriber<M> {
     fn decode(&self, raw: &RawSample) -> Result<Received<M>, DecodeError> {
         let payload = raw.sample.payload();
         if payload.len() > self.max_bytes {
-            return Err(DecodeError::TooLarge { len: payload.len(), limit: self.max_bytes });
+            return Err(DecodeError::TooLarge {
+                len: payload.len(),
+                limit: self.max_bytes,
+            });
         }
         let bytes = payload.to_bytes();
         let message: M = decode_with_limit(&bytes, self.max_bytes)?;
         let latency_s = age_s(message.header().stamp_ns);
-        let label = StreamLabel { stream: raw.key.clone() };
+        let label = StreamLabel {
+            stream: raw.key.clone(),
+        };
         self.metrics.messages_in.get_or_create(&label).inc();
-        self.metrics.bytes_in.get_or_create(&label).inc_by(bytes.len() as u64);
-        self.metrics.latency.get_or_create(&label).observe(latency_s);
-        Ok(Received { message, key: raw.key.clone(), latency_s })
+        self.metrics
+            .bytes_in
+            .get_or_create(&label)
+            .inc_by(bytes.len() as u64);
+        self.metrics
+            .latency
+            .get_or_create(&label)
+            .observe(latency_s);
+        Ok(Received {
+            message,
+            key: raw.key.clone(),
+            latency_s,
+        })
     }
 
     fn count_error(&mut self, key: &str, error: &DecodeError) {
         let reason = error.reason();
         self.metrics
             .decode_errors
-            .get_or_create(&ReasonLabel { stream: key.to_string(), reason: reason.to_string() })
+            .get_or_create(&ReasonLabel {
+                stream: key.to_string(),
+                reason: reason.to_string(),
+            })
             .inc();
         if self.logged.insert(reason) {
-            tracing::warn!(stream = key, reason, "refused a payload: {error} (further ones with this reason are only counted)");
+            tracing::warn!(
+                stream = key,
+                reason,
+                "refused a payload: {error} (further ones with this reason are only counted)"
+            );
         } else {
             tracing::debug!(stream = key, reason, "refused a payload: {error}");
         }
@@ -269,16 +335,28 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_subscriber_fed_garbage_counts_it_and_keeps_receiving() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
-        let a = open_session(&TransportOptions::peer(&[&endpoint], &[])).await.unwrap();
-        let b = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint])).await.unwrap();
+        let a = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+            .await
+            .unwrap();
+        let b = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint]))
+            .await
+            .unwrap();
         let metrics = Metrics::new("test", "u1");
         let topic = topics::imu(&RobotId::new("u1").unwrap());
         let mut subscriber = Subscriber::declare(&b, &topic, &metrics).await.unwrap();
         let publisher = Publisher::declare(&a, &topic, &metrics).await.unwrap();
         // Same priority as the typed publisher, so both share one queue and arrive in order.
-        let raw = a.declare_publisher(topic.key().to_string()).priority(Priority::DataHigh).await.unwrap();
+        let raw = a
+            .declare_publisher(topic.key().to_string())
+            .priority(Priority::DataHigh)
+            .await
+            .unwrap();
         while !publisher.has_subscribers().await {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
@@ -292,14 +370,32 @@ mod tests {
             publisher.put(&imu(seq)).await.unwrap();
         }
         for seq in 0..5 {
-            let received = tokio::time::timeout(Duration::from_secs(10), subscriber.recv()).await.unwrap().unwrap();
+            let received = tokio::time::timeout(Duration::from_secs(10), subscriber.recv())
+                .await
+                .unwrap()
+                .unwrap();
             assert_eq!(received.message.header.seq, seq);
             assert_eq!(received.key, topic.key());
         }
         let text = metrics.render();
         let key = topic.key();
-        assert!(text.contains(&format!("lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"too_short\"}} 5")), "{text}");
-        assert!(text.contains(&format!("lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"invalid\"}} 5")), "{text}");
-        assert!(text.contains(&format!("lidarfleet_messages_in_total{{stream=\"{key}\"}} 5")), "{text}");
+        assert!(
+            text.contains(&format!(
+                "lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"too_short\"}} 5"
+            )),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!(
+                "lidarfleet_decode_errors_total{{stream=\"{key}\",reason=\"invalid\"}} 5"
+            )),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!(
+                "lidarfleet_messages_in_total{{stream=\"{key}\"}} 5"
+            )),
+            "{text}"
+        );
     }
 }

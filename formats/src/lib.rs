@@ -20,8 +20,14 @@ pub fn shared_data_dir() -> Option<PathBuf> {
         return Some(dir);
     }
     if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!("CI=true but the shared data is missing at {} (set LIDARFLEET_DATA)", dir.display());
+        panic!(
+            "CI=true but the shared data is missing at {} (set LIDARFLEET_DATA)",
+            dir.display()
+        );
     }
-    eprintln!("skipping: no shared data at {} (set LIDARFLEET_DATA)", dir.display());
+    eprintln!(
+        "skipping: no shared data at {} (set LIDARFLEET_DATA)",
+        dir.display()
+    );
     None
 }

@@ -55,18 +55,38 @@ pub struct OccupancyMap {
 #[derive(Debug, Error)]
 pub enum MapError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: line {line}: {reason}")]
-    Yaml { path: PathBuf, line: usize, reason: String },
+    Yaml {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
     #[error("{path}: field {field} is {reason}")]
-    Field { path: PathBuf, field: &'static str, reason: String },
+    Field {
+        path: PathBuf,
+        field: &'static str,
+        reason: String,
+    },
     #[error("cannot decode image {path}: {source}")]
-    Image { path: PathBuf, source: image::ImageError },
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
 }
 
 impl OccupancyMap {
     /// A map of `width` x `height` free cells.
-    pub fn new_free(width: usize, height: usize, resolution_m: f64, origin_x_m: f64, origin_y_m: f64) -> Self {
+    pub fn new_free(
+        width: usize,
+        height: usize,
+        resolution_m: f64,
+        origin_x_m: f64,
+        origin_y_m: f64,
+    ) -> Self {
         Self {
             width,
             height,
@@ -88,10 +108,15 @@ impl OccupancyMap {
 
     /// The cell holding map point (x, y), if inside the map.
     pub fn cell_of(&self, x_m: f64, y_m: f64) -> Option<(usize, usize)> {
-        let i = ((x_m - self.origin_x_m) / self.resolution_m).floor();
-        let j = ((y_m - self.origin_y_m) / self.resolution_m).floor();
-        (i >= 0.0 && j >= 0.0 && (i as usize) < self.width && (j as usize) < self.height)
-            .then(|| (i as usize, j as usize))
+        cell_index(
+            self.origin_x_m,
+            self.origin_y_m,
+            self.resolution_m,
+            self.width,
+            self.height,
+            x_m,
+            y_m,
+        )
     }
 
     /// Centre of cell (column, row) in the map frame.
@@ -107,7 +132,11 @@ impl OccupancyMap {
         for row in 0..self.height {
             for column in 0..self.width {
                 let (x, y) = self.cell_centre(column, row);
-                if x >= x0_m.min(x1_m) && x <= x0_m.max(x1_m) && y >= y0_m.min(y1_m) && y <= y0_m.max(y1_m) {
+                if x >= x0_m.min(x1_m)
+                    && x <= x0_m.max(x1_m)
+                    && y >= y0_m.min(y1_m)
+                    && y <= y0_m.max(y1_m)
+                {
                     self.set(column, row, cell);
                 }
             }
@@ -116,19 +145,37 @@ impl OccupancyMap {
 
     /// Reads a map_server YAML file and the image it names (relative to the YAML's folder).
     pub fn load(yaml_path: &Path) -> Result<Self, MapError> {
-        let text = std::fs::read_to_string(yaml_path)
-            .map_err(|source| MapError::Io { path: yaml_path.into(), source })?;
+        let text = std::fs::read_to_string(yaml_path).map_err(|source| MapError::Io {
+            path: yaml_path.into(),
+            source,
+        })?;
         let meta = MapYaml::parse(&text, yaml_path)?;
-        let image_path = yaml_path.parent().unwrap_or(Path::new(".")).join(&meta.image);
+        let image_path = yaml_path
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(&meta.image);
         let image = image::open(&image_path)
-            .map_err(|source| MapError::Image { path: image_path.clone(), source })?
+            .map_err(|source| MapError::Image {
+                path: image_path.clone(),
+                source,
+            })?
             .to_luma8();
         let (width, height) = (image.width() as usize, image.height() as usize);
-        let mut map = Self::new_free(width, height, meta.resolution, meta.origin[0], meta.origin[1]);
+        let mut map = Self::new_free(
+            width,
+            height,
+            meta.resolution,
+            meta.origin[0],
+            meta.origin[1],
+        );
         map.origin_yaw_rad = meta.origin[2];
         for (u, v, pixel) in image.enumerate_pixels() {
             let value = f64::from(pixel.0[0]);
-            let occupancy = if meta.negate { value / 255.0 } else { (255.0 - value) / 255.0 };
+            let occupancy = if meta.negate {
+                value / 255.0
+            } else {
+                (255.0 - value) / 255.0
+            };
             let cell = match meta.mode {
                 // Raw: the pixel value is the occupancy in percent; values over 100 are unknown.
                 MapMode::Raw if pixel.0[0] > 100 => Cell::Unknown,
@@ -154,19 +201,49 @@ impl OccupancyMap {
                     Cell::Free => 254,
                     Cell::Unknown => 205,
                 };
-                image.put_pixel(column as u32, (self.height - 1 - row) as u32, image::Luma([value]));
+                image.put_pixel(
+                    column as u32,
+                    (self.height - 1 - row) as u32,
+                    image::Luma([value]),
+                );
             }
         }
         image
             .save_with_format(&pgm_path, image::ImageFormat::Pnm)
-            .map_err(|source| MapError::Image { path: pgm_path.clone(), source })?;
-        let image_name = pgm_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            .map_err(|source| MapError::Image {
+                path: pgm_path.clone(),
+                source,
+            })?;
+        let image_name = pgm_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let yaml = format!(
             "image: {image_name}\nresolution: {}\norigin: [{}, {}, {}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
             self.resolution_m, self.origin_x_m, self.origin_y_m, self.origin_yaw_rad
         );
-        std::fs::write(yaml_path, yaml).map_err(|source| MapError::Io { path: yaml_path.into(), source })
+        std::fs::write(yaml_path, yaml).map_err(|source| MapError::Io {
+            path: yaml_path.into(),
+            source,
+        })
     }
+}
+
+/// Column and row of the cell holding (x, y) in a grid of `width` x `height` cells of
+/// `resolution_m` whose lower-left corner is at the origin; `None` outside the grid.
+pub fn cell_index(
+    origin_x_m: f64,
+    origin_y_m: f64,
+    resolution_m: f64,
+    width: usize,
+    height: usize,
+    x_m: f64,
+    y_m: f64,
+) -> Option<(usize, usize)> {
+    let i = ((x_m - origin_x_m) / resolution_m).floor();
+    let j = ((y_m - origin_y_m) / resolution_m).floor();
+    (i >= 0.0 && j >= 0.0 && (i as usize) < width && (j as usize) < height)
+        .then_some((i as usize, j as usize))
 }
 
 fn threshold(occupancy: f64, meta: &MapYaml) -> Cell {
@@ -198,17 +275,22 @@ impl MapYaml {
         let mut image = None;
         let mut resolution = None;
         let mut origin = None;
-        let (mut negate, mut occupied_thresh, mut free_thresh, mut mode) = (false, 0.65, 0.196, MapMode::Trinary);
-        let yaml_error = |line: usize, reason: String| MapError::Yaml { path: path.into(), line, reason };
+        let (mut negate, mut occupied_thresh, mut free_thresh, mut mode) =
+            (false, 0.65, 0.196, MapMode::Trinary);
+        let yaml_error = |line: usize, reason: String| MapError::Yaml {
+            path: path.into(),
+            line,
+            reason,
+        };
         for (index, raw) in text.lines().enumerate() {
             let line_number = index + 1;
             let line = raw.split('#').next().unwrap_or("").trim();
             if line.is_empty() {
                 continue;
             }
-            let (key, value) = line
-                .split_once(':')
-                .ok_or_else(|| yaml_error(line_number, format!("expected `key: value`, got {line:?}")))?;
+            let (key, value) = line.split_once(':').ok_or_else(|| {
+                yaml_error(line_number, format!("expected `key: value`, got {line:?}"))
+            })?;
             let value = value.trim().trim_matches(|c| c == '"' || c == '\'');
             let number = |field: &'static str| {
                 value.parse::<f64>().map_err(|_| MapError::Field {
@@ -239,7 +321,8 @@ impl MapYaml {
                 }
                 "origin" => {
                     let inner = value.trim_start_matches('[').trim_end_matches(']');
-                    let parts: Result<Vec<f64>, _> = inner.split(',').map(|p| p.trim().parse::<f64>()).collect();
+                    let parts: Result<Vec<f64>, _> =
+                        inner.split(',').map(|p| p.trim().parse::<f64>()).collect();
                     match parts.as_deref() {
                         Ok([x, y, yaw]) => origin = Some([*x, *y, *yaw]),
                         _ => {
@@ -254,12 +337,23 @@ impl MapYaml {
                 other => return Err(yaml_error(line_number, format!("unknown field {other:?}"))),
             }
         }
-        let missing = |field: &'static str| MapError::Field { path: path.into(), field, reason: "missing".into() };
+        let missing = |field: &'static str| MapError::Field {
+            path: path.into(),
+            field,
+            reason: "missing".into(),
+        };
         let resolution = resolution.ok_or_else(|| missing("resolution"))?;
         if !(resolution.is_finite() && resolution > 0.0) {
-            return Err(MapError::Field { path: path.into(), field: "resolution", reason: format!("{resolution}, not > 0") });
+            return Err(MapError::Field {
+                path: path.into(),
+                field: "resolution",
+                reason: format!("{resolution}, not > 0"),
+            });
         }
-        if !(0.0..=1.0).contains(&free_thresh) || !(0.0..=1.0).contains(&occupied_thresh) || free_thresh > occupied_thresh {
+        if !(0.0..=1.0).contains(&free_thresh)
+            || !(0.0..=1.0).contains(&occupied_thresh)
+            || free_thresh > occupied_thresh
+        {
             return Err(MapError::Field {
                 path: path.into(),
                 field: "free_thresh",
@@ -298,20 +392,31 @@ mod tests {
     #[test]
     fn bad_yaml_names_the_field() {
         let path = Path::new("x.yaml");
-        let error = MapYaml::parse("image: a.pgm\nresolution: -1\norigin: [0,0,0]\n", path).unwrap_err();
+        let error =
+            MapYaml::parse("image: a.pgm\nresolution: -1\norigin: [0,0,0]\n", path).unwrap_err();
         assert!(error.to_string().contains("resolution"), "{error}");
-        let error = MapYaml::parse("image: a.pgm\nresolution: 0.05\norigin: [0,0]\n", path).unwrap_err();
+        let error =
+            MapYaml::parse("image: a.pgm\nresolution: 0.05\norigin: [0,0]\n", path).unwrap_err();
         assert!(error.to_string().contains("origin"), "{error}");
-        let error = MapYaml::parse("image: a.pgm\nresolution: 0.05\norigin: [0,0,0]\nbogus: 1\n", path).unwrap_err();
+        let error = MapYaml::parse(
+            "image: a.pgm\nresolution: 0.05\norigin: [0,0,0]\nbogus: 1\n",
+            path,
+        )
+        .unwrap_err();
         assert!(error.to_string().contains("bogus"), "{error}");
     }
 
     #[test]
     fn the_real_lse_arena_map_reads() {
-        let Some(dir) = crate::shared_data_dir() else { return };
+        let Some(dir) = crate::shared_data_dir() else {
+            return;
+        };
         let map = OccupancyMap::load(&dir.join("maps/lse_arena.yaml")).unwrap();
         let occupied = map.cells.iter().filter(|c| **c == Cell::Occupied).count();
         let free = map.cells.iter().filter(|c| **c == Cell::Free).count();
-        assert!(occupied > 100 && free > occupied, "occupied {occupied}, free {free}");
+        assert!(
+            occupied > 100 && free > occupied,
+            "occupied {occupied}, free {free}"
+        );
     }
 }

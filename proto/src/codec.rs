@@ -119,7 +119,10 @@ pub enum DecodeError {
     WrongKind { found: u8, expected: &'static str },
     /// The body is not a valid postcard encoding of the type.
     #[error("malformed {kind} body: {source}")]
-    Malformed { kind: &'static str, source: postcard::Error },
+    Malformed {
+        kind: &'static str,
+        source: postcard::Error,
+    },
     /// A well-formed message followed by more bytes.
     #[error("{count} trailing bytes after a complete {kind} message")]
     TrailingBytes { kind: &'static str, count: usize },
@@ -147,9 +150,10 @@ impl DecodeError {
 /// Encodes `message` with the preamble. Refuses a message that fails its own validation, so a
 /// bug in a producer shows up at the producer.
 pub fn encode<M: Message>(message: &M) -> Result<Vec<u8>, EncodeError> {
-    message
-        .validate()
-        .map_err(|reason| EncodeError::Invalid { kind: M::KIND.name(), reason })?;
+    message.validate().map_err(|reason| EncodeError::Invalid {
+        kind: M::KIND.name(),
+        reason,
+    })?;
     let mut bytes = Vec::with_capacity(64);
     bytes.extend_from_slice(&MAGIC);
     bytes.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
@@ -170,9 +174,14 @@ pub fn decode_with_limit<M: Message>(bytes: &[u8], max_bytes: usize) -> Result<M
     let (message, rest) = postcard::take_from_bytes::<M>(body)
         .map_err(|source| DecodeError::Malformed { kind, source })?;
     if !rest.is_empty() {
-        return Err(DecodeError::TrailingBytes { kind, count: rest.len() });
+        return Err(DecodeError::TrailingBytes {
+            kind,
+            count: rest.len(),
+        });
     }
-    message.validate().map_err(|reason| DecodeError::Invalid { kind, reason })?;
+    message
+        .validate()
+        .map_err(|reason| DecodeError::Invalid { kind, reason })?;
     Ok(message)
 }
 
@@ -180,9 +189,15 @@ pub fn decode_with_limit<M: Message>(bytes: &[u8], max_bytes: usize) -> Result<M
 /// stream without knowing its type. The rest of the body is not checked.
 pub fn peek_header(bytes: &[u8]) -> Result<(MessageKind, Header), DecodeError> {
     let (kind, body) = check_preamble(bytes, DEFAULT_MAX_MESSAGE_BYTES, None)?;
-    let (header, _) = postcard::take_from_bytes::<Header>(body)
-        .map_err(|source| DecodeError::Malformed { kind: kind.name(), source })?;
-    header.validate().map_err(|reason| DecodeError::Invalid { kind: kind.name(), reason })?;
+    let (header, _) =
+        postcard::take_from_bytes::<Header>(body).map_err(|source| DecodeError::Malformed {
+            kind: kind.name(),
+            source,
+        })?;
+    header.validate().map_err(|reason| DecodeError::Invalid {
+        kind: kind.name(),
+        reason,
+    })?;
     Ok((kind, header))
 }
 
@@ -192,7 +207,10 @@ fn check_preamble(
     expected: Option<MessageKind>,
 ) -> Result<(MessageKind, &[u8]), DecodeError> {
     if bytes.len() > max_bytes {
-        return Err(DecodeError::TooLarge { len: bytes.len(), limit: max_bytes });
+        return Err(DecodeError::TooLarge {
+            len: bytes.len(),
+            limit: max_bytes,
+        });
     }
     if bytes.len() < PREAMBLE_LEN {
         return Err(DecodeError::TooShort { len: bytes.len() });
@@ -202,7 +220,10 @@ fn check_preamble(
     }
     let version = u16::from_le_bytes([bytes[2], bytes[3]]);
     if version != SCHEMA_VERSION {
-        return Err(DecodeError::WrongVersion { found: version, expected: SCHEMA_VERSION });
+        return Err(DecodeError::WrongVersion {
+            found: version,
+            expected: SCHEMA_VERSION,
+        });
     }
     let tag = bytes[4];
     let kind = match (MessageKind::from_tag(tag), expected) {
@@ -271,7 +292,10 @@ mod tests {
         bytes[2..4].copy_from_slice(&(SCHEMA_VERSION + 1).to_le_bytes());
         assert_eq!(
             decode::<LaserScan>(&bytes),
-            Err(DecodeError::WrongVersion { found: SCHEMA_VERSION + 1, expected: SCHEMA_VERSION })
+            Err(DecodeError::WrongVersion {
+                found: SCHEMA_VERSION + 1,
+                expected: SCHEMA_VERSION
+            })
         );
     }
 
@@ -281,7 +305,10 @@ mod tests {
         bytes.extend_from_slice(&[0, 1, 2]);
         assert_eq!(
             decode::<LaserScan>(&bytes),
-            Err(DecodeError::TrailingBytes { kind: "laser_scan", count: 3 })
+            Err(DecodeError::TrailingBytes {
+                kind: "laser_scan",
+                count: 3
+            })
         );
     }
 
@@ -296,8 +323,17 @@ mod tests {
     fn oversized_and_short_payloads_are_refused() {
         let bytes = encode(&testutil::cloud()).unwrap();
         let error = decode_with_limit::<crate::sensors::PointCloud>(&bytes, 100).unwrap_err();
-        assert_eq!(error, DecodeError::TooLarge { len: bytes.len(), limit: 100 });
-        assert_eq!(decode::<LaserScan>(b"LF"), Err(DecodeError::TooShort { len: 2 }));
+        assert_eq!(
+            error,
+            DecodeError::TooLarge {
+                len: bytes.len(),
+                limit: 100
+            }
+        );
+        assert_eq!(
+            decode::<LaserScan>(b"LF"),
+            Err(DecodeError::TooShort { len: 2 })
+        );
         assert_eq!(decode::<LaserScan>(b"XXXXXXXX"), Err(DecodeError::BadMagic));
     }
 

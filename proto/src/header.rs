@@ -38,8 +38,18 @@ pub struct Header {
 
 impl Header {
     /// A header for `robot`'s `source`.
-    pub fn new(robot: impl Into<String>, source: impl Into<String>, seq: u64, stamp_ns: u64) -> Self {
-        Self { robot: robot.into(), source: source.into(), seq, stamp_ns }
+    pub fn new(
+        robot: impl Into<String>,
+        source: impl Into<String>,
+        seq: u64,
+        stamp_ns: u64,
+    ) -> Self {
+        Self {
+            robot: robot.into(),
+            source: source.into(),
+            seq,
+            stamp_ns,
+        }
     }
 
     /// Checks the invariants that every message relies on.

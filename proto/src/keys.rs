@@ -54,7 +54,10 @@ impl RobotId {
         if id.len() > MAX_ROBOT_ID_LEN {
             return Err(RobotIdError::TooLong(id));
         }
-        if !id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_') {
+        if !id
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+        {
             return Err(RobotIdError::BadCharacter(id));
         }
         if id == BASE {
@@ -188,9 +191,18 @@ mod tests {
         assert!(RobotId::new("robot_2-b").is_ok());
         assert_eq!(RobotId::new(""), Err(RobotIdError::Empty));
         assert_eq!(RobotId::new("base"), Err(RobotIdError::Reserved));
-        assert!(matches!(RobotId::new("R1"), Err(RobotIdError::BadCharacter(_))));
-        assert!(matches!(RobotId::new("r/1"), Err(RobotIdError::BadCharacter(_))));
-        assert!(matches!(RobotId::new("a".repeat(33)), Err(RobotIdError::TooLong(_))));
+        assert!(matches!(
+            RobotId::new("R1"),
+            Err(RobotIdError::BadCharacter(_))
+        ));
+        assert!(matches!(
+            RobotId::new("r/1"),
+            Err(RobotIdError::BadCharacter(_))
+        ));
+        assert!(matches!(
+            RobotId::new("a".repeat(33)),
+            Err(RobotIdError::TooLong(_))
+        ));
     }
 
     #[test]
@@ -201,7 +213,10 @@ mod tests {
         assert_eq!(safety_state(&r1), "fleet/r1/safety/state");
         assert_eq!(health(&r1, "sim"), "fleet/r1/health/sim");
         assert_eq!(base("tracks"), "fleet/base/tracks");
-        assert_eq!(split("fleet/r1/lidar/front/scan"), Some(("r1", "lidar/front/scan")));
+        assert_eq!(
+            split("fleet/r1/lidar/front/scan"),
+            Some(("r1", "lidar/front/scan"))
+        );
         assert_eq!(split("other/r1/x"), None);
         assert_eq!(split("fleet/r1"), None);
     }

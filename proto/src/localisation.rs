@@ -49,7 +49,10 @@ impl Message for PoseEstimate {
         finite("pose", &[self.pose.x_m, self.pose.y_m, self.pose.yaw_rad])?;
         finite("covariance", &self.covariance)?;
         if !(0.0..=1.0).contains(&self.match_quality) {
-            return Err(format!("match_quality {} is outside [0, 1]", self.match_quality));
+            return Err(format!(
+                "match_quality {} is outside [0, 1]",
+                self.match_quality
+            ));
         }
         Ok(())
     }

@@ -45,7 +45,10 @@ impl Message for SafetyState {
         self.header.validate()?;
         finite32("speed_limit_mps", self.speed_limit_mps)?;
         if self.speed_limit_mps < 0.0 {
-            return Err(format!("speed_limit_mps {} is negative", self.speed_limit_mps));
+            return Err(format!(
+                "speed_limit_mps {} is negative",
+                self.speed_limit_mps
+            ));
         }
         if self.decision == SafetyDecision::Stop && self.speed_limit_mps != 0.0 {
             return Err("a stop must carry a speed limit of 0".into());
@@ -95,7 +98,10 @@ impl Hazard {
     fn validate(&self) -> Result<(), String> {
         finite("hazard.bounding_box.center_m", &self.bounding_box.center_m)?;
         finite("hazard.bounding_box.size_m", &self.bounding_box.size_m)?;
-        finite("hazard.distance_m", &[self.distance_m, self.bounding_box.yaw_rad])?;
+        finite(
+            "hazard.distance_m",
+            &[self.distance_m, self.bounding_box.yaw_rad],
+        )?;
         if self.bounding_box.size_m.iter().any(|s| *s < 0.0) {
             return Err("hazard.bounding_box.size_m has a negative side".into());
         }
@@ -145,7 +151,10 @@ impl Message for Alert {
     fn validate(&self) -> Result<(), String> {
         self.header.validate()?;
         if self.text.len() > 4096 {
-            return Err(format!("alert text of {} bytes exceeds 4096", self.text.len()));
+            return Err(format!(
+                "alert text of {} bytes exceeds 4096",
+                self.text.len()
+            ));
         }
         Ok(())
     }

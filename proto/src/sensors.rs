@@ -56,10 +56,16 @@ impl Message for LaserScan {
             ));
         }
         if self.ranges_m.len() > MAX_SCAN_BEAMS {
-            return Err(format!("{} beams exceed the limit of {MAX_SCAN_BEAMS}", self.ranges_m.len()));
+            return Err(format!(
+                "{} beams exceed the limit of {MAX_SCAN_BEAMS}",
+                self.ranges_m.len()
+            ));
         }
         if let Some(i) = self.ranges_m.iter().position(|r| r.is_nan() || *r < 0.0) {
-            return Err(format!("ranges_m[{i}] is {} (NaN or negative)", self.ranges_m[i]));
+            return Err(format!(
+                "ranges_m[{i}] is {} (NaN or negative)",
+                self.ranges_m[i]
+            ));
         }
         if !self.intensities.is_empty() && self.intensities.len() != self.ranges_m.len() {
             return Err(format!(
@@ -136,7 +142,10 @@ impl Message for PointCloud {
     fn validate(&self) -> Result<(), String> {
         self.header.validate()?;
         if self.points.len() > MAX_CLOUD_POINTS {
-            return Err(format!("{} points exceed the limit of {MAX_CLOUD_POINTS}", self.points.len()));
+            return Err(format!(
+                "{} points exceed the limit of {MAX_CLOUD_POINTS}",
+                self.points.len()
+            ));
         }
         match self
             .points
@@ -191,7 +200,16 @@ impl Message for WheelOdometry {
     }
     fn validate(&self) -> Result<(), String> {
         self.header.validate()?;
-        finite("odometry", &[self.x_m, self.y_m, self.yaw_rad, self.linear_mps, self.angular_radps])
+        finite(
+            "odometry",
+            &[
+                self.x_m,
+                self.y_m,
+                self.yaw_rad,
+                self.linear_mps,
+                self.angular_radps,
+            ],
+        )
     }
 }
 
@@ -256,20 +274,42 @@ impl Message for CameraDetections {
         if k.fx_px <= 0.0 || k.fy_px <= 0.0 {
             return Err("intrinsics focal lengths must be positive".into());
         }
-        finite("camera_in_base.translation_m", &self.camera_in_base.translation_m)?;
-        finite("camera_in_base.rotation_xyzw", &self.camera_in_base.rotation_xyzw)?;
-        let norm: f64 = self.camera_in_base.rotation_xyzw.iter().map(|q| q * q).sum::<f64>().sqrt();
+        finite(
+            "camera_in_base.translation_m",
+            &self.camera_in_base.translation_m,
+        )?;
+        finite(
+            "camera_in_base.rotation_xyzw",
+            &self.camera_in_base.rotation_xyzw,
+        )?;
+        let norm: f64 = self
+            .camera_in_base
+            .rotation_xyzw
+            .iter()
+            .map(|q| q * q)
+            .sum::<f64>()
+            .sqrt();
         if (norm - 1.0).abs() > 1e-3 {
-            return Err(format!("camera_in_base.rotation_xyzw is not a unit quaternion (norm {norm})"));
+            return Err(format!(
+                "camera_in_base.rotation_xyzw is not a unit quaternion (norm {norm})"
+            ));
         }
         for (i, d) in self.detections.iter().enumerate() {
             let b = &d.image_box;
-            finite(&format!("detections[{i}].image_box"), &[b.u_min_px, b.v_min_px, b.u_max_px, b.v_max_px])?;
+            finite(
+                &format!("detections[{i}].image_box"),
+                &[b.u_min_px, b.v_min_px, b.u_max_px, b.v_max_px],
+            )?;
             if b.u_min_px > b.u_max_px || b.v_min_px > b.v_max_px {
-                return Err(format!("detections[{i}].image_box has min greater than max"));
+                return Err(format!(
+                    "detections[{i}].image_box has min greater than max"
+                ));
             }
             if !(0.0..=1.0).contains(&d.score) {
-                return Err(format!("detections[{i}].score {} is outside [0, 1]", d.score));
+                return Err(format!(
+                    "detections[{i}].score {} is outside [0, 1]",
+                    d.score
+                ));
             }
         }
         Ok(())

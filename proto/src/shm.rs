@@ -80,7 +80,10 @@ impl ShmName {
         }
         let mut bytes = [0; NAME_CAPACITY];
         bytes[..end].copy_from_slice(&name.as_bytes()[..end]);
-        Self { len: end as u8, bytes }
+        Self {
+            len: end as u8,
+            bytes,
+        }
     }
 
     /// The stored name, or `None` if another process wrote bytes that are not UTF-8.
@@ -102,7 +105,13 @@ pub struct ShmCloudHeader {
     pub frame: u8,
 }
 
-const FRAMES: [Frame; 5] = [Frame::Sensor, Frame::Base, Frame::Odom, Frame::Map, Frame::Image];
+const FRAMES: [Frame; 5] = [
+    Frame::Sensor,
+    Frame::Base,
+    Frame::Odom,
+    Frame::Map,
+    Frame::Image,
+];
 
 impl ShmCloudHeader {
     pub fn new(header: &Header, frame: Frame) -> Self {
@@ -117,11 +126,19 @@ impl ShmCloudHeader {
 
     /// The message header, if the names are valid UTF-8.
     pub fn to_header(&self) -> Option<Header> {
-        Some(Header::new(self.robot.as_str()?, self.source.as_str()?, self.seq, self.stamp_ns))
+        Some(Header::new(
+            self.robot.as_str()?,
+            self.source.as_str()?,
+            self.seq,
+            self.stamp_ns,
+        ))
     }
 
     pub fn frame(&self) -> Frame {
-        FRAMES.get(usize::from(self.frame)).copied().unwrap_or(Frame::Sensor)
+        FRAMES
+            .get(usize::from(self.frame))
+            .copied()
+            .unwrap_or(Frame::Sensor)
     }
 }
 
@@ -148,7 +165,10 @@ impl ShmCloud {
 
     /// Writes the header and an empty point list into `slot` (a loaned, uninitialised sample)
     /// without touching the point storage, and returns the now valid cloud.
-    pub fn init_in_place(slot: &mut MaybeUninit<ShmCloud>, header: ShmCloudHeader) -> &mut ShmCloud {
+    pub fn init_in_place(
+        slot: &mut MaybeUninit<ShmCloud>,
+        header: ShmCloudHeader,
+    ) -> &mut ShmCloud {
         let cloud = slot.as_mut_ptr();
         // SAFETY: `cloud` points to writable memory for one ShmCloud. We write the two fields
         // that need initialising; `points` is an array of MaybeUninit, which needs none. After
@@ -209,7 +229,14 @@ mod tests {
         let header = Header::new("r1", "lidar/top", 7, 42);
         let cloud = ShmCloud::init_in_place(&mut slot, ShmCloudHeader::new(&header, Frame::Sensor));
         for i in 0..1000 {
-            let p = Point { x_m: i as f32, y_m: 1.0, z_m: -0.5, intensity: 3.0, ring: 4, label: PointLabel::Ground };
+            let p = Point {
+                x_m: i as f32,
+                y_m: 1.0,
+                z_m: -0.5,
+                intensity: 3.0,
+                ring: 4,
+                label: PointLabel::Ground,
+            };
             cloud.push(ShmPoint::from(&p)).unwrap();
         }
         assert_eq!(cloud.len(), 1000);
@@ -224,7 +251,15 @@ mod tests {
         let mut slot: Box<MaybeUninit<ShmCloud>> = Box::new_uninit();
         let header = ShmCloudHeader::new(&Header::new("r1", "l", 0, 0), Frame::Base);
         let cloud = ShmCloud::init_in_place(&mut slot, header);
-        let p = ShmPoint { x_m: 0.0, y_m: 0.0, z_m: 0.0, intensity: 0.0, ring: 0, label: 0, reserved: 0 };
+        let p = ShmPoint {
+            x_m: 0.0,
+            y_m: 0.0,
+            z_m: 0.0,
+            intensity: 0.0,
+            ring: 0,
+            label: 0,
+            reserved: 0,
+        };
         for _ in 0..CLOUD_CAPACITY {
             cloud.push(p).unwrap();
         }

@@ -25,7 +25,13 @@ impl Message for GroundTruthPose {
         self.header.validate()?;
         finite(
             "ground truth",
-            &[self.pose.x_m, self.pose.y_m, self.pose.yaw_rad, self.linear_mps, self.angular_radps],
+            &[
+                self.pose.x_m,
+                self.pose.y_m,
+                self.pose.yaw_rad,
+                self.linear_mps,
+                self.angular_radps,
+            ],
         )
     }
 }

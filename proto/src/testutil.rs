@@ -3,11 +3,12 @@
 use crate::header::{Frame, Header};
 use crate::localisation::{LocaliserStatus, Pose2, PoseEstimate};
 use crate::safety::{
-    Alert, Hazard, HazardKind, HazardList, InputAge, OrientedBox, SafetyDecision, SafetyState, Severity,
+    Alert, Hazard, HazardKind, HazardList, InputAge, OrientedBox, SafetyDecision, SafetyState,
+    Severity,
 };
 use crate::sensors::{
-    CameraDetections, CameraIntrinsics, Detection, ImageBox, Imu, LaserScan, Point, PointCloud, PointLabel,
-    Pose3, WheelOdometry,
+    CameraDetections, CameraIntrinsics, Detection, ImageBox, Imu, LaserScan, Point, PointCloud,
+    PointLabel, Pose3, WheelOdometry,
 };
 use crate::sim::GroundTruthPose;
 
@@ -35,9 +36,17 @@ pub fn cloud() -> PointCloud {
         z_m: 0.25,
         intensity: 12.0,
         ring: i % 16,
-        label: if i % 2 == 0 { PointLabel::Ground } else { PointLabel::Obstacle },
+        label: if i.is_multiple_of(2) {
+            PointLabel::Ground
+        } else {
+            PointLabel::Obstacle
+        },
     };
-    PointCloud { header: header(), frame: Frame::Sensor, points: (0..100).map(point).collect() }
+    PointCloud {
+        header: header(),
+        frame: Frame::Sensor,
+        points: (0..100).map(point).collect(),
+    }
 }
 
 pub fn imu() -> Imu {
@@ -49,18 +58,40 @@ pub fn imu() -> Imu {
 }
 
 pub fn odometry() -> WheelOdometry {
-    WheelOdometry { header: header(), x_m: 1.0, y_m: 2.0, yaw_rad: 0.5, linear_mps: 0.8, angular_radps: -0.1 }
+    WheelOdometry {
+        header: header(),
+        x_m: 1.0,
+        y_m: 2.0,
+        yaw_rad: 0.5,
+        linear_mps: 0.8,
+        angular_radps: -0.1,
+    }
 }
 
 pub fn detections() -> CameraDetections {
     CameraDetections {
         header: header(),
-        intrinsics: CameraIntrinsics { fx_px: 600.0, fy_px: 600.0, cx_px: 320.0, cy_px: 240.0, width_px: 640, height_px: 480 },
-        camera_in_base: Pose3 { translation_m: [0.2, 0.0, 1.0], rotation_xyzw: [-0.5, 0.5, -0.5, 0.5] },
+        intrinsics: CameraIntrinsics {
+            fx_px: 600.0,
+            fy_px: 600.0,
+            cx_px: 320.0,
+            cy_px: 240.0,
+            width_px: 640,
+            height_px: 480,
+        },
+        camera_in_base: Pose3 {
+            translation_m: [0.2, 0.0, 1.0],
+            rotation_xyzw: [-0.5, 0.5, -0.5, 0.5],
+        },
         detections: vec![Detection {
             class: "person".into(),
             score: 0.9,
-            image_box: ImageBox { u_min_px: 100.0, v_min_px: 50.0, u_max_px: 180.0, v_max_px: 400.0 },
+            image_box: ImageBox {
+                u_min_px: 100.0,
+                v_min_px: 50.0,
+                u_max_px: 180.0,
+                v_max_px: 400.0,
+            },
         }],
     }
 }
@@ -69,7 +100,11 @@ pub fn pose() -> PoseEstimate {
     PoseEstimate {
         header: header(),
         frame: Frame::Map,
-        pose: Pose2 { x_m: 3.0, y_m: -1.0, yaw_rad: 0.1 },
+        pose: Pose2 {
+            x_m: 3.0,
+            y_m: -1.0,
+            yaw_rad: 0.1,
+        },
         covariance: [0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.001],
         match_quality: 0.93,
         status: LocaliserStatus::Tracking,
@@ -79,7 +114,11 @@ pub fn pose() -> PoseEstimate {
 pub fn hazard() -> Hazard {
     Hazard {
         kind: HazardKind::Obstacle,
-        bounding_box: OrientedBox { center_m: [1.2, 0.2, 0.15], size_m: [0.225, 0.08, 0.3], yaw_rad: 0.0 },
+        bounding_box: OrientedBox {
+            center_m: [1.2, 0.2, 0.15],
+            size_m: [0.225, 0.08, 0.3],
+            yaw_rad: 0.0,
+        },
         distance_m: 1.1,
         in_path: true,
     }
@@ -93,20 +132,42 @@ pub fn safety_state() -> SafetyState {
         reason: "obstacle 1.1 m ahead in path".into(),
         nearest_hazard: Some(hazard()),
         input_ages: vec![
-            InputAge { input: "lidar/front/cloud".into(), age_ms: Some(12.5) },
-            InputAge { input: "odom".into(), age_ms: None },
+            InputAge {
+                input: "lidar/front/cloud".into(),
+                age_ms: Some(12.5),
+            },
+            InputAge {
+                input: "odom".into(),
+                age_ms: None,
+            },
         ],
     }
 }
 
 pub fn hazards() -> HazardList {
-    HazardList { header: header(), hazards: vec![hazard(), hazard()] }
+    HazardList {
+        header: header(),
+        hazards: vec![hazard(), hazard()],
+    }
 }
 
 pub fn alert() -> Alert {
-    Alert { header: header(), severity: Severity::Warning, text: "1 object in path. Object 1: 30 cm high.".into() }
+    Alert {
+        header: header(),
+        severity: Severity::Warning,
+        text: "1 object in path. Object 1: 30 cm high.".into(),
+    }
 }
 
 pub fn truth() -> GroundTruthPose {
-    GroundTruthPose { header: header(), pose: Pose2 { x_m: 1.0, y_m: 2.0, yaw_rad: 3.0 }, linear_mps: 1.0, angular_radps: 0.0 }
+    GroundTruthPose {
+        header: header(),
+        pose: Pose2 {
+            x_m: 1.0,
+            y_m: 2.0,
+            yaw_rad: 3.0,
+        },
+        linear_mps: 1.0,
+        angular_radps: 0.0,
+    }
 }

@@ -37,14 +37,22 @@ pub struct Topic<M> {
 
 impl<M> Clone for Topic<M> {
     fn clone(&self) -> Self {
-        Self { key: self.key.clone(), class: self.class, message: PhantomData }
+        Self {
+            key: self.key.clone(),
+            class: self.class,
+            message: PhantomData,
+        }
     }
 }
 
 impl<M> Topic<M> {
     /// A topic on an arbitrary key; prefer the constructors below.
     pub fn new(key: String, class: DeliveryClass) -> Self {
-        Self { key, class, message: PhantomData }
+        Self {
+            key,
+            class,
+            message: PhantomData,
+        }
     }
     pub fn key(&self) -> &str {
         &self.key
@@ -67,7 +75,10 @@ pub fn odometry(robot: &RobotId) -> Topic<WheelOdometry> {
     Topic::new(keys::odometry(robot), DeliveryClass::SafetyCritical)
 }
 pub fn camera_detections(robot: &RobotId, camera: &str) -> Topic<CameraDetections> {
-    Topic::new(keys::camera_detections(robot, camera), DeliveryClass::SensorData)
+    Topic::new(
+        keys::camera_detections(robot, camera),
+        DeliveryClass::SensorData,
+    )
 }
 pub fn pose(robot: &RobotId) -> Topic<PoseEstimate> {
     Topic::new(keys::pose(robot), DeliveryClass::Status)

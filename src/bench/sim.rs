@@ -21,7 +21,11 @@ pub struct SimBenchArgs {
 pub fn run(args: SimBenchArgs) -> anyhow::Result<()> {
     let world = World::from_config(&WorldConfig::office())?;
     let scene = world.scene(3.0, Vec::new());
-    let pose = Pose2 { x_m: 8.0, y_m: 6.2, yaw_rad: 0.1 };
+    let pose = Pose2 {
+        x_m: 8.0,
+        y_m: 6.2,
+        yaw_rad: 0.1,
+    };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let lidar2d = Lidar2dConfig::default();
     let lidar3d = Lidar3dConfig::default();
@@ -41,7 +45,13 @@ pub fn run(args: SimBenchArgs) -> anyhow::Result<()> {
         let _ = lidar2d.scan(&scene, &pose, 0, &mut rng);
         lidar2d.beams
     });
-    results.push(("lidar2d (UTM-30LX, push-broom 25 deg)", "lidar2d", rays, frames, lidar2d.rate_hz));
+    results.push((
+        "lidar2d (UTM-30LX, push-broom 25 deg)",
+        "lidar2d",
+        rays,
+        frames,
+        lidar2d.rate_hz,
+    ));
     let (rays, frames) = time(&mut || {
         let mut n = 0;
         lidar3d.scan_into(&scene, &pose, 0, &mut rng, |_| n += 1);
@@ -51,11 +61,17 @@ pub fn run(args: SimBenchArgs) -> anyhow::Result<()> {
     println!("| sensor | rays/s | frames/s | x real time |");
     println!("|---|---:|---:|---:|");
     for (name, _, rays, frames, rate) in &results {
-        println!("| {name} | {rays:.0} | {frames:.1} | {:.1} |", frames / rate);
+        println!(
+            "| {name} | {rays:.0} | {frames:.1} | {:.1} |",
+            frames / rate
+        );
     }
     if args.json {
         for (_, sensor, rays, frames, rate) in &results {
-            println!("{}", serde_json::json!({"sensor": sensor, "rays_per_s": rays, "frames_per_s": frames, "real_time_factor": frames / rate}));
+            println!(
+                "{}",
+                serde_json::json!({"sensor": sensor, "rays_per_s": rays, "frames_per_s": frames, "real_time_factor": frames / rate})
+            );
         }
     }
     Ok(())

@@ -27,7 +27,11 @@ pub struct TransportBenchArgs {
     #[arg(long)]
     json: bool,
     /// Payload sizes in bytes.
-    #[arg(long, value_delimiter = ',', default_value = "1024,16384,65536,262144,1048576,4194304")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1024,16384,65536,262144,1048576,4194304"
+    )]
     sizes: Vec<usize>,
     /// Messages timed for latency per size and transport.
     #[arg(long, default_value_t = 300)]
@@ -65,7 +69,10 @@ pub async fn run(args: TransportBenchArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for &size in &args.sizes {
         let args_copy = (args.samples, args.throughput_s);
-        rows.push(tokio::task::spawn_blocking(move || iceoryx2_row(size, args_copy.0, args_copy.1)).await??);
+        rows.push(
+            tokio::task::spawn_blocking(move || iceoryx2_row(size, args_copy.0, args_copy.1))
+                .await??,
+        );
         rows.push(zenoh_row("zenoh-peer", size, &args).await?);
         rows.push(zenoh_row("zenoh-router", size, &args).await?);
     }
@@ -94,11 +101,19 @@ pub async fn run(args: TransportBenchArgs) -> anyhow::Result<()> {
 }
 
 fn human_bytes(n: usize) -> String {
-    if n >= 1 << 20 { format!("{} MiB", n >> 20) } else if n >= 1 << 10 { format!("{} KiB", n >> 10) } else { format!("{n} B") }
+    if n >= 1 << 20 {
+        format!("{} MiB", n >> 20)
+    } else if n >= 1 << 10 {
+        format!("{} KiB", n >> 10)
+    } else {
+        format!("{n} B")
+    }
 }
 
 fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Result<Row> {
-    let err = |what: &'static str| move |e: &dyn std::fmt::Debug| anyhow::anyhow!("iceoryx2 {what}: {e:?}");
+    let err = |what: &'static str| {
+        move |e: &dyn std::fmt::Debug| anyhow::anyhow!("iceoryx2 {what}: {e:?}")
+    };
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc_threadsafe::Service>()
@@ -122,16 +137,28 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .create()
         .map_err(|e| err("publisher")(&e))?;
-    let notifier = event.notifier_builder().create().map_err(|e| err("notifier")(&e))?;
+    let notifier = event
+        .notifier_builder()
+        .create()
+        .map_err(|e| err("notifier")(&e))?;
     let origin = Instant::now();
     let (to_sender, from_receiver) = mpsc::channel::<Option<f64>>();
     let (stop_tx, stop_rx) = mpsc::channel::<()>();
-    let subscriber = service.subscriber_builder().create().map_err(|e| err("subscriber")(&e))?;
-    let listener = event.listener_builder().create().map_err(|e| err("listener")(&e))?;
+    let subscriber = service
+        .subscriber_builder()
+        .create()
+        .map_err(|e| err("subscriber")(&e))?;
+    let listener = event
+        .listener_builder()
+        .create()
+        .map_err(|e| err("listener")(&e))?;
     let receiver = std::thread::spawn(move || -> anyhow::Result<u64> {
         let mut received = 0u64;
         loop {
-            while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? {
+            while let Some(sample) = subscriber
+                .receive()
+                .map_err(|e| anyhow::anyhow!("receive: {e:?}"))?
+            {
                 received += 1;
                 let _ = to_sender.send(Some(latency_us(sample.payload(), origin)));
             }
@@ -142,7 +169,9 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
         }
     });
     let send = |seq: u8| -> anyhow::Result<()> {
-        let mut sample = publisher.loan_slice_uninit(size).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        let mut sample = publisher
+            .loan_slice_uninit(size)
+            .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
         for byte in sample.payload_mut() {
             byte.write(0);
         }
@@ -150,13 +179,17 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
         let mut sample = unsafe { sample.assume_init() };
         stamp(sample.payload_mut(), origin, seq);
         sample.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
-        notifier.notify().map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
+        notifier
+            .notify()
+            .map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
         Ok(())
     };
     let mut latencies = Vec::with_capacity(samples);
     for i in 0..samples + 10 {
         send(i as u8)?;
-        let latency = from_receiver.recv_timeout(Duration::from_secs(2)).context("iceoryx2 message lost")?;
+        let latency = from_receiver
+            .recv_timeout(Duration::from_secs(2))
+            .context("iceoryx2 message lost")?;
         if i >= 10 {
             latencies.extend(latency);
         }
@@ -169,7 +202,10 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
         while from_receiver.try_recv().is_ok() {}
     }
     let _ = stop_tx.send(());
-    let received = receiver.join().map_err(|_| anyhow::anyhow!("receiver thread panicked"))?? - (samples as u64 + 10);
+    let received = receiver
+        .join()
+        .map_err(|_| anyhow::anyhow!("receiver thread panicked"))??
+        - (samples as u64 + 10);
     let elapsed = started.elapsed().as_secs_f64();
     latencies.sort_by(f64::total_cmp);
     Ok(Row {
@@ -182,19 +218,34 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
 }
 
 fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }
 
-async fn zenoh_row(transport: &'static str, size: usize, args: &TransportBenchArgs) -> anyhow::Result<Row> {
+async fn zenoh_row(
+    transport: &'static str,
+    size: usize,
+    args: &TransportBenchArgs,
+) -> anyhow::Result<Row> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let mut keep_alive = Vec::new();
     let (publisher_options, subscriber_options) = if transport == "zenoh-router" {
-        let router = TransportOptions { mode: Mode::Router, ..TransportOptions::peer(&[&endpoint], &[]) };
+        let router = TransportOptions {
+            mode: Mode::Router,
+            ..TransportOptions::peer(&[&endpoint], &[])
+        };
         keep_alive.push(open_session(&router).await?);
-        let client = TransportOptions { mode: Mode::Client, ..TransportOptions::peer(&[], &[&endpoint]) };
+        let client = TransportOptions {
+            mode: Mode::Client,
+            ..TransportOptions::peer(&[], &[&endpoint])
+        };
         (client.clone(), client)
     } else {
-        (TransportOptions::peer(&[&endpoint], &[]), TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint]))
+        (
+            TransportOptions::peer(&[&endpoint], &[]),
+            TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint]),
+        )
     };
     let sender = open_session(&publisher_options).await?;
     let receiver = open_session(&subscriber_options).await?;
@@ -215,7 +266,12 @@ async fn zenoh_row(transport: &'static str, size: usize, args: &TransportBenchAr
         .await
         .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
     let connected = Instant::now();
-    while !publisher.matching_status().await.map(|s| s.matching()).unwrap_or(false) {
+    while !publisher
+        .matching_status()
+        .await
+        .map(|s| s.matching())
+        .unwrap_or(false)
+    {
         if connected.elapsed() > Duration::from_secs(10) {
             anyhow::bail!("{transport}: the subscriber never matched");
         }
@@ -225,9 +281,13 @@ async fn zenoh_row(transport: &'static str, size: usize, args: &TransportBenchAr
     for i in 0..args.samples + 10 {
         let mut payload = vec![0u8; size];
         stamp(&mut payload, origin, i as u8);
-        publisher.put(payload).await.map_err(|e| anyhow::anyhow!("put: {e}"))?;
-        let latency = tokio::task::block_in_place(|| from_receiver.recv_timeout(Duration::from_secs(5)))
-            .with_context(|| format!("{transport}: message lost"))?;
+        publisher
+            .put(payload)
+            .await
+            .map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        let latency =
+            tokio::task::block_in_place(|| from_receiver.recv_timeout(Duration::from_secs(5)))
+                .with_context(|| format!("{transport}: message lost"))?;
         if i >= 10 {
             latencies.push(latency);
         }
@@ -237,14 +297,19 @@ async fn zenoh_row(transport: &'static str, size: usize, args: &TransportBenchAr
     while started.elapsed().as_secs_f64() < args.throughput_s {
         let mut payload = vec![0u8; size];
         stamp(&mut payload, origin, sent as u8);
-        publisher.put(payload).await.map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        publisher
+            .put(payload)
+            .await
+            .map_err(|e| anyhow::anyhow!("put: {e}"))?;
         sent += 1;
     }
     // Count what arrived, waiting for the tail.
     let mut received = 0u64;
     let deadline = Instant::now() + Duration::from_secs(5);
     while received < sent && Instant::now() < deadline {
-        if tokio::task::block_in_place(|| from_receiver.recv_timeout(Duration::from_millis(200))).is_ok() {
+        if tokio::task::block_in_place(|| from_receiver.recv_timeout(Duration::from_millis(200)))
+            .is_ok()
+        {
             received += 1;
         }
     }

@@ -36,7 +36,8 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
     if !(args.interval_s > 0.0 && args.window_s > 0.0) {
         anyhow::bail!("--interval-s and --window-s must be positive");
     }
-    let mut streams = RawSubscriber::declare(&ctx.session, &keys::everything(), 4096, &ctx.metrics).await?;
+    let mut streams =
+        RawSubscriber::declare(&ctx.session, &keys::everything(), 4096, &ctx.metrics).await?;
     let liveliness = ctx
         .session
         .liveliness()
@@ -44,7 +45,10 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
         .history(true)
         .await
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
-    let mut monitor = Monitor::new(MonitorConfig { window_s: args.window_s, stale_after_s: args.window_s });
+    let mut monitor = Monitor::new(MonitorConfig {
+        window_s: args.window_s,
+        stale_after_s: args.window_s,
+    });
     let mut alive = BTreeSet::new();
     let started = Instant::now();
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(args.interval_s));

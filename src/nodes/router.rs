@@ -22,10 +22,15 @@ pub async fn run(mut args: RouterArgs) -> anyhow::Result<()> {
     let metrics = Metrics::new("router", "base");
     let (addr, serving) = metrics::serve(metrics, &args.metrics_addr).await?;
     let metrics_task = tokio::spawn(serving);
-    let session = open_session(&args.transport).await.context("starting the router")?;
+    let session = open_session(&args.transport)
+        .await
+        .context("starting the router")?;
     tracing::info!(listen = ?args.transport.listen, metrics = %addr, zid = %session.zid(), "router up");
     shutdown.wait().await;
-    session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     metrics_task.abort();
     Ok(())
 }

@@ -53,14 +53,17 @@ impl SimArgs {
     fn sim_config(&self) -> anyhow::Result<SimConfig> {
         let mut config = match &self.config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
                 toml::from_str(&text).with_context(|| format!("{}", path.display()))?
             }
             None => SimConfig::default(),
         };
         if let Some(path) = &self.world {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            config.world = WorldConfig::from_toml(&text).with_context(|| format!("{}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            config.world =
+                WorldConfig::from_toml(&text).with_context(|| format!("{}", path.display()))?;
         }
         if let Some(seed) = self.seed {
             config.seed = seed;
@@ -95,24 +98,49 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     let mut sim = Simulator::new(config.clone(), std::slice::from_ref(&robot), epoch)?;
     let metrics = &ctx.metrics;
     let rays: Family<StreamLabel, Counter> = Family::default();
-    metrics.register("lidarfleet_sim_rays", "Rays cast, per sensor stream", rays.clone());
+    metrics.register(
+        "lidarfleet_sim_rays",
+        "Rays cast, per sensor stream",
+        rays.clone(),
+    );
     let clouds = match (sim.cloud_renderer(), &config.lidar3d) {
         (Some(renderer), Some(lidar)) => {
             let topic = topics::cloud(&robot, &lidar.name);
-            let cloud_rays = rays.get_or_create(&StreamLabel { stream: topic.key().to_string() }).clone();
+            let cloud_rays = rays
+                .get_or_create(&StreamLabel {
+                    stream: topic.key().to_string(),
+                })
+                .clone();
             let key = topic.key().to_string();
-            Some((spawn_cloud_thread(&ctx, &robot, renderer, topic, cloud_rays).await?, key))
+            Some((
+                spawn_cloud_thread(&ctx, &robot, renderer, topic, cloud_rays).await?,
+                key,
+            ))
         }
         _ => None,
     };
     let ports = Ports {
-        scan: Publisher::declare(&ctx.session, &topics::scan(&robot, config.lidar2d.as_ref().map_or("front", |c| &c.name)), metrics).await?,
+        scan: Publisher::declare(
+            &ctx.session,
+            &topics::scan(&robot, config.lidar2d.as_ref().map_or("front", |c| &c.name)),
+            metrics,
+        )
+        .await?,
         imu: Publisher::declare(&ctx.session, &topics::imu(&robot), metrics).await?,
         odometry: Publisher::declare(&ctx.session, &topics::odometry(&robot), metrics).await?,
-        detections: Publisher::declare(&ctx.session, &topics::camera_detections(&robot, config.camera.as_ref().map_or("front", |c| &c.name)), metrics).await?,
+        detections: Publisher::declare(
+            &ctx.session,
+            &topics::camera_detections(&robot, config.camera.as_ref().map_or("front", |c| &c.name)),
+            metrics,
+        )
+        .await?,
         truth: Publisher::declare(&ctx.session, &topics::ground_truth(&robot), metrics).await?,
     };
-    let scan_rays = rays.get_or_create(&StreamLabel { stream: ports.scan.key().to_string() }).clone();
+    let scan_rays = rays
+        .get_or_create(&StreamLabel {
+            stream: ports.scan.key().to_string(),
+        })
+        .clone();
     tracing::info!(%robot, "simulating; world {}", args.world.as_ref().map_or("built-in office".into(), |p| p.display().to_string()));
 
     // Wake at each physics step's wall-clock time, so that a measurement leaves as soon as the
@@ -125,8 +153,17 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
         let target = now_ns().saturating_sub(epoch);
         if target > sim.time_ns() + MAX_LAG.as_nanos() as u64 {
             let skipped = sim.skip(target - step.as_nanos() as u64);
-            metrics.drops.get_or_create(&ReasonLabel { stream: "sim".into(), reason: "behind_real_time".into() }).inc_by(skipped);
-            tracing::warn!(skipped, "simulation fell behind real time; skipped measurements");
+            metrics
+                .drops
+                .get_or_create(&ReasonLabel {
+                    stream: "sim".into(),
+                    reason: "behind_real_time".into(),
+                })
+                .inc_by(skipped);
+            tracing::warn!(
+                skipped,
+                "simulation fell behind real time; skipped measurements"
+            );
         }
         for event in sim.advance(target) {
             match event {
@@ -168,33 +205,35 @@ async fn spawn_cloud_thread(
     let metrics = ctx.metrics.clone();
     let runtime = tokio::runtime::Handle::current();
     let (sender, receiver) = sync_channel::<CloudDue>(1);
-    std::thread::Builder::new().name("cloud".into()).spawn(move || {
-        let _node = shm_node;
-        while let Ok(due) = receiver.recv() {
-            let started = Instant::now();
-            let remote = runtime.block_on(zenoh.has_subscribers());
-            let mut message = None;
-            let fill = |cloud: &mut ShmCloud| {
-                renderer.render(&due, |p| {
-                    // The capacity holds any configured sensor (validated), so a push cannot fail.
-                    let _ = cloud.push(ShmPoint::from(&p));
-                });
-                if remote {
-                    message = cloud.to_message();
+    std::thread::Builder::new()
+        .name("cloud".into())
+        .spawn(move || {
+            let _node = shm_node;
+            while let Ok(due) = receiver.recv() {
+                let started = Instant::now();
+                let remote = runtime.block_on(zenoh.has_subscribers());
+                let mut message = None;
+                let fill = |cloud: &mut ShmCloud| {
+                    renderer.render(&due, |p| {
+                        // The capacity holds any configured sensor (validated), so a push cannot fail.
+                        let _ = cloud.push(ShmPoint::from(&p));
+                    });
+                    if remote {
+                        message = cloud.to_message();
+                    }
+                };
+                if let Err(e) = shm.publish(&due.header, Frame::Sensor, fill) {
+                    tracing::warn!("shared-memory cloud not published: {e}");
+                    metrics.count_drop(topic.key(), "shm_error");
                 }
-            };
-            if let Err(e) = shm.publish(&due.header, Frame::Sensor, fill) {
-                tracing::warn!("shared-memory cloud not published: {e}");
-                metrics.count_drop(topic.key(), "shm_error");
-            }
-            if let Some(message) = message {
-                if let Err(e) = runtime.block_on(zenoh.put(&message)) {
-                    tracing::warn!("cloud not published over Zenoh: {e}");
+                if let Some(message) = message {
+                    if let Err(e) = runtime.block_on(zenoh.put(&message)) {
+                        tracing::warn!("cloud not published over Zenoh: {e}");
+                    }
                 }
+                rays.inc_by(renderer.rays_per_frame() as u64);
+                metrics.observe_stage("sim_cloud", started);
             }
-            rays.inc_by(renderer.rays_per_frame() as u64);
-            metrics.observe_stage("sim_cloud", started);
-        }
-    })?;
+        })?;
     Ok(sender)
 }

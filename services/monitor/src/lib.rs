@@ -17,7 +17,10 @@ pub struct MonitorConfig {
 
 impl Default for MonitorConfig {
     fn default() -> Self {
-        Self { window_s: 2.0, stale_after_s: 2.0 }
+        Self {
+            window_s: 2.0,
+            stale_after_s: 2.0,
+        }
     }
 }
 
@@ -58,13 +61,20 @@ pub struct Monitor {
 
 impl Monitor {
     pub fn new(config: MonitorConfig) -> Self {
-        Self { config, streams: BTreeMap::new() }
+        Self {
+            config,
+            streams: BTreeMap::new(),
+        }
     }
 
     fn stream(&mut self, key: &str, now_s: f64) -> &mut StreamStats {
         self.streams
             .entry(key.to_string())
-            .or_insert_with(|| StreamStats { first_seen_s: now_s, last_seen_s: now_s, ..StreamStats::default() })
+            .or_insert_with(|| StreamStats {
+                first_seen_s: now_s,
+                last_seen_s: now_s,
+                ..StreamStats::default()
+            })
     }
 
     /// One message arrived on `key` at `now_s`, `latency_s` after it was acquired.
@@ -90,11 +100,16 @@ impl Monitor {
     pub fn report(&mut self, now_s: f64) -> Vec<StreamReport> {
         let window = self.config.window_s;
         let forget_after = self.config.stale_after_s * 10.0;
-        self.streams.retain(|_, s| now_s - s.last_seen_s < forget_after);
+        self.streams
+            .retain(|_, s| now_s - s.last_seen_s < forget_after);
         self.streams
             .iter_mut()
             .map(|(key, stats)| {
-                while stats.arrivals.front().is_some_and(|(t, _)| now_s - t > window) {
+                while stats
+                    .arrivals
+                    .front()
+                    .is_some_and(|(t, _)| now_s - t > window)
+                {
                     stats.arrivals.pop_front();
                 }
                 let span = window.min(now_s - stats.first_seen_s).max(1e-3);
@@ -102,7 +117,11 @@ impl Monitor {
                 latencies.sort_by(f64::total_cmp);
                 StreamReport {
                     stream: key.clone(),
-                    rate_hz: if now_s - stats.last_seen_s > self.config.stale_after_s { 0.0 } else { latencies.len() as f64 / span },
+                    rate_hz: if now_s - stats.last_seen_s > self.config.stale_after_s {
+                        0.0
+                    } else {
+                        latencies.len() as f64 / span
+                    },
                     p50_ms: percentile(&latencies, 0.50) * 1e3,
                     p95_ms: percentile(&latencies, 0.95) * 1e3,
                     p99_ms: percentile(&latencies, 0.99) * 1e3,
@@ -126,7 +145,12 @@ pub fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 /// The report as an aligned text table.
 pub fn format_table(reports: &[StreamReport]) -> String {
-    let width = reports.iter().map(|r| r.stream.len()).max().unwrap_or(6).max(6);
+    let width = reports
+        .iter()
+        .map(|r| r.stream.len())
+        .max()
+        .unwrap_or(6)
+        .max(6);
     let mut text = format!(
         "{:<width$}  {:>8}  {:>8}  {:>8}  {:>8}  {:>9}  {:>6}  {:>6}\n",
         "stream", "rate_hz", "p50_ms", "p95_ms", "p99_ms", "received", "lost", "errors"
@@ -146,7 +170,10 @@ mod tests {
 
     #[test]
     fn rate_and_percentiles_of_a_steady_stream() {
-        let mut monitor = Monitor::new(MonitorConfig { window_s: 2.0, stale_after_s: 1.0 });
+        let mut monitor = Monitor::new(MonitorConfig {
+            window_s: 2.0,
+            stale_after_s: 1.0,
+        });
         // 40 Hz for 3 s, latency 1 ms except every tenth message at 10 ms.
         for i in 0..120u64 {
             let latency = if i % 10 == 9 { 0.010 } else { 0.001 };
@@ -171,7 +198,10 @@ mod tests {
 
     #[test]
     fn a_silent_stream_reads_zero_and_is_forgotten() {
-        let mut monitor = Monitor::new(MonitorConfig { window_s: 1.0, stale_after_s: 1.0 });
+        let mut monitor = Monitor::new(MonitorConfig {
+            window_s: 1.0,
+            stale_after_s: 1.0,
+        });
         monitor.record("k", 0.0, 0.0, 0);
         monitor.record_error("k", 0.1);
         assert_eq!(monitor.report(1.5)[0].rate_hz, 0.0);

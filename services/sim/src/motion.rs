@@ -17,7 +17,13 @@ pub struct DriveLimits {
 
 impl Default for DriveLimits {
     fn default() -> Self {
-        Self { max_linear_mps: 1.0, max_angular_radps: 1.2, max_linear_accel_mps2: 0.8, max_angular_accel_radps2: 3.0, waypoint_tolerance_m: 0.3 }
+        Self {
+            max_linear_mps: 1.0,
+            max_angular_radps: 1.2,
+            max_linear_accel_mps2: 0.8,
+            max_angular_accel_radps2: 3.0,
+            waypoint_tolerance_m: 0.3,
+        }
     }
 }
 
@@ -47,7 +53,11 @@ impl RouteFollower {
         let there = waypoints[next];
         let yaw = (there[1] - here[1]).atan2(there[0] - here[0]);
         Self {
-            pose: Pose2 { x_m: here[0], y_m: here[1], yaw_rad: yaw },
+            pose: Pose2 {
+                x_m: here[0],
+                y_m: here[1],
+                yaw_rad: yaw,
+            },
             linear_mps: 0.0,
             angular_radps: 0.0,
             forward_accel_mps2: 0.0,
@@ -70,9 +80,14 @@ impl RouteFollower {
         // Turn on the spot when facing away, slow down in curves.
         let wanted_linear = l.max_linear_mps * heading_error.cos().max(0.0).powi(4);
         let previous = self.linear_mps;
-        self.linear_mps += (wanted_linear - self.linear_mps).clamp(-l.max_linear_accel_mps2 * dt_s, l.max_linear_accel_mps2 * dt_s);
-        self.angular_radps +=
-            (wanted_angular - self.angular_radps).clamp(-l.max_angular_accel_radps2 * dt_s, l.max_angular_accel_radps2 * dt_s);
+        self.linear_mps += (wanted_linear - self.linear_mps).clamp(
+            -l.max_linear_accel_mps2 * dt_s,
+            l.max_linear_accel_mps2 * dt_s,
+        );
+        self.angular_radps += (wanted_angular - self.angular_radps).clamp(
+            -l.max_angular_accel_radps2 * dt_s,
+            l.max_angular_accel_radps2 * dt_s,
+        );
         self.forward_accel_mps2 = (self.linear_mps - previous) / dt_s;
         integrate(&mut self.pose, self.linear_mps, self.angular_radps, dt_s);
     }
@@ -113,7 +128,11 @@ mod tests {
 
     #[test]
     fn integration_of_a_full_circle_returns_home() {
-        let mut pose = Pose2 { x_m: 1.0, y_m: 2.0, yaw_rad: 0.3 };
+        let mut pose = Pose2 {
+            x_m: 1.0,
+            y_m: 2.0,
+            yaw_rad: 0.3,
+        };
         for _ in 0..1000 {
             integrate(&mut pose, 0.5, std::f64::consts::TAU / 10.0, 0.01);
         }

@@ -5,7 +5,7 @@
 //! by sphere tracing on its Euclidean distance field (big steps through open space) and exact
 //! cell-by-cell traversal (Amanatides and Woo 1987) near walls.
 
-use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
+use lidarfleet_formats::rosmap::{cell_index, Cell, OccupancyMap};
 use nalgebra::{Point3, Vector3};
 
 /// Smallest `t` counted as a hit, so a ray never hits the surface it starts on.
@@ -47,7 +47,11 @@ impl SolidBox {
     /// Slab test: the ray's parameter interval inside the box, if any.
     fn slab(&self, ray: &Ray) -> Option<(f64, f64)> {
         let (o, d) = self.local_ray(ray);
-        let h = [self.half_extents.x, self.half_extents.y, self.half_extents.z];
+        let h = [
+            self.half_extents.x,
+            self.half_extents.y,
+            self.half_extents.z,
+        ];
         let (mut t_near, mut t_far) = (f64::NEG_INFINITY, f64::INFINITY);
         for axis in 0..3 {
             if d[axis].abs() < 1e-12 {
@@ -167,14 +171,20 @@ impl WallGrid {
     }
 
     pub fn is_wall(&self, x_m: f64, y_m: f64) -> bool {
-        self.cell(x_m, y_m).is_some_and(|(i, j)| self.occupied[j * self.width + i])
+        self.cell(x_m, y_m)
+            .is_some_and(|(i, j)| self.occupied[j * self.width + i])
     }
 
     fn cell(&self, x_m: f64, y_m: f64) -> Option<(usize, usize)> {
-        let i = ((x_m - self.origin_x_m) / self.resolution_m).floor();
-        let j = ((y_m - self.origin_y_m) / self.resolution_m).floor();
-        (i >= 0.0 && j >= 0.0 && (i as usize) < self.width && (j as usize) < self.height)
-            .then(|| (i as usize, j as usize))
+        cell_index(
+            self.origin_x_m,
+            self.origin_y_m,
+            self.resolution_m,
+            self.width,
+            self.height,
+            x_m,
+            y_m,
+        )
     }
 
     /// The first wall the ray's horizontal track enters before `t_max`.
@@ -185,7 +195,10 @@ impl WallGrid {
             return None;
         }
         let (x0, y0) = (self.origin_x_m, self.origin_y_m);
-        let (x1, y1) = (x0 + self.width as f64 * self.resolution_m, y0 + self.height as f64 * self.resolution_m);
+        let (x1, y1) = (
+            x0 + self.width as f64 * self.resolution_m,
+            y0 + self.height as f64 * self.resolution_m,
+        );
         // Clip to the grid's bounds: outside it there are no walls.
         let (mut t, mut t_end) = (0.0f64, t_max);
         for (o, d, lo, hi) in [(ray.origin.x, dx, x0, x1), (ray.origin.y, dy, y0, y1)] {
@@ -205,7 +218,7 @@ impl WallGrid {
         let clearance_margin = res * std::f64::consts::SQRT_2;
         while t < t_end {
             let (x, y) = (ray.origin.x + t * dx, ray.origin.y + t * dy);
-            let Some((i, j)) = self.cell(x, y) else { return None };
+            let (i, j) = self.cell(x, y)?;
             let index = j * self.width + i;
             if self.occupied[index] {
                 return Some(t);
@@ -219,8 +232,20 @@ impl WallGrid {
             // Exact step to the cell's far boundary.
             let cell_x = x0 + i as f64 * res;
             let cell_y = y0 + j as f64 * res;
-            let tx = if dx > 0.0 { (cell_x + res - ray.origin.x) / dx } else if dx < 0.0 { (cell_x - ray.origin.x) / dx } else { f64::INFINITY };
-            let ty = if dy > 0.0 { (cell_y + res - ray.origin.y) / dy } else if dy < 0.0 { (cell_y - ray.origin.y) / dy } else { f64::INFINITY };
+            let tx = if dx > 0.0 {
+                (cell_x + res - ray.origin.x) / dx
+            } else if dx < 0.0 {
+                (cell_x - ray.origin.x) / dx
+            } else {
+                f64::INFINITY
+            };
+            let ty = if dy > 0.0 {
+                (cell_y + res - ray.origin.y) / dy
+            } else if dy < 0.0 {
+                (cell_y - ray.origin.y) / dy
+            } else {
+                f64::INFINITY
+            };
             t = tx.min(ty).max(t) + step_epsilon;
         }
         None
@@ -231,7 +256,10 @@ impl WallGrid {
 /// cell, the distance to the nearest `true` cell (`f64::INFINITY`-like large value if none).
 pub fn distance_field(occupied: &[bool], width: usize, height: usize) -> Vec<f64> {
     const FAR: f64 = 1e12;
-    let mut squared: Vec<f64> = occupied.iter().map(|o| if *o { 0.0 } else { FAR }).collect();
+    let mut squared: Vec<f64> = occupied
+        .iter()
+        .map(|o| if *o { 0.0 } else { FAR })
+        .collect();
     let longest = width.max(height);
     let mut line = vec![0.0; longest];
     let mut out = vec![0.0; longest];
@@ -294,25 +322,41 @@ mod tests {
     use super::*;
 
     fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
-        Ray { origin: Point3::from(o), direction: Vector3::from(d).normalize() }
+        Ray {
+            origin: Point3::from(o),
+            direction: Vector3::from(d).normalize(),
+        }
     }
 
     #[test]
     fn box_entry_and_exit() {
-        let b = SolidBox { center: Point3::new(5.0, 0.0, 0.5), half_extents: Vector3::new(1.0, 1.0, 0.5), yaw_rad: 0.0 };
+        let b = SolidBox {
+            center: Point3::new(5.0, 0.0, 0.5),
+            half_extents: Vector3::new(1.0, 1.0, 0.5),
+            yaw_rad: 0.0,
+        };
         let r = ray([0.0, 0.0, 0.5], [1.0, 0.0, 0.0]);
         assert!((b.hit(&r).unwrap() - 4.0).abs() < 1e-9);
         let inside = ray([5.0, 0.0, 0.5], [1.0, 0.0, 0.0]);
         assert!(b.hit(&inside).is_none());
         assert!((b.exit(&inside).unwrap() - 1.0).abs() < 1e-9);
         // Turned 45 degrees: the corner points at the ray, sqrt(2) from the centre.
-        let turned = SolidBox { yaw_rad: std::f64::consts::FRAC_PI_4, ..b };
+        let turned = SolidBox {
+            yaw_rad: std::f64::consts::FRAC_PI_4,
+            ..b
+        };
         assert!((turned.hit(&r).unwrap() - (5.0 - 2f64.sqrt())).abs() < 1e-9);
     }
 
     #[test]
     fn cylinder_side_and_cap() {
-        let c = Cylinder { x_m: 3.0, y_m: 0.0, radius_m: 0.5, z_min_m: 0.0, z_max_m: 1.0 };
+        let c = Cylinder {
+            x_m: 3.0,
+            y_m: 0.0,
+            radius_m: 0.5,
+            z_min_m: 0.0,
+            z_max_m: 1.0,
+        };
         assert!((c.hit(&ray([0.0, 0.0, 0.5], [1.0, 0.0, 0.0])).unwrap() - 2.5).abs() < 1e-9);
         assert!((c.hit(&ray([3.0, 0.0, 2.0], [0.0, 0.0, -1.0])).unwrap() - 1.0).abs() < 1e-9);
         assert!(c.hit(&ray([0.0, 0.0, 1.5], [1.0, 0.0, 0.0])).is_none());
@@ -327,7 +371,10 @@ mod tests {
             for i in 0..w {
                 let brute = (0..w * h)
                     .filter(|k| occupied[*k])
-                    .map(|k| (((k % w) as f64 - i as f64).powi(2) + ((k / w) as f64 - j as f64).powi(2)).sqrt())
+                    .map(|k| {
+                        (((k % w) as f64 - i as f64).powi(2) + ((k / w) as f64 - j as f64).powi(2))
+                            .sqrt()
+                    })
                     .fold(f64::INFINITY, f64::min);
                 assert!((field[j * w + i] - brute).abs() < 1e-9, "cell {i},{j}");
             }
@@ -349,12 +396,22 @@ mod tests {
             let r = ray([0.3, -0.2, 1.0], [angle.cos(), angle.sin(), 0.0]);
             let t = grid.march(&r, 100.0).expect("a wall");
             // Inner faces at +-9.95 m.
-            let expected = [(9.95 - 0.3) / angle.cos(), (-9.95 - 0.3) / angle.cos(), (9.95 + 0.2) / angle.sin(), (-9.95 + 0.2) / angle.sin()]
-                .into_iter()
-                .filter(|t| *t > 0.0)
-                .fold(f64::INFINITY, f64::min);
-            assert!((t - expected).abs() < 1e-5, "angle {step}: {t} vs {expected}");
+            let expected = [
+                (9.95 - 0.3) / angle.cos(),
+                (-9.95 - 0.3) / angle.cos(),
+                (9.95 + 0.2) / angle.sin(),
+                (-9.95 + 0.2) / angle.sin(),
+            ]
+            .into_iter()
+            .filter(|t| *t > 0.0)
+            .fold(f64::INFINITY, f64::min);
+            assert!(
+                (t - expected).abs() < 1e-5,
+                "angle {step}: {t} vs {expected}"
+            );
         }
-        assert!(grid.march(&ray([0.0, 0.0, 1.0], [1.0, 0.0, 0.0]), 5.0).is_none());
+        assert!(grid
+            .march(&ray([0.0, 0.0, 1.0], [1.0, 0.0, 0.0]), 5.0)
+            .is_none());
     }
 }

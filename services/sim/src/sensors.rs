@@ -1,9 +1,7 @@
 //! Sensor models with the geometry and noise of real sensors.
 
 use lidarfleet_proto::localisation::Pose2;
-use lidarfleet_proto::sensors::{
-    CameraIntrinsics, Detection, ImageBox, Point, PointLabel, Pose3,
-};
+use lidarfleet_proto::sensors::{CameraIntrinsics, Detection, ImageBox, Point, PointLabel, Pose3};
 use nalgebra::{Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
@@ -32,13 +30,18 @@ pub struct Mount {
 impl Mount {
     /// Sensor-to-base rotation.
     pub fn rotation(&self) -> Rotation3<f64> {
-        Rotation3::from_euler_angles(self.roll_deg.to_radians(), self.pitch_down_deg.to_radians(), self.yaw_deg.to_radians())
+        Rotation3::from_euler_angles(
+            self.roll_deg.to_radians(),
+            self.pitch_down_deg.to_radians(),
+            self.yaw_deg.to_radians(),
+        )
     }
 
     /// The sensor's origin and sensor-to-world rotation for a robot at `pose`.
     pub fn in_world(&self, pose: &Pose2) -> (Point3<f64>, Rotation3<f64>) {
         let robot = Rotation3::from_euler_angles(0.0, 0.0, pose.yaw_rad);
-        let origin = Point3::new(pose.x_m, pose.y_m, 0.0) + robot * Vector3::new(self.x_m, self.y_m, self.z_m);
+        let origin = Point3::new(pose.x_m, pose.y_m, 0.0)
+            + robot * Vector3::new(self.x_m, self.y_m, self.z_m);
         (origin, robot * self.rotation())
     }
 }
@@ -52,7 +55,10 @@ fn positive(field: &'static str, value: f64) -> Result<(), SimError> {
     if value > 0.0 && value.is_finite() {
         Ok(())
     } else {
-        Err(SimError::Config { field, reason: format!("{value} must be positive") })
+        Err(SimError::Config {
+            field,
+            reason: format!("{value} must be positive"),
+        })
     }
 }
 
@@ -60,7 +66,10 @@ fn non_negative(field: &'static str, value: f64) -> Result<(), SimError> {
     if value >= 0.0 && value.is_finite() {
         Ok(())
     } else {
-        Err(SimError::Config { field, reason: format!("{value} must be zero or positive") })
+        Err(SimError::Config {
+            field,
+            reason: format!("{value} must be zero or positive"),
+        })
     }
 }
 
@@ -68,7 +77,10 @@ fn probability(field: &'static str, value: f64) -> Result<(), SimError> {
     if (0.0..=1.0).contains(&value) {
         Ok(())
     } else {
-        Err(SimError::Config { field, reason: format!("{value} is not a probability") })
+        Err(SimError::Config {
+            field,
+            reason: format!("{value} is not a probability"),
+        })
     }
 }
 
@@ -104,7 +116,14 @@ impl Default for Lidar2dConfig {
             range_sigma_m: 0.03,
             artefact_probability: 0.0005,
             dropout_probability: 0.001,
-            mount: Mount { x_m: 0.25, y_m: 0.0, z_m: 0.38, roll_deg: 0.0, pitch_down_deg: 25.0, yaw_deg: 0.0 },
+            mount: Mount {
+                x_m: 0.25,
+                y_m: 0.0,
+                z_m: 0.38,
+                roll_deg: 0.0,
+                pitch_down_deg: 25.0,
+                yaw_deg: 0.0,
+            },
         }
     }
 }
@@ -112,7 +131,10 @@ impl Default for Lidar2dConfig {
 impl Lidar2dConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         if !(2..=lidarfleet_proto::sensors::MAX_SCAN_BEAMS).contains(&self.beams) {
-            return Err(SimError::Config { field: "lidar2d.beams", reason: format!("{} is not in 2..=16384", self.beams) });
+            return Err(SimError::Config {
+                field: "lidar2d.beams",
+                reason: format!("{} is not in 2..=16384", self.beams),
+            });
         }
         positive("lidar2d.field_of_view_deg", self.field_of_view_deg)?;
         positive("lidar2d.rate_hz", self.rate_hz)?;
@@ -132,7 +154,13 @@ impl Lidar2dConfig {
     }
 
     /// One sweep: a range per beam (`+inf` for no return) and an intensity per beam.
-    pub fn scan(&self, scene: &Scene<'_>, pose: &Pose2, robot: usize, rng: &mut impl Rng) -> (Vec<f32>, Vec<f32>) {
+    pub fn scan(
+        &self,
+        scene: &Scene<'_>,
+        pose: &Pose2,
+        robot: usize,
+        rng: &mut impl Rng,
+    ) -> (Vec<f32>, Vec<f32>) {
         let (origin, rotation) = self.mount.in_world(pose);
         let noise = normal(self.range_sigma_m);
         let (angle_min, increment) = (self.angle_min_rad(), self.angle_increment_rad());
@@ -193,7 +221,14 @@ impl Default for Lidar3dConfig {
             range_min_m: 0.1,
             range_max_m: 100.0,
             range_sigma_m: 0.03,
-            mount: Mount { x_m: 0.0, y_m: 0.0, z_m: 0.5, roll_deg: 0.0, pitch_down_deg: 0.0, yaw_deg: 0.0 },
+            mount: Mount {
+                x_m: 0.0,
+                y_m: 0.0,
+                z_m: 0.5,
+                roll_deg: 0.0,
+                pitch_down_deg: 0.0,
+                yaw_deg: 0.0,
+            },
         }
     }
 }
@@ -201,7 +236,10 @@ impl Default for Lidar3dConfig {
 impl Lidar3dConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         if self.elevations_deg.is_empty() || self.elevations_deg.len() > 128 {
-            return Err(SimError::Config { field: "lidar3d.elevations_deg", reason: "needs 1 to 128 lasers".into() });
+            return Err(SimError::Config {
+                field: "lidar3d.elevations_deg",
+                reason: "needs 1 to 128 lasers".into(),
+            });
         }
         positive("lidar3d.azimuth_step_deg", self.azimuth_step_deg)?;
         positive("lidar3d.rate_hz", self.rate_hz)?;
@@ -211,7 +249,10 @@ impl Lidar3dConfig {
         if self.rays_per_frame() > lidarfleet_proto::shm::CLOUD_CAPACITY {
             return Err(SimError::Config {
                 field: "lidar3d.azimuth_step_deg",
-                reason: format!("{} rays per frame exceed the cloud capacity", self.rays_per_frame()),
+                reason: format!(
+                    "{} rays per frame exceed the cloud capacity",
+                    self.rays_per_frame()
+                ),
             });
         }
         Ok(())
@@ -226,16 +267,34 @@ impl Lidar3dConfig {
     }
 
     /// One revolution; every return goes to `sink` as a point in the sensor frame.
-    pub fn scan_into(&self, scene: &Scene<'_>, pose: &Pose2, robot: usize, rng: &mut impl Rng, mut sink: impl FnMut(Point)) {
+    pub fn scan_into(
+        &self,
+        scene: &Scene<'_>,
+        pose: &Pose2,
+        robot: usize,
+        rng: &mut impl Rng,
+        mut sink: impl FnMut(Point),
+    ) {
         let (origin, rotation) = self.mount.in_world(pose);
         let noise = normal(self.range_sigma_m);
-        let lasers: Vec<(f64, f64)> = self.elevations_deg.iter().map(|e| e.to_radians().sin_cos()).collect();
+        let lasers: Vec<(f64, f64)> = self
+            .elevations_deg
+            .iter()
+            .map(|e| e.to_radians().sin_cos())
+            .collect();
         for column in 0..self.columns() {
-            let (sin_az, cos_az) = (column as f64 * self.azimuth_step_deg).to_radians().sin_cos();
+            let (sin_az, cos_az) = (column as f64 * self.azimuth_step_deg)
+                .to_radians()
+                .sin_cos();
             for (ring, (sin_el, cos_el)) in lasers.iter().enumerate() {
                 let local = Vector3::new(cos_el * cos_az, cos_el * sin_az, *sin_el);
-                let ray = Ray { origin, direction: rotation * local };
-                let Some(hit) = scene.cast(&ray, self.range_max_m, Some(robot)) else { continue };
+                let ray = Ray {
+                    origin,
+                    direction: rotation * local,
+                };
+                let Some(hit) = scene.cast(&ray, self.range_max_m, Some(robot)) else {
+                    continue;
+                };
                 let range = hit.range_m + noise.sample(rng);
                 if range < self.range_min_m {
                     continue;
@@ -268,7 +327,13 @@ pub struct OdometryConfig {
 
 impl Default for OdometryConfig {
     fn default() -> Self {
-        Self { rate_hz: 50.0, linear_scale_error: 0.01, angular_scale_error: 0.02, linear_sigma_mps: 0.01, angular_sigma_radps: 0.01 }
+        Self {
+            rate_hz: 50.0,
+            linear_scale_error: 0.01,
+            angular_scale_error: 0.02,
+            linear_sigma_mps: 0.01,
+            angular_sigma_radps: 0.01,
+        }
     }
 }
 
@@ -282,8 +347,10 @@ impl OdometryConfig {
     /// The speeds the wheels report for true speeds `linear`, `angular`.
     pub fn measure(&self, linear_mps: f64, angular_radps: f64, rng: &mut impl Rng) -> (f64, f64) {
         (
-            linear_mps * (1.0 + self.linear_scale_error) + normal(self.linear_sigma_mps).sample(rng),
-            angular_radps * (1.0 + self.angular_scale_error) + normal(self.angular_sigma_radps).sample(rng),
+            linear_mps * (1.0 + self.linear_scale_error)
+                + normal(self.linear_sigma_mps).sample(rng),
+            angular_radps * (1.0 + self.angular_scale_error)
+                + normal(self.angular_sigma_radps).sample(rng),
         )
     }
 }
@@ -303,7 +370,13 @@ pub struct ImuConfig {
 
 impl Default for ImuConfig {
     fn default() -> Self {
-        Self { rate_hz: 100.0, vibration_sigma_mps2_at_1mps: 0.4, accelerometer_sigma_mps2: 0.02, gyro_sigma_radps: 0.003, gyro_bias_radps: 0.001 }
+        Self {
+            rate_hz: 100.0,
+            vibration_sigma_mps2_at_1mps: 0.4,
+            accelerometer_sigma_mps2: 0.02,
+            gyro_sigma_radps: 0.003,
+            gyro_bias_radps: 0.001,
+        }
     }
 }
 
@@ -313,14 +386,26 @@ pub const GRAVITY_MPS2: f64 = 9.80665;
 impl ImuConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         positive("imu.rate_hz", self.rate_hz)?;
-        non_negative("imu.vibration_sigma_mps2_at_1mps", self.vibration_sigma_mps2_at_1mps)?;
-        non_negative("imu.accelerometer_sigma_mps2", self.accelerometer_sigma_mps2)?;
+        non_negative(
+            "imu.vibration_sigma_mps2_at_1mps",
+            self.vibration_sigma_mps2_at_1mps,
+        )?;
+        non_negative(
+            "imu.accelerometer_sigma_mps2",
+            self.accelerometer_sigma_mps2,
+        )?;
         non_negative("imu.gyro_sigma_radps", self.gyro_sigma_radps)
     }
 
     /// Specific force and angular rate for a robot accelerating forward at `forward_mps2`,
     /// moving at `linear_mps` and turning at `angular_radps`.
-    pub fn measure(&self, forward_mps2: f64, linear_mps: f64, angular_radps: f64, rng: &mut impl Rng) -> ([f64; 3], [f64; 3]) {
+    pub fn measure(
+        &self,
+        forward_mps2: f64,
+        linear_mps: f64,
+        angular_radps: f64,
+        rng: &mut impl Rng,
+    ) -> ([f64; 3], [f64; 3]) {
         let accel = normal(self.accelerometer_sigma_mps2);
         let vibration = normal(self.vibration_sigma_mps2_at_1mps * linear_mps.abs());
         let gyro = normal(self.gyro_sigma_radps);
@@ -330,7 +415,11 @@ impl ImuConfig {
                 linear_mps * angular_radps + accel.sample(rng),
                 GRAVITY_MPS2 + vibration.sample(rng) + accel.sample(rng),
             ],
-            [gyro.sample(rng), gyro.sample(rng), angular_radps + self.gyro_bias_radps + gyro.sample(rng)],
+            [
+                gyro.sample(rng),
+                gyro.sample(rng),
+                angular_radps + self.gyro_bias_radps + gyro.sample(rng),
+            ],
         )
     }
 }
@@ -390,19 +479,32 @@ impl CameraConfig {
 
     /// Optical frame (z forward, x right, y down) to base frame.
     fn optical_to_base() -> Rotation3<f64> {
-        Rotation3::from_matrix_unchecked(Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0))
+        Rotation3::from_matrix_unchecked(Matrix3::new(
+            0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0,
+        ))
     }
 
     pub fn pose_in_base(&self) -> Pose3 {
         let q = UnitQuaternion::from_rotation_matrix(&Self::optical_to_base());
-        Pose3 { translation_m: self.position_m, rotation_xyzw: [q.i, q.j, q.k, q.w] }
+        Pose3 {
+            translation_m: self.position_m,
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+        }
     }
 
     /// Boxes around the people the camera sees from a robot at `pose`.
-    pub fn detect(&self, scene: &Scene<'_>, people: &[[crate::raycast::Cylinder; 4]], pose: &Pose2, robot: usize, rng: &mut impl Rng) -> Vec<Detection> {
+    pub fn detect(
+        &self,
+        scene: &Scene<'_>,
+        people: &[[crate::raycast::Cylinder; 4]],
+        pose: &Pose2,
+        robot: usize,
+        rng: &mut impl Rng,
+    ) -> Vec<Detection> {
         let robot_rotation = Rotation3::from_euler_angles(0.0, 0.0, pose.yaw_rad);
         let [px, py, pz] = self.position_m;
-        let camera = Point3::new(pose.x_m, pose.y_m, 0.0) + robot_rotation * Vector3::new(px, py, pz);
+        let camera =
+            Point3::new(pose.x_m, pose.y_m, 0.0) + robot_rotation * Vector3::new(px, py, pz);
         let world_to_optical = (robot_rotation * Self::optical_to_base()).inverse();
         let k = self.intrinsics();
         let jitter = normal(self.box_sigma_px);
@@ -416,18 +518,28 @@ impl CameraConfig {
                 continue;
             }
             // Occluded if the line of sight meets anything before the person.
-            let sight = Ray { origin: camera, direction: to_person / range };
+            let sight = Ray {
+                origin: camera,
+                direction: to_person / range,
+            };
             match scene.cast(&sight, range + 0.5, Some(robot)) {
                 Some(hit) if hit.surface == Surface::Person(index) => {}
                 _ => continue,
             }
             let radius = 0.3;
             let mut corners = Vec::with_capacity(8);
-            for (dx, dy) in [(-radius, -radius), (-radius, radius), (radius, -radius), (radius, radius)] {
+            for (dx, dy) in [
+                (-radius, -radius),
+                (-radius, radius),
+                (radius, -radius),
+                (radius, radius),
+            ] {
                 for z in [0.0, 1.75] {
-                    let p = world_to_optical * (Point3::new(torso.x_m + dx, torso.y_m + dy, z) - camera);
+                    let p = world_to_optical
+                        * (Point3::new(torso.x_m + dx, torso.y_m + dy, z) - camera);
                     if p.z > 0.1 {
-                        corners.push((k.fx_px * p.x / p.z + k.cx_px, k.fy_px * p.y / p.z + k.cy_px));
+                        corners
+                            .push((k.fx_px * p.x / p.z + k.cx_px, k.fy_px * p.y / p.z + k.cy_px));
                     }
                 }
             }
@@ -435,20 +547,35 @@ impl CameraConfig {
                 continue;
             }
             let (w, h) = (f64::from(k.width_px), f64::from(k.height_px));
-            let fold = |pick: fn(&(f64, f64)) -> f64, init: f64, f: fn(f64, f64) -> f64| corners.iter().map(pick).fold(init, f);
+            let fold = |pick: fn(&(f64, f64)) -> f64, init: f64, f: fn(f64, f64) -> f64| {
+                corners.iter().map(pick).fold(init, f)
+            };
             let u_min = fold(|c| c.0, f64::INFINITY, f64::min).max(0.0);
             let u_max = fold(|c| c.0, f64::NEG_INFINITY, f64::max).min(w);
             let v_min = fold(|c| c.1, f64::INFINITY, f64::min).max(0.0);
             let v_max = fold(|c| c.1, f64::NEG_INFINITY, f64::max).min(h);
-            if u_max - u_min < 4.0 || v_max - v_min < 4.0 || rng.random::<f64>() < self.miss_probability {
+            if u_max - u_min < 4.0
+                || v_max - v_min < 4.0
+                || rng.random::<f64>() < self.miss_probability
+            {
                 continue;
             }
             let mut noisy = |v: f64, limit: f64| (v + jitter.sample(rng)).clamp(0.0, limit);
-            let (u0, u1, v0, v1) = (noisy(u_min, w), noisy(u_max, w), noisy(v_min, h), noisy(v_max, h));
+            let (u0, u1, v0, v1) = (
+                noisy(u_min, w),
+                noisy(u_max, w),
+                noisy(v_min, h),
+                noisy(v_max, h),
+            );
             detections.push(Detection {
                 class: "person".into(),
                 score: rng.random_range(0.6..0.99),
-                image_box: ImageBox { u_min_px: u0.min(u1), v_min_px: v0.min(v1), u_max_px: u0.max(u1), v_max_px: v0.max(v1) },
+                image_box: ImageBox {
+                    u_min_px: u0.min(u1),
+                    v_min_px: v0.min(v1),
+                    u_max_px: u0.max(u1),
+                    v_max_px: v0.max(v1),
+                },
             });
         }
         detections

@@ -68,13 +68,22 @@ impl Default for SimConfig {
 impl SimConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         if !(self.physics_hz >= 10.0 && self.physics_hz <= 10_000.0) {
-            return Err(SimError::Config { field: "physics_hz", reason: format!("{} is not in 10..=10000", self.physics_hz) });
+            return Err(SimError::Config {
+                field: "physics_hz",
+                reason: format!("{} is not in 10..=10000", self.physics_hz),
+            });
         }
         if !(self.truth_hz > 0.0 && self.truth_hz <= self.physics_hz) {
-            return Err(SimError::Config { field: "truth_hz", reason: format!("{} must be in (0, physics_hz]", self.truth_hz) });
+            return Err(SimError::Config {
+                field: "truth_hz",
+                reason: format!("{} must be in (0, physics_hz]", self.truth_hz),
+            });
         }
-        if self.body_size_m.iter().any(|s| !(*s > 0.0)) {
-            return Err(SimError::Config { field: "body_size_m", reason: format!("{:?} must be positive", self.body_size_m) });
+        if self.body_size_m.iter().any(|s| s.is_nan() || *s <= 0.0) {
+            return Err(SimError::Config {
+                field: "body_size_m",
+                reason: format!("{:?} must be positive", self.body_size_m),
+            });
         }
         self.world.validate()?;
         if let Some(c) = &self.lidar2d {
@@ -133,7 +142,11 @@ struct Schedule {
 impl Schedule {
     fn every(rate_hz: f64) -> Self {
         let period_ns = (1e9 / rate_hz).round() as u64;
-        Self { period_ns, next_ns: period_ns, seq: 0 }
+        Self {
+            period_ns,
+            next_ns: period_ns,
+            seq: 0,
+        }
     }
 }
 
@@ -176,7 +189,10 @@ impl Simulator {
     pub fn new(config: SimConfig, robots: &[RobotId], epoch_ns: u64) -> Result<Self, SimError> {
         config.validate()?;
         if robots.is_empty() {
-            return Err(SimError::Config { field: "robots", reason: "at least one robot is needed".into() });
+            return Err(SimError::Config {
+                field: "robots",
+                reason: "at least one robot is needed".into(),
+            });
         }
         let world = Arc::new(World::from_config(&config.world)?);
         let robots = robots
@@ -204,7 +220,11 @@ impl Simulator {
                 }
                 SimRobot {
                     id: id.clone(),
-                    odometry_pose: Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 },
+                    odometry_pose: Pose2 {
+                        x_m: 0.0,
+                        y_m: 0.0,
+                        yaw_rad: 0.0,
+                    },
                     motion,
                     measured_linear_mps: 0.0,
                     measured_angular_radps: 0.0,
@@ -213,7 +233,15 @@ impl Simulator {
             })
             .collect();
         let step_ns = (1e9 / config.physics_hz).round() as u64;
-        Ok(Self { config, world, robots, time_ns: 0, epoch_ns, step_ns, steps: 0 })
+        Ok(Self {
+            config,
+            world,
+            robots,
+            time_ns: 0,
+            epoch_ns,
+            step_ns,
+            steps: 0,
+        })
     }
 
     pub fn world(&self) -> &World {
@@ -250,11 +278,14 @@ impl Simulator {
             .enumerate()
             .map(|(i, r)| {
                 let p = r.motion.pose;
-                (i, SolidBox {
-                    center: Point3::new(p.x_m, p.y_m, height / 2.0),
-                    half_extents: Vector3::new(length / 2.0, width / 2.0, height / 2.0),
-                    yaw_rad: p.yaw_rad,
-                })
+                (
+                    i,
+                    SolidBox {
+                        center: Point3::new(p.x_m, p.y_m, height / 2.0),
+                        half_extents: Vector3::new(length / 2.0, width / 2.0, height / 2.0),
+                        yaw_rad: p.yaw_rad,
+                    },
+                )
             })
             .collect()
     }
@@ -270,7 +301,11 @@ impl Simulator {
                 let mut rng = self.rng(index, Sensor::OdometryStep, self.steps);
                 let robot = &mut self.robots[index];
                 robot.motion.step(dt);
-                let (v, w) = self.config.odometry.measure(robot.motion.linear_mps, robot.motion.angular_radps, &mut rng);
+                let (v, w) = self.config.odometry.measure(
+                    robot.motion.linear_mps,
+                    robot.motion.angular_radps,
+                    &mut rng,
+                );
                 robot.measured_linear_mps = v;
                 robot.measured_angular_radps = w;
                 integrate(&mut robot.odometry_pose, v, w, dt);
@@ -291,7 +326,12 @@ impl Simulator {
             let dt = self.step_ns as f64 * 1e-9;
             for robot in &mut self.robots {
                 robot.motion.step(dt);
-                integrate(&mut robot.odometry_pose, robot.motion.linear_mps, robot.motion.angular_radps, dt);
+                integrate(
+                    &mut robot.odometry_pose,
+                    robot.motion.linear_mps,
+                    robot.motion.angular_radps,
+                    dt,
+                );
                 for (_, schedule) in &mut robot.schedules {
                     while schedule.next_ns <= self.time_ns {
                         schedule.next_ns += schedule.period_ns;
@@ -336,21 +376,36 @@ impl Simulator {
         }
     }
 
-    fn measure(&self, index: usize, sensor: Sensor, seq: u64, stamp_ns: u64, time_s: f64, bodies: Vec<(usize, SolidBox)>) -> Event {
+    fn measure(
+        &self,
+        index: usize,
+        sensor: Sensor,
+        seq: u64,
+        stamp_ns: u64,
+        time_s: f64,
+        bodies: Vec<(usize, SolidBox)>,
+    ) -> Event {
         let robot = &self.robots[index];
         let id = robot.id.as_str();
         let pose = robot.motion.pose;
         let mut rng = self.rng(index, sensor, seq);
         match sensor {
             Sensor::Lidar2d => {
-                let config = self.config.lidar2d.as_ref().expect("scheduled only when configured");
+                let config = self
+                    .config
+                    .lidar2d
+                    .as_ref()
+                    .expect("scheduled only when configured");
                 let scene = self.world.scene(time_s, bodies);
                 let (ranges_m, intensities) = config.scan(&scene, &pose, index, &mut rng);
                 Event::Scan(LaserScan {
                     header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
                     angle_min_rad: config.angle_min_rad() as f32,
                     angle_increment_rad: config.angle_increment_rad() as f32,
-                    time_increment_s: (config.field_of_view_deg / 360.0 / config.rate_hz / config.beams as f64) as f32,
+                    time_increment_s: (config.field_of_view_deg
+                        / 360.0
+                        / config.rate_hz
+                        / config.beams as f64) as f32,
                     range_min_m: config.range_min_m as f32,
                     range_max_m: config.range_max_m as f32,
                     ranges_m,
@@ -358,7 +413,11 @@ impl Simulator {
                 })
             }
             Sensor::Lidar3d => {
-                let config = self.config.lidar3d.as_ref().expect("scheduled only when configured");
+                let config = self
+                    .config
+                    .lidar3d
+                    .as_ref()
+                    .expect("scheduled only when configured");
                 Event::Cloud(CloudDue {
                     robot: index,
                     header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
@@ -369,9 +428,17 @@ impl Simulator {
             }
             Sensor::Imu => {
                 let m = &robot.motion;
-                let (linear_acceleration_mps2, angular_velocity_radps) =
-                    self.config.imu.measure(m.forward_accel_mps2, m.linear_mps, m.angular_radps, &mut rng);
-                Event::Imu(Imu { header: Header::new(id, "imu", seq, stamp_ns), linear_acceleration_mps2, angular_velocity_radps })
+                let (linear_acceleration_mps2, angular_velocity_radps) = self.config.imu.measure(
+                    m.forward_accel_mps2,
+                    m.linear_mps,
+                    m.angular_radps,
+                    &mut rng,
+                );
+                Event::Imu(Imu {
+                    header: Header::new(id, "imu", seq, stamp_ns),
+                    linear_acceleration_mps2,
+                    angular_velocity_radps,
+                })
             }
             Sensor::Odometry | Sensor::OdometryStep => Event::Odometry(WheelOdometry {
                 header: Header::new(id, "odom", seq, stamp_ns),
@@ -382,8 +449,17 @@ impl Simulator {
                 angular_radps: robot.measured_angular_radps,
             }),
             Sensor::Camera => {
-                let config = self.config.camera.as_ref().expect("scheduled only when configured");
-                let people: Vec<_> = self.world.people.iter().map(|p| p.body_at(time_s)).collect();
+                let config = self
+                    .config
+                    .camera
+                    .as_ref()
+                    .expect("scheduled only when configured");
+                let people: Vec<_> = self
+                    .world
+                    .people
+                    .iter()
+                    .map(|p| p.body_at(time_s))
+                    .collect();
                 let scene = self.world.scene(time_s, bodies);
                 Event::Detections(CameraDetections {
                     header: Header::new(id, format!("camera/{}", config.name), seq, stamp_ns),
@@ -410,7 +486,11 @@ impl Simulator {
 
     /// What it takes to cast 3D frames on another thread, while the simulation goes on.
     pub fn cloud_renderer(&self) -> Option<CloudRenderer> {
-        Some(CloudRenderer { world: Arc::clone(&self.world), lidar: self.config.lidar3d.clone()?, seed: self.config.seed })
+        Some(CloudRenderer {
+            world: Arc::clone(&self.world),
+            lidar: self.config.lidar3d.clone()?,
+            seed: self.config.seed,
+        })
     }
 }
 
@@ -426,9 +506,16 @@ impl CloudRenderer {
     /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
     pub fn render(&self, due: &CloudDue, sink: impl FnMut(Point)) {
         let scene = self.world.scene(due.time_s, due.bodies.clone());
-        let seed = mix(&[self.seed, due.robot as u64, Sensor::Lidar3d as u64, due.header.seq, 1]);
+        let seed = mix(&[
+            self.seed,
+            due.robot as u64,
+            Sensor::Lidar3d as u64,
+            due.header.seq,
+            1,
+        ]);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.lidar.scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
+        self.lidar
+            .scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
     }
 
     pub fn rays_per_frame(&self) -> usize {

@@ -11,25 +11,39 @@ use crate::sensors::{CameraConfig, Lidar2dConfig, Lidar3dConfig, Mount};
 use crate::world::{Person, Surface, World};
 use crate::{Event, SimConfig, Simulator};
 
-const ORIGIN: Pose2 = Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 };
+const ORIGIN: Pose2 = Pose2 {
+    x_m: 0.0,
+    y_m: 0.0,
+    yaw_rad: 0.0,
+};
 
 #[test]
 fn the_push_broom_lidar_sees_the_floor_815_mm_ahead() {
     let world = World::open_floor(20.0, 2.6);
     let scene = world.scene(0.0, Vec::new());
-    let lidar = Lidar2dConfig { artefact_probability: 0.0, dropout_probability: 0.0, ..Lidar2dConfig::default() };
+    let lidar = Lidar2dConfig {
+        artefact_probability: 0.0,
+        dropout_probability: 0.0,
+        ..Lidar2dConfig::default()
+    };
     let centre = lidar.beams / 2;
     let mut sum = 0.0;
     let scans = 200;
     for seed in 0..scans {
         let (ranges, _) = lidar.scan(&scene, &ORIGIN, 0, &mut ChaCha8Rng::seed_from_u64(seed));
         let horizontal = f64::from(ranges[centre]) * 25f64.to_radians().cos();
-        assert!((horizontal - 0.815).abs() < 0.12, "one beam {horizontal} is beyond 4 sigma");
+        assert!(
+            (horizontal - 0.815).abs() < 0.12,
+            "one beam {horizontal} is beyond 4 sigma"
+        );
         sum += horizontal;
     }
     let mean = sum / scans as f64;
     // 0.38 / tan(25 deg) = 0.8149 m; the mean of 200 beams with sigma 30 mm is within 7 mm.
-    assert!((mean - 0.38 / 25f64.to_radians().tan()).abs() < 0.007, "mean {mean}");
+    assert!(
+        (mean - 0.38 / 25f64.to_radians().tan()).abs() < 0.007,
+        "mean {mean}"
+    );
 }
 
 #[test]
@@ -46,7 +60,8 @@ fn a_box_appears_where_it_stands() {
     let (origin, rotation) = lidar.mount.in_world(&ORIGIN);
     let mut on_box = Vec::new();
     lidar.scan_into(&scene, &ORIGIN, 0, &mut ChaCha8Rng::seed_from_u64(3), |p| {
-        let world_point = origin + rotation * Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+        let world_point =
+            origin + rotation * Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
         if world_point.z > 0.1 && world_point.z < 2.5 {
             on_box.push(world_point);
         }
@@ -54,7 +69,10 @@ fn a_box_appears_where_it_stands() {
     assert!(on_box.len() > 50, "{} points on the box", on_box.len());
     for p in &on_box {
         // The faces the sensor sees: x = 2.8 and y = 0.8, within 4 sigma of range noise.
-        assert!(p.x > 2.8 - 0.13 && p.x < 3.2 && p.y > 0.8 - 0.13 && p.y < 1.2, "{p}");
+        assert!(
+            p.x > 2.8 - 0.13 && p.x < 3.2 && p.y > 0.8 - 0.13 && p.y < 1.2,
+            "{p}"
+        );
     }
     let mean_x = on_box.iter().map(|p| p.x).sum::<f64>() / on_box.len() as f64;
     assert!(mean_x > 2.78 && mean_x < 3.0, "mean x {mean_x}");
@@ -63,13 +81,24 @@ fn a_box_appears_where_it_stands() {
 #[test]
 fn a_level_lidar_ranges_a_box_exactly() {
     let mut world = World::open_floor(20.0, 2.6);
-    world.boxes.push(SolidBox { center: Point3::new(3.0, 0.0, 0.25), half_extents: Vector3::new(0.2, 0.5, 0.25), yaw_rad: 0.0 });
+    world.boxes.push(SolidBox {
+        center: Point3::new(3.0, 0.0, 0.25),
+        half_extents: Vector3::new(0.2, 0.5, 0.25),
+        yaw_rad: 0.0,
+    });
     let scene = world.scene(0.0, Vec::new());
     let lidar = Lidar2dConfig {
         range_sigma_m: 0.0,
         artefact_probability: 0.0,
         dropout_probability: 0.0,
-        mount: Mount { x_m: 0.25, y_m: 0.0, z_m: 0.2, roll_deg: 0.0, pitch_down_deg: 0.0, yaw_deg: 0.0 },
+        mount: Mount {
+            x_m: 0.25,
+            y_m: 0.0,
+            z_m: 0.2,
+            roll_deg: 0.0,
+            pitch_down_deg: 0.0,
+            yaw_deg: 0.0,
+        },
         ..Lidar2dConfig::default()
     };
     let (ranges, _) = lidar.scan(&scene, &ORIGIN, 0, &mut ChaCha8Rng::seed_from_u64(1));
@@ -83,27 +112,56 @@ fn the_floor_line_goes_missing_over_the_stair_well() {
     let sim = Simulator::new(SimConfig::default(), &[RobotId::new("r1").unwrap()], 0).unwrap();
     let world = sim.world();
     let scene = world.scene(0.0, Vec::new());
-    let lidar = Lidar2dConfig { range_sigma_m: 0.0, artefact_probability: 0.0, dropout_probability: 0.0, ..Lidar2dConfig::default() };
+    let lidar = Lidar2dConfig {
+        range_sigma_m: 0.0,
+        artefact_probability: 0.0,
+        dropout_probability: 0.0,
+        ..Lidar2dConfig::default()
+    };
     let expected_floor = 0.38 / 25f64.to_radians().sin();
     let centre = lidar.beams / 2;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let before = Pose2 { x_m: 26.0, y_m: 6.25, yaw_rad: 0.0 };
+    let before = Pose2 {
+        x_m: 26.0,
+        y_m: 6.25,
+        yaw_rad: 0.0,
+    };
     let (ranges, _) = lidar.scan(&scene, &before, 0, &mut rng);
     assert!((f64::from(ranges[centre]) - expected_floor).abs() < 1e-6);
     // Front of the robot at the edge: the beam falls into the well and lands on a tread.
-    let at_edge = Pose2 { x_m: 26.6, y_m: 6.25, yaw_rad: 0.0 };
+    let at_edge = Pose2 {
+        x_m: 26.6,
+        y_m: 6.25,
+        yaw_rad: 0.0,
+    };
     let (ranges, _) = lidar.scan(&scene, &at_edge, 0, &mut rng);
-    assert!(f64::from(ranges[centre]) > expected_floor + 0.2, "{}", ranges[centre]);
+    assert!(
+        f64::from(ranges[centre]) > expected_floor + 0.2,
+        "{}",
+        ranges[centre]
+    );
 }
 
 #[test]
 fn the_camera_boxes_a_person_standing_ahead() {
     let mut world = World::open_floor(20.0, 2.6);
-    world.people.push(Person { path_m: vec![[4.0, 0.0]], speed_mps: 0.0 });
+    world.people.push(Person {
+        path_m: vec![[4.0, 0.0]],
+        speed_mps: 0.0,
+    });
     let scene = world.scene(0.0, Vec::new());
     let people: Vec<_> = world.people.iter().map(|p| p.body_at(0.0)).collect();
-    let camera = CameraConfig { miss_probability: 0.0, ..CameraConfig::default() };
-    let detections = camera.detect(&scene, &people, &ORIGIN, 0, &mut ChaCha8Rng::seed_from_u64(2));
+    let camera = CameraConfig {
+        miss_probability: 0.0,
+        ..CameraConfig::default()
+    };
+    let detections = camera.detect(
+        &scene,
+        &people,
+        &ORIGIN,
+        0,
+        &mut ChaCha8Rng::seed_from_u64(2),
+    );
     assert_eq!(detections.len(), 1);
     let b = detections[0].image_box;
     // The person stands on the optical axis: the box straddles the image centre.
@@ -111,22 +169,47 @@ fn the_camera_boxes_a_person_standing_ahead() {
     // Feet 1 m below a camera 3.8 m away: v = 240 + 525 * 1 / 3.8 = 378 (box corners are nearer).
     assert!((b.v_max_px - 240.0 - 525.0 / 3.5).abs() < 25.0, "{b:?}");
     // Hidden behind a wall of boxes, the person is not reported.
-    world.boxes.push(SolidBox { center: Point3::new(2.0, 0.0, 1.0), half_extents: Vector3::new(0.1, 1.0, 1.0), yaw_rad: 0.0 });
+    world.boxes.push(SolidBox {
+        center: Point3::new(2.0, 0.0, 1.0),
+        half_extents: Vector3::new(0.1, 1.0, 1.0),
+        yaw_rad: 0.0,
+    });
     let scene = world.scene(0.0, Vec::new());
-    assert!(camera.detect(&scene, &people, &ORIGIN, 0, &mut ChaCha8Rng::seed_from_u64(2)).is_empty());
+    assert!(camera
+        .detect(
+            &scene,
+            &people,
+            &ORIGIN,
+            0,
+            &mut ChaCha8Rng::seed_from_u64(2)
+        )
+        .is_empty());
 }
 
 #[test]
 fn a_run_is_the_same_for_the_same_seed() {
     let robots = [RobotId::new("r1").unwrap(), RobotId::new("r2").unwrap()];
-    let config = SimConfig { lidar3d: None, ..SimConfig::default() };
+    let config = SimConfig {
+        lidar3d: None,
+        ..SimConfig::default()
+    };
     let run = |seed| {
-        let mut sim = Simulator::new(SimConfig { seed, ..config.clone() }, &robots, 1_000).unwrap();
+        let mut sim = Simulator::new(
+            SimConfig {
+                seed,
+                ..config.clone()
+            },
+            &robots,
+            1_000,
+        )
+        .unwrap();
         let events = sim.advance(500_000_000);
         events
             .iter()
             .filter_map(|e| match e {
-                Event::Scan(s) => Some(s.ranges_m.iter().fold(0u64, |h, r| h.wrapping_mul(31).wrapping_add(u64::from(r.to_bits())))),
+                Event::Scan(s) => Some(s.ranges_m.iter().fold(0u64, |h, r| {
+                    h.wrapping_mul(31).wrapping_add(u64::from(r.to_bits()))
+                })),
                 _ => None,
             })
             .collect::<Vec<_>>()
@@ -139,7 +222,12 @@ fn a_run_is_the_same_for_the_same_seed() {
 
 #[test]
 fn sensors_keep_their_rates_and_stamps() {
-    let mut sim = Simulator::new(SimConfig::default(), &[RobotId::new("r1").unwrap()], 5_000_000_000).unwrap();
+    let mut sim = Simulator::new(
+        SimConfig::default(),
+        &[RobotId::new("r1").unwrap()],
+        5_000_000_000,
+    )
+    .unwrap();
     // Just past 1 s: the 15th camera frame is due at 1.000000005 s.
     let events = sim.advance(1_005_000_000);
     let count = |f: fn(&Event) -> bool| events.iter().filter(|e| f(e)).count();
@@ -148,12 +236,29 @@ fn sensors_keep_their_rates_and_stamps() {
     assert_eq!(count(|e| matches!(e, Event::Imu(_))), 100);
     assert_eq!(count(|e| matches!(e, Event::Odometry(_))), 50);
     assert_eq!(count(|e| matches!(e, Event::Detections(_))), 15);
-    let scan_stamps: Vec<u64> =
-        events.iter().filter_map(|e| if let Event::Scan(s) = e { Some(s.header.stamp_ns) } else { None }).collect();
+    let scan_stamps: Vec<u64> = events
+        .iter()
+        .filter_map(|e| {
+            if let Event::Scan(s) = e {
+                Some(s.header.stamp_ns)
+            } else {
+                None
+            }
+        })
+        .collect();
     assert_eq!(scan_stamps[0], 5_000_000_000 + 25_000_000);
     assert!(scan_stamps.windows(2).all(|w| w[1] - w[0] == 25_000_000));
     // A rendered frame has about one return per ray indoors.
-    let due = events.iter().find_map(|e| if let Event::Cloud(c) = e { Some(c.clone()) } else { None }).unwrap();
+    let due = events
+        .iter()
+        .find_map(|e| {
+            if let Event::Cloud(c) = e {
+                Some(c.clone())
+            } else {
+                None
+            }
+        })
+        .unwrap();
     let mut points = 0;
     sim.render_cloud(&due, |_| points += 1);
     assert!(points > 20_000 && points <= 28_800, "{points}");
@@ -161,16 +266,38 @@ fn sensors_keep_their_rates_and_stamps() {
 
 #[test]
 fn the_robot_drives_the_corridor_and_odometry_drifts() {
-    let mut sim = Simulator::new(SimConfig { lidar3d: None, camera: None, ..SimConfig::default() }, &[RobotId::new("r1").unwrap()], 0).unwrap();
+    let mut sim = Simulator::new(
+        SimConfig {
+            lidar3d: None,
+            camera: None,
+            ..SimConfig::default()
+        },
+        &[RobotId::new("r1").unwrap()],
+        0,
+    )
+    .unwrap();
     let start = sim.true_pose(0);
     let events = sim.advance(10_000_000_000);
     let end = sim.true_pose(0);
     let driven = ((end.x_m - start.x_m).powi(2) + (end.y_m - start.y_m).powi(2)).sqrt();
     assert!(driven > 7.0, "drove {driven} m in 10 s");
-    let last_odom = events.iter().rev().find_map(|e| if let Event::Odometry(o) = e { Some(o.clone()) } else { None }).unwrap();
+    let last_odom = events
+        .iter()
+        .rev()
+        .find_map(|e| {
+            if let Event::Odometry(o) = e {
+                Some(o.clone())
+            } else {
+                None
+            }
+        })
+        .unwrap();
     let odom_driven = (last_odom.x_m.powi(2) + last_odom.y_m.powi(2)).sqrt();
     let drift = (odom_driven - driven).abs();
-    assert!(drift > 1e-3 && drift < 0.3, "odometry drift {drift} m over {driven} m");
+    assert!(
+        drift > 1e-3 && drift < 0.3,
+        "odometry drift {drift} m over {driven} m"
+    );
 }
 
 #[test]
@@ -179,7 +306,10 @@ fn walls_of_the_office_bound_every_ray() {
     let scene = sim.world().scene(0.0, Vec::new());
     for step in 0..72 {
         let a = (step as f64 * 5.0).to_radians();
-        let ray = Ray { origin: Point3::new(5.0, 6.25, 1.0), direction: Vector3::new(a.cos(), a.sin(), 0.0) };
+        let ray = Ray {
+            origin: Point3::new(5.0, 6.25, 1.0),
+            direction: Vector3::new(a.cos(), a.sin(), 0.0),
+        };
         let hit = scene.cast(&ray, 100.0, None).expect("closed building");
         assert!(hit.range_m < 32.0);
         assert_ne!(hit.surface, Surface::Floor);

@@ -69,11 +69,19 @@ impl Person {
         }
         let walked = t_s * self.speed_mps;
         let lap = walked.rem_euclid(2.0 * total);
-        let (mut along, backwards) = if lap <= total { (lap, false) } else { (2.0 * total - lap, true) };
+        let (mut along, backwards) = if lap <= total {
+            (lap, false)
+        } else {
+            (2.0 * total - lap, true)
+        };
         let last = lengths.len() - 1;
         for (index, (segment, length)) in self.path_m.windows(2).zip(&lengths).enumerate() {
             if along <= *length || index == last {
-                let f = if *length > 0.0 { (along / length).min(1.0) } else { 0.0 };
+                let f = if *length > 0.0 {
+                    (along / length).min(1.0)
+                } else {
+                    0.0
+                };
                 let (a, b) = (segment[0], segment[1]);
                 let p = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
                 let mut heading = (b[1] - a[1]).atan2(b[0] - a[0]);
@@ -103,8 +111,20 @@ impl Person {
         [
             leg(0.1, swing),
             leg(-0.1, -swing),
-            Cylinder { x_m: x, y_m: y, radius_m: 0.18, z_min_m: 0.85, z_max_m: 1.5 },
-            Cylinder { x_m: x, y_m: y, radius_m: 0.1, z_min_m: 1.5, z_max_m: 1.75 },
+            Cylinder {
+                x_m: x,
+                y_m: y,
+                radius_m: 0.18,
+                z_min_m: 0.85,
+                z_max_m: 1.5,
+            },
+            Cylinder {
+                x_m: x,
+                y_m: y,
+                radius_m: 0.1,
+                z_min_m: 1.5,
+                z_max_m: 1.75,
+            },
         ]
     }
 }
@@ -137,14 +157,21 @@ pub struct Scene<'w> {
 impl World {
     /// Places people at time `t_s` and the given robot bodies (index, body).
     pub fn scene(&self, t_s: f64, robots: Vec<(usize, SolidBox)>) -> Scene<'_> {
-        Scene { world: self, people: self.people.iter().map(|p| p.body_at(t_s)).collect(), robots }
+        Scene {
+            world: self,
+            people: self.people.iter().map(|p| p.body_at(t_s)).collect(),
+            robots,
+        }
     }
 
     /// Builds the world a config describes.
     pub fn from_config(config: &WorldConfig) -> Result<Self, SimError> {
         config.validate()?;
         let map = match &config.map {
-            Some(path) => OccupancyMap::load(path).map_err(|e| SimError::Config { field: "world.map", reason: e.to_string() })?,
+            Some(path) => OccupancyMap::load(path).map_err(|e| SimError::Config {
+                field: "world.map",
+                reason: e.to_string(),
+            })?,
             None => office_map(),
         };
         let mut boxes: Vec<SolidBox> = config
@@ -171,8 +198,19 @@ impl World {
             ceiling_m: config.ceiling_m,
             boxes,
             pits,
-            people: config.people.iter().map(|p| Person { path_m: p.path_m.clone(), speed_mps: p.speed_mps }).collect(),
-            routes: config.routes.iter().map(|r| r.waypoints_m.clone()).collect(),
+            people: config
+                .people
+                .iter()
+                .map(|p| Person {
+                    path_m: p.path_m.clone(),
+                    speed_mps: p.speed_mps,
+                })
+                .collect(),
+            routes: config
+                .routes
+                .iter()
+                .map(|r| r.waypoints_m.clone())
+                .collect(),
         })
     }
 
@@ -194,7 +232,10 @@ impl Scene<'_> {
         let keep = |best: &mut Option<Hit>, t: Option<f64>, surface: Surface| {
             if let Some(t) = t {
                 if t < limit(best) {
-                    *best = Some(Hit { range_m: t, surface });
+                    *best = Some(Hit {
+                        range_m: t,
+                        surface,
+                    });
                 }
             }
         };
@@ -202,17 +243,31 @@ impl Scene<'_> {
         if dz < -1e-12 && oz > 0.0 {
             let t = -oz / dz;
             let p = ray.at(t);
-            let hole = world.pits.iter().find(|pit| pit.volume.contains(&Point3::new(p.x, p.y, -1e-4)));
+            let hole = world
+                .pits
+                .iter()
+                .find(|pit| pit.volume.contains(&Point3::new(p.x, p.y, -1e-4)));
             match hole {
                 None => keep(&mut best, Some(t), Surface::Floor),
                 Some(pit) => {
-                    let inside = Ray { origin: ray.at(t + T_EPSILON), direction: ray.direction };
-                    keep(&mut best, pit.volume.exit(&inside).map(|s| s + t), Surface::Pit);
+                    let inside = Ray {
+                        origin: ray.at(t + T_EPSILON),
+                        direction: ray.direction,
+                    };
+                    keep(
+                        &mut best,
+                        pit.volume.exit(&inside).map(|s| s + t),
+                        Surface::Pit,
+                    );
                 }
             }
         }
         if dz > 1e-12 && oz < world.ceiling_m {
-            keep(&mut best, Some((world.ceiling_m - oz) / dz), Surface::Ceiling);
+            keep(
+                &mut best,
+                Some((world.ceiling_m - oz) / dz),
+                Surface::Ceiling,
+            );
         }
         for (i, b) in world.boxes.iter().enumerate() {
             keep(&mut best, b.hit(ray), Surface::Box(i));
@@ -303,28 +358,55 @@ fn default_ceiling() -> f64 {
 impl WorldConfig {
     /// Reads a world file.
     pub fn from_toml(text: &str) -> Result<Self, SimError> {
-        toml::from_str(text).map_err(|e| SimError::Config { field: "world", reason: e.to_string() })
+        toml::from_str(text).map_err(|e| SimError::Config {
+            field: "world",
+            reason: e.to_string(),
+        })
     }
 
     /// Fails on the first value that makes no physical sense, naming it.
     pub fn validate(&self) -> Result<(), SimError> {
         let bad = |field: &'static str, reason: String| Err(SimError::Config { field, reason });
         if !(self.ceiling_m > 0.5 && self.ceiling_m.is_finite()) {
-            return bad("world.ceiling_m", format!("{} must be above 0.5 m", self.ceiling_m));
+            return bad(
+                "world.ceiling_m",
+                format!("{} must be above 0.5 m", self.ceiling_m),
+            );
         }
-        if let Some(b) = self.boxes.iter().find(|b| b.size_m.iter().any(|s| !(*s > 0.0 && s.is_finite()))) {
-            return bad("world.boxes.size_m", format!("{:?} must be positive", b.size_m));
+        if let Some(b) = self
+            .boxes
+            .iter()
+            .find(|b| b.size_m.iter().any(|s| !(*s > 0.0 && s.is_finite())))
+        {
+            return bad(
+                "world.boxes.size_m",
+                format!("{:?} must be positive", b.size_m),
+            );
         }
         for stair in self.stairs_up.iter().chain(&self.stairs_down) {
-            if stair.steps == 0 || !(stair.rise_m > 0.0 && stair.run_m > 0.0 && stair.width_m > 0.0) {
-                return bad("world.stairs", format!("{stair:?}: steps, rise, run and width must be positive"));
+            if stair.steps == 0 || !(stair.rise_m > 0.0 && stair.run_m > 0.0 && stair.width_m > 0.0)
+            {
+                return bad(
+                    "world.stairs",
+                    format!("{stair:?}: steps, rise, run and width must be positive"),
+                );
             }
         }
-        if let Some(p) = self.people.iter().find(|p| p.path_m.is_empty() || !(p.speed_mps >= 0.0)) {
-            return bad("world.people", format!("{p:?}: needs a path and a non-negative speed"));
+        if let Some(p) = self
+            .people
+            .iter()
+            .find(|p| p.path_m.is_empty() || p.speed_mps.is_nan() || p.speed_mps < 0.0)
+        {
+            return bad(
+                "world.people",
+                format!("{p:?}: needs a path and a non-negative speed"),
+            );
         }
         if self.routes.is_empty() || self.routes.iter().any(|r| r.waypoints_m.len() < 2) {
-            return bad("world.routes", "at least one route of two or more waypoints is needed".into());
+            return bad(
+                "world.routes",
+                "at least one route of two or more waypoints is needed".into(),
+            );
         }
         Ok(())
     }
@@ -333,8 +415,19 @@ impl WorldConfig {
     /// end of the corridor, a stair going up in the first north room, boxes along the corridor
     /// walls, three people walking, and a route up and down the corridor.
     pub fn office() -> Self {
-        let stair = |start_m, yaw_deg, width_m, steps| StairConfig { start_m, yaw_deg, width_m, steps, rise_m: 0.17, run_m: 0.28 };
-        let boxed = |center_m, size_m| BoxConfig { center_m, size_m, yaw_deg: 0.0 };
+        let stair = |start_m, yaw_deg, width_m, steps| StairConfig {
+            start_m,
+            yaw_deg,
+            width_m,
+            steps,
+            rise_m: 0.17,
+            run_m: 0.28,
+        };
+        let boxed = |center_m, size_m| BoxConfig {
+            center_m,
+            size_m,
+            yaw_deg: 0.0,
+        };
         Self {
             map: None,
             ceiling_m: 2.6,
@@ -347,11 +440,22 @@ impl WorldConfig {
             stairs_up: vec![stair([2.0, 9.0], 90.0, 1.2, 6)],
             stairs_down: vec![stair([27.5, 6.25], 0.0, 2.4, 8)],
             people: vec![
-                PersonConfig { path_m: vec![[4.0, 6.95], [22.0, 6.95]], speed_mps: 1.1 },
-                PersonConfig { path_m: vec![[7.5, 2.0], [11.0, 3.5]], speed_mps: 0.8 },
-                PersonConfig { path_m: vec![[15.0, 2.5], [15.0, 10.0]], speed_mps: 0.9 },
+                PersonConfig {
+                    path_m: vec![[4.0, 6.95], [22.0, 6.95]],
+                    speed_mps: 1.1,
+                },
+                PersonConfig {
+                    path_m: vec![[7.5, 2.0], [11.0, 3.5]],
+                    speed_mps: 0.8,
+                },
+                PersonConfig {
+                    path_m: vec![[15.0, 2.5], [15.0, 10.0]],
+                    speed_mps: 0.9,
+                },
             ],
-            routes: vec![RouteConfig { waypoints_m: vec![[3.0, 6.0], [24.5, 6.0], [24.5, 6.5], [3.0, 6.5]] }],
+            routes: vec![RouteConfig {
+                waypoints_m: vec![[3.0, 6.0], [24.5, 6.0], [24.5, 6.5], [3.0, 6.5]],
+            }],
         }
     }
 }
@@ -367,7 +471,8 @@ impl Default for WorldConfig {
 pub fn office_map() -> OccupancyMap {
     let mut map = OccupancyMap::new_free(600, 240, 0.05, 0.0, 0.0);
     let wall = 0.1;
-    let mut rect = |x0: f64, y0: f64, x1: f64, y1: f64| map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
+    let mut rect =
+        |x0: f64, y0: f64, x1: f64, y1: f64| map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
     // Outer walls.
     rect(0.0, 0.0, 30.0, wall);
     rect(0.0, 12.0 - wall, 30.0, 12.0);
@@ -407,8 +512,16 @@ fn stair_up_steps(stair: &StairConfig) -> Vec<SolidBox> {
             let along = (begin + total_run) / 2.0;
             let height = (k + 1) as f64 * stair.rise_m;
             SolidBox {
-                center: Point3::new(stair.start_m[0] + cos * along, stair.start_m[1] + sin * along, height / 2.0),
-                half_extents: Vector3::new((total_run - begin) / 2.0, stair.width_m / 2.0, height / 2.0),
+                center: Point3::new(
+                    stair.start_m[0] + cos * along,
+                    stair.start_m[1] + sin * along,
+                    height / 2.0,
+                ),
+                half_extents: Vector3::new(
+                    (total_run - begin) / 2.0,
+                    stair.width_m / 2.0,
+                    height / 2.0,
+                ),
                 yaw_rad: yaw,
             }
         })
@@ -422,7 +535,12 @@ fn stair_down(stair: &StairConfig) -> (Pit, Vec<SolidBox>) {
     let (sin, cos) = yaw.sin_cos();
     let length = stair.steps as f64 * stair.run_m + 1.0;
     let depth = stair.steps as f64 * stair.rise_m + 0.05;
-    let at = |along: f64| (stair.start_m[0] + cos * along, stair.start_m[1] + sin * along);
+    let at = |along: f64| {
+        (
+            stair.start_m[0] + cos * along,
+            stair.start_m[1] + sin * along,
+        )
+    };
     let (cx, cy) = at(length / 2.0);
     let pit = Pit {
         volume: SolidBox {
@@ -435,72 +553,25 @@ fn stair_down(stair: &StairConfig) -> (Pit, Vec<SolidBox>) {
         .map(|k| {
             // Each tread is one run deep, the last one runs on as the landing.
             let begin = k as f64 * stair.run_m;
-            let end = if k + 1 == stair.steps { length } else { begin + stair.run_m };
+            let end = if k + 1 == stair.steps {
+                length
+            } else {
+                begin + stair.run_m
+            };
             let top = -((k + 1) as f64) * stair.rise_m;
             let (x, y) = at((begin + end) / 2.0);
             SolidBox {
                 center: Point3::new(x, y, (top - depth) / 2.0),
-                half_extents: Vector3::new((end - begin) / 2.0, stair.width_m / 2.0, (top + depth) / 2.0),
+                half_extents: Vector3::new(
+                    (end - begin) / 2.0,
+                    stair.width_m / 2.0,
+                    (top + depth) / 2.0,
+                ),
                 yaw_rad: yaw,
             }
         })
         .collect();
     (pit, steps)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
-        Ray { origin: Point3::from(o), direction: Vector3::from(d).normalize() }
-    }
-
-    #[test]
-    fn the_office_has_walls_where_drawn() {
-        let world = World::from_config(&WorldConfig::office()).unwrap();
-        assert!(world.walls.is_wall(10.0, 4.97));
-        assert!(!world.walls.is_wall(9.0, 4.97), "door of room 2");
-        assert!(!world.walls.is_wall(10.0, 6.25), "corridor");
-        assert!(!world.has_floor(28.0, 6.25), "stair well");
-        assert!(world.has_floor(20.0, 6.25));
-    }
-
-    #[test]
-    fn a_ray_down_the_corridor_meets_the_box_face() {
-        let world = World::from_config(&WorldConfig::office()).unwrap();
-        let scene = world.scene(0.0, Vec::new());
-        // Box 1 spans x 8.7..9.3, y 5.15..5.55, z 0..0.5.
-        let hit = scene.cast(&ray([5.0, 5.35, 0.25], [1.0, 0.0, 0.0]), 30.0, None).unwrap();
-        assert_eq!(hit.surface, Surface::Box(0));
-        assert!((hit.range_m - 3.7).abs() < 1e-9);
-    }
-
-    #[test]
-    fn a_ray_into_the_stair_well_lands_on_a_tread() {
-        let world = World::from_config(&WorldConfig::office()).unwrap();
-        let scene = world.scene(0.0, Vec::new());
-        // Straight down at 0.1 m past the start of step 2 (x 28.06..): tread at -0.51 m.
-        let hit = scene.cast(&ray([27.5 + 0.56 + 0.1, 6.25, 1.0], [0.0, 0.0, -1.0]), 30.0, None).unwrap();
-        assert!((hit.range_m - 1.51).abs() < 1e-6, "{hit:?}");
-        assert!(matches!(hit.surface, Surface::Box(_)));
-    }
-
-    #[test]
-    fn people_walk_back_and_forth() {
-        let person = Person { path_m: vec![[0.0, 0.0], [10.0, 0.0]], speed_mps: 1.0 };
-        assert!((person.state_at(4.0).0[0] - 4.0).abs() < 1e-9);
-        assert!((person.state_at(14.0).0[0] - 6.0).abs() < 1e-9);
-        assert!((person.state_at(14.0).1 - std::f64::consts::PI).abs() < 1e-9);
-    }
-
-    #[test]
-    fn a_bad_world_file_names_the_field() {
-        let error = WorldConfig::from_toml("ceiling_m = 2.6\nroutes = []\n").unwrap().validate().unwrap_err();
-        assert!(error.to_string().contains("world.routes"), "{error}");
-        let error = WorldConfig::from_toml("ceilling_m = 2.6\nroutes = []\n").unwrap_err();
-        assert!(error.to_string().contains("ceilling_m"), "{error}");
-    }
 }
 
 impl World {
@@ -518,5 +589,77 @@ impl World {
             people: Vec::new(),
             routes: vec![vec![[0.0, 0.0], [1.0, 0.0]]],
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
+        Ray {
+            origin: Point3::from(o),
+            direction: Vector3::from(d).normalize(),
+        }
+    }
+
+    #[test]
+    fn the_office_has_walls_where_drawn() {
+        let world = World::from_config(&WorldConfig::office()).unwrap();
+        assert!(world.walls.is_wall(10.0, 4.97));
+        assert!(!world.walls.is_wall(9.0, 4.97), "door of room 2");
+        assert!(!world.walls.is_wall(10.0, 6.25), "corridor");
+        assert!(!world.has_floor(28.0, 6.25), "stair well");
+        assert!(world.has_floor(20.0, 6.25));
+    }
+
+    #[test]
+    fn a_ray_down_the_corridor_meets_the_box_face() {
+        let world = World::from_config(&WorldConfig::office()).unwrap();
+        let scene = world.scene(0.0, Vec::new());
+        // Box 1 spans x 8.7..9.3, y 5.15..5.55, z 0..0.5.
+        let hit = scene
+            .cast(&ray([5.0, 5.35, 0.25], [1.0, 0.0, 0.0]), 30.0, None)
+            .unwrap();
+        assert_eq!(hit.surface, Surface::Box(0));
+        assert!((hit.range_m - 3.7).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_ray_into_the_stair_well_lands_on_a_tread() {
+        let world = World::from_config(&WorldConfig::office()).unwrap();
+        let scene = world.scene(0.0, Vec::new());
+        // Straight down at 0.1 m past the start of step 2 (x 28.06..): tread at -0.51 m.
+        let hit = scene
+            .cast(
+                &ray([27.5 + 0.56 + 0.1, 6.25, 1.0], [0.0, 0.0, -1.0]),
+                30.0,
+                None,
+            )
+            .unwrap();
+        assert!((hit.range_m - 1.51).abs() < 1e-6, "{hit:?}");
+        assert!(matches!(hit.surface, Surface::Box(_)));
+    }
+
+    #[test]
+    fn people_walk_back_and_forth() {
+        let person = Person {
+            path_m: vec![[0.0, 0.0], [10.0, 0.0]],
+            speed_mps: 1.0,
+        };
+        assert!((person.state_at(4.0).0[0] - 4.0).abs() < 1e-9);
+        assert!((person.state_at(14.0).0[0] - 6.0).abs() < 1e-9);
+        assert!((person.state_at(14.0).1 - std::f64::consts::PI).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_bad_world_file_names_the_field() {
+        let error = WorldConfig::from_toml("ceiling_m = 2.6\nroutes = []\n")
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert!(error.to_string().contains("world.routes"), "{error}");
+        let error = WorldConfig::from_toml("ceilling_m = 2.6\nroutes = []\n").unwrap_err();
+        assert!(error.to_string().contains("ceilling_m"), "{error}");
     }
 }
