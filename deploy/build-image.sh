@@ -11,9 +11,10 @@ build=deploy/build
 rm -rf "$build"
 mkdir -p "$build/rootfs/bin" "$build/rootfs/tmp" "$build/rootfs/dev/shm"
 chmod 1777 "$build/rootfs/tmp"
-cp "$binary" "$build/rootfs/bin/lidarfleet"
+# Without debug information: the image carries what runs, not what debugs.
+strip --strip-debug -o "$build/rootfs/bin/lidarfleet" "$binary"
 # The dynamic loader and every library, at the paths the binary looks for them.
-for library in $(ldd "$binary" | awk '/=>/ { print $3 } /^\s*\/lib/ { print $1 }' | sort -u); do
+for library in $(ldd "$binary" | awk '$2 == "=>" && $3 ~ /^\// { print $3 } $1 ~ /^\// { print $1 }' | sort -u); do
   cp --parents -L "$library" "$build/rootfs/"
 done
 cp deploy/Dockerfile "$build/Dockerfile"
