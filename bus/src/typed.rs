@@ -401,12 +401,25 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn two_clients_exchange_messages_through_a_router() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
-        let router = TransportOptions { mode: crate::Mode::Router, ..TransportOptions::peer(&[&endpoint], &[]) };
-        let client = TransportOptions { mode: crate::Mode::Client, ..TransportOptions::peer(&[], &[&endpoint]) };
+        let router = TransportOptions {
+            mode: crate::Mode::Router,
+            ..TransportOptions::peer(&[&endpoint], &[])
+        };
+        let client = TransportOptions {
+            mode: crate::Mode::Client,
+            ..TransportOptions::peer(&[], &[&endpoint])
+        };
         let _router = open_session(&router).await.unwrap();
-        let (a, b) = (open_session(&client).await.unwrap(), open_session(&client).await.unwrap());
+        let (a, b) = (
+            open_session(&client).await.unwrap(),
+            open_session(&client).await.unwrap(),
+        );
         let metrics = Metrics::new("test", "u2");
         let topic = topics::imu(&RobotId::new("u2").unwrap());
         let mut subscriber = Subscriber::declare(&b, &topic, &metrics).await.unwrap();
@@ -415,7 +428,10 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         publisher.put(&imu(7)).await.unwrap();
-        let received = tokio::time::timeout(Duration::from_secs(10), subscriber.recv()).await.unwrap().unwrap();
+        let received = tokio::time::timeout(Duration::from_secs(10), subscriber.recv())
+            .await
+            .unwrap()
+            .unwrap();
         assert_eq!(received.message.header.seq, 7);
     }
 }

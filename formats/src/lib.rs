@@ -2,9 +2,11 @@
 //!
 //! - [`rosmap`]: ROS map_server maps (YAML + PGM/PNG), read as map_server reads them
 //!   (`negate`, `occupied_thresh`, `free_thresh`, `mode` trinary / scale / raw) into an
-//!   [`rosmap::OccupancyMap`], and written back.
+//!   [`rosmap::OccupancyMap`], and written back;
+//! - [`velodyne`]: VLP-16 data packets, decoded into points and grouped into revolutions.
 
 pub mod rosmap;
+pub mod velodyne;
 
 use std::path::PathBuf;
 
@@ -31,3 +33,34 @@ pub fn shared_data_dir() -> Option<PathBuf> {
     );
     None
 }
+
+/// The Python of the project's virtual environment (made by `scripts/setup.sh`), with the
+/// reference packages (velodyne-decoder, mcap) that tests compare against: `LIDARFLEET_PYTHON`,
+/// or `~/.cache/lidarfleet/venv/bin/python`.
+///
+/// Returns `None`, after printing why, when it is missing; under CI its absence is a failure.
+pub fn reference_python() -> Option<PathBuf> {
+    let python = std::env::var_os("LIDARFLEET_PYTHON")
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .map(|home| PathBuf::from(home).join(".cache/lidarfleet/venv/bin/python"))
+        })?;
+    if python.is_file() {
+        return Some(python);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!(
+            "CI=true but the reference Python is missing at {} (scripts/setup.sh makes it)",
+            python.display()
+        );
+    }
+    eprintln!(
+        "skipping: no reference Python at {} (run scripts/setup.sh)",
+        python.display()
+    );
+    None
+}
+
+#[cfg(test)]
+mod velodyne_reference;
