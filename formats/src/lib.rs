@@ -3,8 +3,19 @@
 //! - [`rosmap`]: ROS map_server maps (YAML + PGM/PNG), read as map_server reads them
 //!   (`negate`, `occupied_thresh`, `free_thresh`, `mode` trinary / scale / raw) into an
 //!   [`rosmap::OccupancyMap`], and written back;
-//! - [`velodyne`]: VLP-16 data packets, decoded into points and grouped into revolutions.
+//! - [`velodyne`]: VLP-16 data packets, decoded into points and grouped into revolutions;
+//! - [`pcap`]: UDP payloads from pcap and pcapng captures;
+//! - [`kitti`]: KITTI `.bin` scans;
+//! - [`carmen`]: CARMEN logs (`FLASER`, `ROBOTLASER1`, `ODOM`);
+//! - [`pcd`]: PCL's PCD files, ascii and binary.
+//!
+//! Every reader refuses bad input with a typed error that says where (line, point, packet or
+//! byte offset) and what; where one bad record does not spoil the rest, readers go on past it.
 
+pub mod carmen;
+pub mod kitti;
+pub mod pcap;
+pub mod pcd;
 pub mod rosmap;
 pub mod velodyne;
 
