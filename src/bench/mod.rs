@@ -5,6 +5,7 @@ use clap::Subcommand;
 
 mod sim;
 mod transport;
+mod vlp16;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -12,12 +13,15 @@ pub enum BenchCommand {
     Transport(transport::TransportBenchArgs),
     /// Rays per second of each simulated sensor, single thread.
     Sim(sim::SimBenchArgs),
+    /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
+    Vlp16(vlp16::Vlp16BenchArgs),
 }
 
 pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Transport(args) => transport::run(args).await,
         BenchCommand::Sim(args) => sim::run(args),
+        BenchCommand::Vlp16(args) => vlp16::run(args),
     }
 }
 
