@@ -6,6 +6,7 @@
 //! bus, and does nothing else. `main` only sets up logging and calls the subcommand.
 
 mod bench;
+mod convert;
 mod demo;
 mod node;
 mod nodes;
@@ -33,6 +34,9 @@ enum Command {
     Monitor(nodes::monitor::MonitorArgs),
     /// A Zenoh router (the base station's), built on the same zenoh as every process.
     Router(nodes::router::RouterArgs),
+    /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
+    /// CARMEN to CSV, ...).
+    Convert(convert::ConvertArgs),
     /// Measure: transport latency and throughput, simulator ray rate.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -71,6 +75,7 @@ fn main() -> anyhow::Result<()> {
             }
             Command::Router(args) => nodes::router::run(args).await,
             Command::Bench(command) => bench::run(command).await,
+            Command::Convert(args) => convert::run(args),
         }
     })
 }

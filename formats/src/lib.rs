@@ -7,12 +7,14 @@
 //! - [`pcap`]: UDP payloads from pcap and pcapng captures;
 //! - [`kitti`]: KITTI `.bin` scans;
 //! - [`carmen`]: CARMEN logs (`FLASER`, `ROBOTLASER1`, `ODOM`);
-//! - [`pcd`]: PCL's PCD files, ascii and binary.
+//! - [`pcd`]: PCL's PCD files, ascii and binary;
+//! - [`csv`]: 2D scans as CSV rows.
 //!
 //! Every reader refuses bad input with a typed error that says where (line, point, packet or
 //! byte offset) and what; where one bad record does not spoil the rest, readers go on past it.
 
 pub mod carmen;
+pub mod csv;
 pub mod kitti;
 pub mod pcap;
 pub mod pcd;

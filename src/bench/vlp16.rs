@@ -32,23 +32,27 @@ pub struct Vlp16BenchArgs {
 pub fn run(args: Vlp16BenchArgs) -> anyhow::Result<()> {
     let recording = match args.recording {
         Some(path) => path,
-        None => lidarfleet_formats::shared_data_dir().context("no shared data; pass --recording")?.join("vlp16/recording.bin"),
+        None => lidarfleet_formats::shared_data_dir()
+            .context("no shared data; pass --recording")?
+            .join("vlp16/recording.bin"),
     };
-    let bytes = std::fs::read(&recording).with_context(|| format!("reading {}", recording.display()))?;
+    let bytes =
+        std::fs::read(&recording).with_context(|| format!("reading {}", recording.display()))?;
     let packets = bytes.len() / PACKET_BYTES;
     let decoder = Decoder::default();
     let mut points = Vec::with_capacity(32_000);
     let mut decode_all = || -> anyhow::Result<usize> {
         let mut assembler = RevolutionAssembler::default();
         let mut total = 0;
-        let mut flush = |revolution: Vec<[u8; PACKET_BYTES]>, points: &mut Vec<_>| -> anyhow::Result<()> {
-            points.clear();
-            for (i, p) in revolution.iter().enumerate() {
-                decoder.decode(&Packet::parse(p, i as u64)?, |point| points.push(point));
-            }
-            total += points.len();
-            Ok(())
-        };
+        let mut flush =
+            |revolution: Vec<[u8; PACKET_BYTES]>, points: &mut Vec<_>| -> anyhow::Result<()> {
+                points.clear();
+                for (i, p) in revolution.iter().enumerate() {
+                    decoder.decode(&Packet::parse(p, i as u64)?, |point| points.push(point));
+                }
+                total += points.len();
+                Ok(())
+            };
         for (index, chunk) in bytes.chunks_exact(PACKET_BYTES).enumerate() {
             let packet = Packet::parse(chunk, index as u64)?;
             if let Some(revolution) = assembler.push(&packet) {
@@ -69,19 +73,47 @@ pub fn run(args: Vlp16BenchArgs) -> anyhow::Result<()> {
     }
     let ours = (passes * packets) as f64 / started.elapsed().as_secs_f64();
 
-    let python = args.python.or_else(lidarfleet_formats::reference_python).context("no reference Python (run scripts/setup.sh)")?;
+    let python = args
+        .python
+        .or_else(lidarfleet_formats::reference_python)
+        .context("no reference Python (run scripts/setup.sh)")?;
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/reference/vlp16_bench.py");
-    let output = Command::new(&python).arg(&script).arg(&recording).arg(args.seconds.to_string()).output().with_context(|| format!("running {}", python.display()))?;
-    anyhow::ensure!(output.status.success(), "velodyne-decoder benchmark failed: {}", String::from_utf8_lossy(&output.stderr));
-    let peer: serde_json::Value = serde_json::from_slice(&output.stdout).context("reading the peer's figures")?;
-    let stream = peer["stream_packets_per_s"].as_f64().context("stream_packets_per_s")?;
-    let scan = peer["scan_packets_per_s"].as_f64().context("scan_packets_per_s")?;
+    let output = Command::new(&python)
+        .arg(&script)
+        .arg(&recording)
+        .arg(args.seconds.to_string())
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    anyhow::ensure!(
+        output.status.success(),
+        "velodyne-decoder benchmark failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let peer: serde_json::Value =
+        serde_json::from_slice(&output.stdout).context("reading the peer's figures")?;
+    let stream = peer["stream_packets_per_s"]
+        .as_f64()
+        .context("stream_packets_per_s")?;
+    let scan = peer["scan_packets_per_s"]
+        .as_f64()
+        .context("scan_packets_per_s")?;
     println!("| decoder | packets/s | points/s | ours / it |");
     println!("|---|---:|---:|---:|");
     let per_packet = points_per_pass as f64 / packets as f64;
-    println!("| lidarfleet (parse, assemble, decode) | {ours:.0} | {:.0} | 1.0 |", ours * per_packet);
-    println!("| velodyne-decoder StreamDecoder (per packet) | {stream:.0} | {:.0} | {:.1} |", stream * per_packet, ours / stream);
-    println!("| velodyne-decoder ScanDecoder (per revolution) | {scan:.0} | {:.0} | {:.1} |", scan * per_packet, ours / scan);
+    println!(
+        "| lidarfleet (parse, assemble, decode) | {ours:.0} | {:.0} | 1.0 |",
+        ours * per_packet
+    );
+    println!(
+        "| velodyne-decoder StreamDecoder (per packet) | {stream:.0} | {:.0} | {:.1} |",
+        stream * per_packet,
+        ours / stream
+    );
+    println!(
+        "| velodyne-decoder ScanDecoder (per revolution) | {scan:.0} | {:.0} | {:.1} |",
+        scan * per_packet,
+        ours / scan
+    );
     if args.json {
         println!(
             "{}",
