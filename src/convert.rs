@@ -24,6 +24,8 @@ pub enum InputFormat {
     Kitti,
     Pcd,
     Carmen,
+    /// 2D scans as CSV rows (`formats::csv`).
+    Csv,
 }
 
 #[derive(Debug, Args)]
@@ -52,6 +54,7 @@ pub fn guess_format(path: &Path, bytes: &[u8]) -> anyhow::Result<InputFormat> {
         "pcap" | "pcapng" => InputFormat::Vlp16Pcap,
         "pcd" => InputFormat::Pcd,
         "log" | "clf" | "carmen" => InputFormat::Carmen,
+        "csv" => InputFormat::Csv,
         "bin" if bytes.len() % PACKET_BYTES == 0 && bytes.starts_with(&[0xff, 0xee]) => {
             InputFormat::Vlp16Raw
         }
@@ -158,6 +161,7 @@ pub fn run(args: ConvertArgs) -> anyhow::Result<()> {
                 cloud.dropped_nan
             );
         }
+        InputFormat::Csv => bail!("CSV scans are an output of convert; replay them with `lidarfleet ingest --source file:PATH`"),
         InputFormat::Carmen => {
             let text = String::from_utf8_lossy(&bytes);
             let mut lines = vec![csv::HEADER.to_string()];

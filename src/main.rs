@@ -28,6 +28,8 @@ struct Cli {
 enum Command {
     /// Run a simulated fleet on this machine: simulators and a monitor, as separate processes.
     Demo(demo::DemoArgs),
+    /// Put real sensors (VLP-16 over UDP) and recorded files on the bus.
+    Ingest(nodes::ingest::IngestArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
     /// Print every stream's rate, latency percentiles and losses once a second.
@@ -64,6 +66,12 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async move {
         match cli.command {
             Command::Demo(args) => demo::run(args).await,
+            Command::Ingest(args) => {
+                node::serve("ingest", args.node.clone(), |ctx| {
+                    nodes::ingest::run(ctx, args)
+                })
+                .await
+            }
             Command::Sim(args) => {
                 node::serve("sim", args.node.clone(), |ctx| nodes::sim::run(ctx, args)).await
             }

@@ -150,6 +150,62 @@ impl CloudPublisher {
     }
 }
 
+/// Where a producer's clouds go: iceoryx2 on this host, always; Zenoh, serialised from the
+/// shared-memory sample, only while a subscriber elsewhere matches.
+#[derive(Debug)]
+pub struct CloudOutput {
+    shm: CloudPublisher,
+    zenoh: crate::Publisher<lidarfleet_proto::sensors::PointCloud>,
+    _node: Node<ShmService>,
+}
+
+impl CloudOutput {
+    /// Opens both channels for `topic` (the node is named `node_name`).
+    pub async fn open(
+        session: &zenoh::Session,
+        node_name: &str,
+        topic: &lidarfleet_proto::Topic<lidarfleet_proto::sensors::PointCloud>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
+        let node = open_node(node_name, metrics)?;
+        let shm = CloudPublisher::create(&node, topic.key())?;
+        let zenoh = crate::Publisher::declare(session, topic, metrics).await?;
+        Ok(Self {
+            shm,
+            zenoh,
+            _node: node,
+        })
+    }
+
+    pub fn key(&self) -> &str {
+        self.zenoh.key()
+    }
+
+    /// Lets `fill` write the cloud into a loaned sample, sends it to local subscribers, then to
+    /// remote ones if any. Returns the number of points.
+    pub async fn publish(
+        &self,
+        header: &Header,
+        frame: Frame,
+        fill: impl FnOnce(&mut ShmCloud),
+    ) -> Result<usize, BusError> {
+        let remote = self.zenoh.has_subscribers().await;
+        let mut message = None;
+        let mut points = 0;
+        self.shm.publish(header, frame, |cloud| {
+            fill(cloud);
+            points = cloud.len();
+            if remote {
+                message = cloud.to_message();
+            }
+        })?;
+        if let Some(message) = message {
+            self.zenoh.put(&message).await?;
+        }
+        Ok(points)
+    }
+}
+
 /// A received cloud, still in the producer's shared memory.
 pub type CloudSample = Sample<ShmService, ShmCloud, ()>;
 

@@ -36,10 +36,11 @@ pub enum MessageKind {
     HazardList = 8,
     Alert = 9,
     GroundTruthPose = 10,
+    Vibration = 11,
 }
 
 impl MessageKind {
-    const ALL: [MessageKind; 10] = [
+    const ALL: [MessageKind; 11] = [
         MessageKind::LaserScan,
         MessageKind::PointCloud,
         MessageKind::Imu,
@@ -50,6 +51,7 @@ impl MessageKind {
         MessageKind::HazardList,
         MessageKind::Alert,
         MessageKind::GroundTruthPose,
+        MessageKind::Vibration,
     ];
 
     /// The kind whose tag is `tag`, if any.
@@ -70,6 +72,7 @@ impl MessageKind {
             MessageKind::HazardList => "hazard_list",
             MessageKind::Alert => "alert",
             MessageKind::GroundTruthPose => "ground_truth_pose",
+            MessageKind::Vibration => "vibration",
         }
     }
 }
@@ -284,6 +287,7 @@ mod tests {
         round_trip(testutil::hazards());
         round_trip(testutil::alert());
         round_trip(testutil::truth());
+        round_trip(testutil::vibration());
     }
 
     #[test]

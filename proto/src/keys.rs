@@ -4,6 +4,7 @@
 //! fleet/<robot>/lidar/<sensor>/scan      2D scans            (LaserScan)
 //! fleet/<robot>/lidar/<sensor>/cloud     3D clouds           (PointCloud; iceoryx2 on the host)
 //! fleet/<robot>/imu                      IMU                 (Imu)
+//! fleet/<robot>/imu/vibration            vertical vibration  (Vibration)
 //! fleet/<robot>/odom                     wheel odometry      (WheelOdometry)
 //! fleet/<robot>/camera/<camera>/detections                   (CameraDetections)
 //! fleet/<robot>/pose                     localisation        (PoseEstimate)
@@ -119,6 +120,10 @@ pub fn cloud(robot: &RobotId, sensor: &str) -> String {
 
 pub fn imu(robot: &RobotId) -> String {
     stream(robot, "imu")
+}
+
+pub fn vibration(robot: &RobotId) -> String {
+    stream(robot, "imu/vibration")
 }
 
 pub fn odometry(robot: &RobotId) -> String {

@@ -315,3 +315,33 @@ impl Message for CameraDetections {
         Ok(())
     }
 }
+
+/// Vertical vibration of a robot: the standard deviation of the IMU's vertical acceleration over
+/// a sliding window (DESIGN.md section 2: to compare wheel configurations and surfaces).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Vibration {
+    pub header: Header,
+    pub window_s: f32,
+    pub samples: u32,
+    pub vertical_accel_mean_mps2: f64,
+    pub vertical_accel_std_mps2: f64,
+}
+
+impl Message for Vibration {
+    const KIND: MessageKind = MessageKind::Vibration;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.header.validate()?;
+        finite32("window_s", self.window_s)?;
+        finite(
+            "vibration",
+            &[self.vertical_accel_mean_mps2, self.vertical_accel_std_mps2],
+        )?;
+        if self.vertical_accel_std_mps2 < 0.0 {
+            return Err("vertical_accel_std_mps2 is negative".into());
+        }
+        Ok(())
+    }
+}

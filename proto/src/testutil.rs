@@ -6,6 +6,7 @@ use crate::safety::{
     Alert, Hazard, HazardKind, HazardList, InputAge, OrientedBox, SafetyDecision, SafetyState,
     Severity,
 };
+use crate::sensors::Vibration;
 use crate::sensors::{
     CameraDetections, CameraIntrinsics, Detection, ImageBox, Imu, LaserScan, Point, PointCloud,
     PointLabel, Pose3, WheelOdometry,
@@ -169,5 +170,15 @@ pub fn truth() -> GroundTruthPose {
         },
         linear_mps: 1.0,
         angular_radps: 0.0,
+    }
+}
+
+pub fn vibration() -> Vibration {
+    Vibration {
+        header: header(),
+        window_s: 2.0,
+        samples: 200,
+        vertical_accel_mean_mps2: 9.81,
+        vertical_accel_std_mps2: 0.31,
     }
 }

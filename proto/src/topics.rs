@@ -5,7 +5,7 @@ use std::marker::PhantomData;
 use crate::keys::{self, RobotId};
 use crate::localisation::PoseEstimate;
 use crate::safety::{Alert, HazardList, SafetyState};
-use crate::sensors::{CameraDetections, Imu, LaserScan, PointCloud, WheelOdometry};
+use crate::sensors::{CameraDetections, Imu, LaserScan, PointCloud, Vibration, WheelOdometry};
 use crate::sim::GroundTruthPose;
 
 /// How a stream must be delivered. The bus maps each class to Zenoh reliability, congestion
@@ -70,6 +70,9 @@ pub fn cloud(robot: &RobotId, sensor: &str) -> Topic<PointCloud> {
 }
 pub fn imu(robot: &RobotId) -> Topic<Imu> {
     Topic::new(keys::imu(robot), DeliveryClass::SensorData)
+}
+pub fn vibration(robot: &RobotId) -> Topic<Vibration> {
+    Topic::new(keys::vibration(robot), DeliveryClass::Status)
 }
 pub fn odometry(robot: &RobotId) -> Topic<WheelOdometry> {
     Topic::new(keys::odometry(robot), DeliveryClass::SafetyCritical)

@@ -1,5 +1,6 @@
 //! The processes. Each is thin: options, wiring of a core from `services/` to the bus.
 
+pub mod ingest;
 pub mod monitor;
 pub mod router;
 pub mod sim;

@@ -12,7 +12,7 @@ use anyhow::Context;
 use clap::Args;
 use lidarfleet_bus::clock::now_ns;
 use lidarfleet_bus::metrics::{ReasonLabel, StreamLabel};
-use lidarfleet_bus::shm::{open_node, CloudPublisher};
+use lidarfleet_bus::shm::CloudOutput;
 use lidarfleet_bus::Publisher;
 use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, PointCloud, WheelOdometry};
 use lidarfleet_proto::shm::{ShmCloud, ShmPoint};
@@ -199,37 +199,25 @@ async fn spawn_cloud_thread(
     topic: lidarfleet_proto::Topic<PointCloud>,
     rays: Counter,
 ) -> anyhow::Result<SyncSender<CloudDue>> {
-    let shm_node = open_node(&format!("sim_{robot}"), &ctx.metrics)?;
-    let shm = CloudPublisher::create(&shm_node, topic.key())?;
-    let zenoh = Publisher::declare(&ctx.session, &topic, &ctx.metrics).await?;
+    let output =
+        CloudOutput::open(&ctx.session, &format!("sim_{robot}"), &topic, &ctx.metrics).await?;
     let metrics = ctx.metrics.clone();
     let runtime = tokio::runtime::Handle::current();
     let (sender, receiver) = sync_channel::<CloudDue>(1);
     std::thread::Builder::new()
         .name("cloud".into())
         .spawn(move || {
-            let _node = shm_node;
             while let Ok(due) = receiver.recv() {
                 let started = Instant::now();
-                let remote = runtime.block_on(zenoh.has_subscribers());
-                let mut message = None;
                 let fill = |cloud: &mut ShmCloud| {
                     renderer.render(&due, |p| {
                         // The capacity holds any configured sensor (validated), so a push cannot fail.
                         let _ = cloud.push(ShmPoint::from(&p));
-                    });
-                    if remote {
-                        message = cloud.to_message();
-                    }
+                    })
                 };
-                if let Err(e) = shm.publish(&due.header, Frame::Sensor, fill) {
-                    tracing::warn!("shared-memory cloud not published: {e}");
-                    metrics.count_drop(topic.key(), "shm_error");
-                }
-                if let Some(message) = message {
-                    if let Err(e) = runtime.block_on(zenoh.put(&message)) {
-                        tracing::warn!("cloud not published over Zenoh: {e}");
-                    }
+                if let Err(e) = runtime.block_on(output.publish(&due.header, Frame::Sensor, fill)) {
+                    tracing::warn!("cloud not published: {e}");
+                    metrics.count_drop(output.key(), "publish_error");
                 }
                 rays.inc_by(renderer.rays_per_frame() as u64);
                 metrics.observe_stage("sim_cloud", started);
