@@ -1,4 +1,5 @@
-//! `lidarfleet demo`: a simulated fleet on this machine, one process per robot plus a monitor.
+//! `lidarfleet demo`: a simulated fleet on this machine: per robot a simulator and an ingest
+//! process (IMU vibration), plus a monitor.
 //!
 //! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
 //! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
@@ -199,10 +200,22 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             sim.push("--no-lidar3d".into());
         }
         children.spawn(format!("sim {robot}"), &sim)?;
+        let ingest = vec![
+            "ingest".to_string(),
+            "--robot".into(),
+            robot.clone(),
+            "--vibration-window-s".into(),
+            "2".into(),
+            "--connect".into(),
+            rendezvous.clone(),
+            "--metrics-addr".into(),
+            format!("127.0.0.1:{}", args.metrics_base_port + 1 + args.robots + index),
+        ];
+        children.spawn(format!("ingest {robot}"), &ingest)?;
     }
     eprintln!(
-        "lidarfleet demo: {} robot(s); monitor metrics on http://127.0.0.1:{}/metrics, robot i's on port {} + i; Ctrl-C stops",
-        args.robots, args.metrics_base_port, args.metrics_base_port
+        "lidarfleet demo: {} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {}, simulator of robot i {} + i, its ingest {} + {} + i; Ctrl-C stops",
+        args.robots, args.metrics_base_port, args.metrics_base_port, args.metrics_base_port, args.robots
     );
     let duration = args
         .duration_s

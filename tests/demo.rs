@@ -56,6 +56,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         ("fleet/r1/odom", 50.0),
         ("fleet/r1/camera/front/detections", 15.0),
         ("fleet/r1/sim/truth", 50.0),
+        ("fleet/r1/imu/vibration", 1.0),
     ] {
         let rate = last
             .get(stream)
@@ -76,7 +77,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         "{alive:?}"
     );
     // The closing usage report names every child with a plausible resident size.
-    for process in ["monitor", "sim r1"] {
+    for process in ["monitor", "sim r1", "ingest r1"] {
         let resident = usage
             .get(process)
             .copied()

@@ -3,6 +3,7 @@
 
 use clap::Subcommand;
 
+mod handoff;
 mod sim;
 mod transport;
 mod vlp16;
@@ -13,6 +14,8 @@ pub enum BenchCommand {
     Transport(transport::TransportBenchArgs),
     /// Rays per second of each simulated sensor, single thread.
     Sim(sim::SimBenchArgs),
+    /// Latency of handing a 124,668-point cloud to a consumer on this host: iceoryx2 and Zenoh.
+    Handoff(handoff::HandoffBenchArgs),
     /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
     Vlp16(vlp16::Vlp16BenchArgs),
 }
@@ -22,6 +25,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Transport(args) => transport::run(args).await,
         BenchCommand::Sim(args) => sim::run(args),
         BenchCommand::Vlp16(args) => vlp16::run(args),
+        BenchCommand::Handoff(args) => handoff::run(args).await,
     }
 }
 
