@@ -209,7 +209,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             "--connect".into(),
             rendezvous.clone(),
             "--metrics-addr".into(),
-            format!("127.0.0.1:{}", args.metrics_base_port + 1 + args.robots + index),
+            format!(
+                "127.0.0.1:{}",
+                args.metrics_base_port + 1 + args.robots + index
+            ),
         ];
         children.spawn(format!("ingest {robot}"), &ingest)?;
     }

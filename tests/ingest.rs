@@ -127,3 +127,138 @@ async fn a_carmen_log_replays_every_scan_with_its_ranges() {
         .unwrap();
     assert!(status.success(), "the replay ends by itself");
 }
+
+/// A Hokuyo UTM-30LX on Ethernet, as far as SCIP 2.0 goes: answers the set-up commands, then
+/// streams `scans` scans 25 ms apart, the fifth with a corrupted byte, then falls silent.
+fn hokuyo_emulator(scans: u32) -> (u16, std::thread::JoinHandle<()>) {
+    use lidarfleet_ingest::scip::{scan_lines, write_response};
+    use std::io::{BufRead, BufReader, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let handle = std::thread::spawn(move || {
+        let (stream, _) = listener.accept().unwrap();
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        let mut writer = stream;
+        let mut line = String::new();
+        loop {
+            line.clear();
+            if reader.read_line(&mut line).unwrap() == 0 {
+                return;
+            }
+            let command = line.trim_end().to_string();
+            match &command[..2.min(command.len())] {
+                "SC" | "BM" => writer
+                    .write_all(&write_response(&command, "00", &[]))
+                    .unwrap(),
+                "PP" => {
+                    let lines: Vec<Vec<u8>> = [
+                        "MODL:UTM-30LX(Hokuyo Automatic Co.,Ltd.)",
+                        "DMIN:23",
+                        "DMAX:60000",
+                        "ARES:1440",
+                        "AMIN:0",
+                        "AMAX:1080",
+                        "AFRT:540",
+                        "SCAN:2400",
+                    ]
+                    .iter()
+                    .map(|l| format!("{l};").into_bytes())
+                    .collect();
+                    writer
+                        .write_all(&write_response(&command, "00", &lines))
+                        .unwrap();
+                }
+                "MD" => {
+                    writer
+                        .write_all(&write_response(&command, "00", &[]))
+                        .unwrap();
+                    for k in 0..scans {
+                        let ranges: Vec<u32> = (0..1081)
+                            .map(|i| if i < 5 { 5 } else { 1000 + i + 10 * k })
+                            .collect();
+                        let mut bytes =
+                            write_response(&command, "99", &scan_lines(1_000 + 25 * k, &ranges));
+                        if k == 4 {
+                            bytes[200] ^= 0x02;
+                        }
+                        writer.write_all(&bytes).unwrap();
+                        std::thread::sleep(Duration::from_millis(25));
+                    }
+                    // Silent from here on, connection open.
+                    std::thread::sleep(Duration::from_secs(4));
+                    return;
+                }
+                _ => writer
+                    .write_all(&write_response(&command, "0E", &[]))
+                    .unwrap(),
+            }
+        }
+    });
+    (port, handle)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hokuyo_driver_reads_scip_scans_skips_a_corrupt_one_and_reports_silence() {
+    let (sensor_port, emulator) = hokuyo_emulator(12);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "base");
+    let mut scans = Subscriber::declare(
+        &session,
+        &topics::scan(&RobotId::new("i3").unwrap(), "front"),
+        &metrics,
+    )
+    .await
+    .unwrap();
+    let metrics_port = free_port();
+    let _ingest = Process::start(lidarfleet().args([
+        "ingest",
+        "--robot",
+        "i3",
+        "--connect",
+        &endpoint,
+        "--source",
+        &format!("hokuyo:127.0.0.1:{sensor_port}"),
+        "--stale-after-ms",
+        "300",
+        "--metrics-addr",
+        &format!("127.0.0.1:{metrics_port}"),
+    ]));
+    let mut received = Vec::new();
+    while let Ok(Ok(scan)) = tokio::time::timeout(Duration::from_secs(10), scans.recv()).await {
+        received.push(scan.message);
+        if received.len() == 11 {
+            break;
+        }
+    }
+    assert_eq!(received.len(), 11, "12 scans sent, the corrupt one skipped");
+    for (n, scan) in received.iter().enumerate() {
+        let k = if n < 4 { n } else { n + 1 } as f32;
+        assert_eq!(scan.ranges_m.len(), 1081);
+        assert!(
+            scan.ranges_m[..5].iter().all(|r| r.is_infinite()),
+            "error codes are no return"
+        );
+        assert!((scan.ranges_m[100] - (1100.0 + 10.0 * k) / 1000.0).abs() < 1e-6);
+        assert!((scan.angle_min_rad + 135f32.to_radians()).abs() < 1e-6);
+    }
+    // Stamps never go backwards; once the host-to-sensor offset has settled (its running minimum
+    // is reached within the first scans) the sensor's own clock sets the spacing exactly:
+    // 25 ms, and 50 ms across the skipped scan.
+    let gaps: Vec<i64> = received
+        .windows(2)
+        .map(|w| w[1].header.stamp_ns as i64 - w[0].header.stamp_ns as i64)
+        .collect();
+    assert!(gaps.iter().all(|g| *g >= 0), "{gaps:?}");
+    assert_eq!(gaps[3], 50_000_000, "{gaps:?}");
+    assert!(gaps[4..].iter().all(|g| *g == 25_000_000), "{gaps:?}");
+    let body = wait_for("the sensor to go stale", Duration::from_secs(10), || {
+        scrape(metrics_port).filter(|b| {
+            metric(b, "lidarfleet_sensor_stale{sensor=\"i3/lidar/front\"}") == Some(1.0)
+        })
+    });
+    assert_eq!(metric(&body, "lidarfleet_decode_errors_total{stream=\"fleet/i3/lidar/front/scan\",reason=\"checksum\"}"), Some(1.0));
+    emulator.join().unwrap();
+}

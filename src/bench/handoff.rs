@@ -29,7 +29,8 @@ pub struct HandoffBenchArgs {
 }
 
 pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
-    let data = lidarfleet_formats::shared_data_dir().context("the KITTI frame is read from the shared data")?;
+    let data = lidarfleet_formats::shared_data_dir()
+        .context("the KITTI frame is read from the shared data")?;
     let points = lidarfleet_formats::kitti::parse(&std::fs::read(data.join("kitti/000000.bin"))?)?;
     let robot = RobotId::new(format!("bench{}", std::process::id() % 10_000))?;
     let metrics = Metrics::new("bench", robot.as_str());
@@ -60,7 +61,9 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
             }
             cloud.header.stamp_ns = now_ns();
         })?;
-        let latency = from_reader.recv_timeout(Duration::from_secs(2)).context("iceoryx2 cloud lost")?;
+        let latency = from_reader
+            .recv_timeout(Duration::from_secs(2))
+            .context("iceoryx2 cloud lost")?;
         if seq >= 5 {
             shm_latencies.push(latency);
         }
@@ -69,7 +72,12 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
     let _ = reader.join();
 
     // Zenoh, peer to peer.
-    let endpoint = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
+    let endpoint = format!(
+        "tcp/127.0.0.1:{}",
+        std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port()
+    );
     let a = open_session(&TransportOptions::peer(&[&endpoint], &[])).await?;
     let b = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint])).await?;
     let topic = topics::cloud(&robot, "kitti");
@@ -78,13 +86,19 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
     while !zenoh_publisher.has_subscribers().await {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let mut message = PointCloud { header: Header::new(robot.as_str(), "lidar/kitti", 0, 0), frame: Frame::Sensor, points: points.clone() };
+    let mut message = PointCloud {
+        header: Header::new(robot.as_str(), "lidar/kitti", 0, 0),
+        frame: Frame::Sensor,
+        points: points.clone(),
+    };
     let mut zenoh_latencies = Vec::with_capacity(args.samples);
     for seq in 0..args.samples + 5 {
         message.header.seq = seq as u64;
         message.header.stamp_ns = now_ns();
         zenoh_publisher.put(&message).await?;
-        let received = tokio::time::timeout(Duration::from_secs(5), zenoh_subscriber.recv()).await.context("Zenoh cloud lost")??;
+        let received = tokio::time::timeout(Duration::from_secs(5), zenoh_subscriber.recv())
+            .await
+            .context("Zenoh cloud lost")??;
         if seq >= 5 {
             zenoh_latencies.push(received.latency_s * 1e6);
         }
@@ -93,7 +107,10 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
         l.sort_by(f64::total_cmp);
     }
     let row = |name: &str, l: &[f64]| (name.to_string(), percentile(l, 0.5), percentile(l, 0.99));
-    let rows = [row("iceoryx2", &shm_latencies), row("zenoh-peer", &zenoh_latencies)];
+    let rows = [
+        row("iceoryx2", &shm_latencies),
+        row("zenoh-peer", &zenoh_latencies),
+    ];
     println!("| transport | points | p50 (us) | p99 (us) |");
     println!("|---|---:|---:|---:|");
     for (name, p50, p99) in &rows {
@@ -101,7 +118,10 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
     }
     if args.json {
         for (name, p50, p99) in &rows {
-            println!("{}", serde_json::json!({"transport": name, "points": points.len(), "p50_us": p50, "p99_us": p99}));
+            println!(
+                "{}",
+                serde_json::json!({"transport": name, "points": points.len(), "p50_us": p50, "p99_us": p99})
+            );
         }
     }
     let _ = (a.close().await, b.close().await);

@@ -5,6 +5,13 @@
 //! - `vlp16-udp:ADDR` — a live Velodyne VLP-16 (default `0.0.0.0:2368`): packets are checked,
 //!   grouped into revolutions, and each revolution decoded straight into a loaned shared-memory
 //!   cloud; stamped with the host's receive time of its first packet.
+//! - `hokuyo:HOST:PORT` — a live Hokuyo on Ethernet speaking SCIP 2.0 (UST-10LX, UTM-30LX-EW;
+//!   default address 192.168.0.10:10940): `SCIP2.0`, `PP` for the geometry, `BM`, then `MD`
+//!   continuous scans over every step. Each scan is stamped with the sensor's clock mapped onto
+//!   the host's (the offset is the smallest seen host-minus-sensor difference, so transport jitter
+//!   does not move the stamps; the first few scans, before that minimum is reached, are stamped
+//!   up to one transport delay late); ranges under `DMIN` (the sensor's error codes) or over `DMAX` are
+//!   no return (`+inf`). A dropped connection is retried every second.
 //! - `file:PATH` — a recording, replayed by its timestamps (`--rate 1` real time, `--rate 4`
 //!   four times faster, `--rate max` as fast as the transport takes it), `--loop`ed if asked:
 //!   VLP-16 raw payloads or pcap/pcapng captures (clouds), KITTI `.bin` and PCD (one cloud,
@@ -122,8 +129,11 @@ pub async fn run(ctx: NodeContext, args: IngestArgs) -> anyhow::Result<()> {
         None => std::future::pending().await,
         Some(source) => match source.split_once(':') {
             Some(("vlp16-udp", addr)) => vlp16_udp(&ctx, &robot, &args, addr).await,
+            Some(("hokuyo", addr)) => hokuyo(&ctx, &robot, &args, addr).await,
             Some(("file", path)) => replay(&ctx, &robot, &args, PathBuf::from(path)).await,
-            _ => bail!("--source {source:?}: expected vlp16-udp:ADDR or file:PATH"),
+            _ => {
+                bail!("--source {source:?}: expected vlp16-udp:ADDR, hokuyo:HOST:PORT or file:PATH")
+            }
         },
     }
 }
@@ -172,22 +182,7 @@ async fn vlp16_udp(
         stream: topic.key().to_string(),
         logged: HashSet::new(),
     };
-    let stale: Family<StreamSensor, Gauge> = Family::default();
-    ctx.metrics.register(
-        "lidarfleet_sensor_stale",
-        "1 while a live sensor has been silent longer than its limit",
-        stale.clone(),
-    );
-    let stale = stale
-        .get_or_create(&StreamSensor {
-            sensor: format!("{robot}/lidar/{}", args.sensor),
-        })
-        .clone();
-    stale.set(1);
-    let health_key = keys::health(robot, &format!("ingest/lidar/{}", args.sensor));
-    let mut token = None;
-    let mut watchdog = Watchdog::new(Duration::from_millis(args.stale_after_ms));
-    let started = Instant::now();
+    let mut health = Health::new(ctx, robot, &args.sensor, args.stale_after_ms);
     let decoder = Decoder::default();
     let mut assembler = RevolutionAssembler::default();
     let (mut seq, mut packet_index, mut first_stamp) = (0u64, 0u64, None);
@@ -206,11 +201,7 @@ async fn vlp16_udp(
                         continue;
                     }
                 };
-                if watchdog.feed(started.elapsed()) == Change::BecameFresh {
-                    stale.set(0);
-                    token = Some(lifecycle::declare_alive(&ctx.session, &health_key).await?);
-                    tracing::info!(sensor = args.sensor, "VLP-16 is sending");
-                }
+                health.heard(&ctx.session).await?;
                 first_stamp.get_or_insert_with(now_ns);
                 if let Some(revolution) = assembler.push(&packet) {
                     let header = Header::new(robot.as_str(), format!("lidar/{}", args.sensor), seq, first_stamp.take().unwrap_or_else(now_ns));
@@ -220,15 +211,8 @@ async fn vlp16_udp(
                     ctx.metrics.observe_stage("vlp16_revolution", decode_started);
                 }
             }
-            _ = check.tick() => {
-                if watchdog.check(started.elapsed()) == Change::BecameStale {
-                    stale.set(1);
-                    token = None;
-                    tracing::warn!(sensor = args.sensor, "VLP-16 silent for more than {} ms: stale", args.stale_after_ms);
-                }
-            }
+            _ = check.tick() => health.check(),
         }
-        let _ = &token;
     }
 }
 
@@ -577,6 +561,253 @@ async fn vibration(ctx: NodeContext, robot: RobotId, window_s: f64) -> anyhow::R
                     vertical_accel_std_mps2: v.std_mps2,
                 }).await?;
                 seq += 1;
+            }
+        }
+    }
+}
+
+/// One live sensor's health: its watchdog, its `lidarfleet_sensor_stale` gauge and its
+/// liveliness token, held only while it sends.
+struct Health {
+    watchdog: Watchdog,
+    stale: Gauge,
+    key: String,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    started: Instant,
+}
+
+impl Health {
+    fn new(ctx: &NodeContext, robot: &RobotId, sensor: &str, stale_after_ms: u64) -> Self {
+        let family: Family<StreamSensor, Gauge> = Family::default();
+        ctx.metrics.register(
+            "lidarfleet_sensor_stale",
+            "1 while a live sensor has been silent longer than its limit",
+            family.clone(),
+        );
+        let stale = family
+            .get_or_create(&StreamSensor {
+                sensor: format!("{robot}/lidar/{sensor}"),
+            })
+            .clone();
+        stale.set(1);
+        Self {
+            watchdog: Watchdog::new(Duration::from_millis(stale_after_ms)),
+            stale,
+            key: keys::health(robot, &format!("ingest/lidar/{sensor}")),
+            token: None,
+            started: Instant::now(),
+        }
+    }
+
+    async fn heard(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
+        if self.watchdog.feed(self.started.elapsed()) == Change::BecameFresh {
+            self.stale.set(0);
+            self.token = Some(lifecycle::declare_alive(session, &self.key).await?);
+            tracing::info!(key = self.key, "sensor is sending");
+        }
+        Ok(())
+    }
+
+    fn check(&mut self) {
+        if self.watchdog.check(self.started.elapsed()) == Change::BecameStale {
+            self.stale.set(1);
+            self.token = None;
+            tracing::warn!(key = self.key, "sensor silent: stale");
+        }
+    }
+}
+
+/// A SCIP connection: sends commands, splits what comes back into response blocks.
+struct Scip {
+    stream: tokio::net::TcpStream,
+    splitter: lidarfleet_ingest::scip::BlockSplitter,
+    buffer: Vec<u8>,
+}
+
+impl Scip {
+    /// Sends `command` and returns its response (the scanner answers in order).
+    async fn exchange(
+        &mut self,
+        command: &str,
+    ) -> anyhow::Result<lidarfleet_ingest::scip::Response> {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        self.stream.write_all(command.as_bytes()).await?;
+        loop {
+            if let Some(block) = self.splitter.next_block() {
+                let lines: Vec<&[u8]> = block.iter().map(Vec::as_slice).collect();
+                return Ok(lidarfleet_ingest::scip::Response::parse(&lines)?);
+            }
+            let n =
+                tokio::time::timeout(Duration::from_secs(2), self.stream.read(&mut self.buffer))
+                    .await
+                    .context("the Hokuyo did not answer")??;
+            anyhow::ensure!(n > 0, "the Hokuyo closed the connection");
+            self.splitter.push(&self.buffer[..n]);
+        }
+    }
+
+    /// Switches to SCIP 2.0, reads the geometry, turns the laser on and starts continuous scans.
+    async fn start(&mut self) -> anyhow::Result<lidarfleet_ingest::scip::Parameters> {
+        use lidarfleet_ingest::scip::{md_command, Parameters};
+        // A scanner already in SCIP 2.0 refuses the switch; either way it is in 2.0 afterwards.
+        let _ = self.exchange("SCIP2.0\n").await;
+        let parameters =
+            Parameters::from_response(self.exchange("PP\n").await?.expect_status(&["00"])?)?;
+        self.exchange("BM\n").await?.expect_status(&["00", "02"])?;
+        self.exchange(&md_command(parameters.first_step, parameters.last_step, 0))
+            .await?
+            .expect_status(&["00"])?;
+        Ok(parameters)
+    }
+}
+
+/// The sensor's 24-bit millisecond clock, unwrapped and mapped onto the host's: the offset is the
+/// smallest host-minus-sensor difference seen, so transport delays do not move the stamps.
+#[derive(Debug, Default)]
+struct SensorClock {
+    wraps: u64,
+    last_ms: Option<u32>,
+    offset_ns: Option<i128>,
+    last_stamp_ns: u64,
+}
+
+impl SensorClock {
+    fn stamp_ns(&mut self, sensor_ms: u32, host_ns: u64) -> u64 {
+        if self
+            .last_ms
+            .is_some_and(|last| sensor_ms < last && last - sensor_ms > 1 << 23)
+        {
+            self.wraps += 1;
+        }
+        self.last_ms = Some(sensor_ms);
+        let sensor_ns = i128::from((self.wraps << 24) + u64::from(sensor_ms)) * 1_000_000;
+        let offset = self.offset_ns.map_or(i128::from(host_ns) - sensor_ns, |o| {
+            o.min(i128::from(host_ns) - sensor_ns)
+        });
+        self.offset_ns = Some(offset);
+        // A shrinking offset must not make a stamp earlier than the one before it.
+        let stamp = ((sensor_ns + offset).max(0) as u64).max(self.last_stamp_ns);
+        self.last_stamp_ns = stamp;
+        stamp
+    }
+}
+
+async fn hokuyo(
+    ctx: &NodeContext,
+    robot: &RobotId,
+    args: &IngestArgs,
+    addr: &str,
+) -> anyhow::Result<()> {
+    use lidarfleet_ingest::scip::{BlockSplitter, Response, Scan};
+    use tokio::io::AsyncReadExt;
+
+    let topic = topics::scan(robot, &args.sensor);
+    let scans = Publisher::declare(&ctx.session, &topic, &ctx.metrics).await?;
+    let mut bad = BadInput {
+        metrics: ctx.metrics.clone(),
+        stream: topic.key().to_string(),
+        logged: HashSet::new(),
+    };
+    let mut health = Health::new(ctx, robot, &args.sensor, args.stale_after_ms);
+    let mut seq = 0u64;
+    let mut check = tokio::time::interval(Duration::from_millis((args.stale_after_ms / 4).max(10)));
+    loop {
+        let stream = match tokio::net::TcpStream::connect(addr).await {
+            Ok(stream) => stream,
+            Err(e) => {
+                tracing::warn!("connecting to the Hokuyo at {addr}: {e}; retrying in 1 s");
+                health.check();
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        let mut scip = Scip {
+            stream,
+            splitter: BlockSplitter::default(),
+            buffer: vec![0u8; 16_384],
+        };
+        let parameters = match scip.start().await {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::warn!("setting up the Hokuyo at {addr}: {e:#}; retrying in 1 s");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        tracing::info!(?parameters, "Hokuyo streaming");
+        let increment = std::f64::consts::TAU / f64::from(parameters.steps_per_turn);
+        let scan_period_s = 60.0 / f64::from(parameters.scans_per_minute.max(1));
+        let beams = (parameters.last_step - parameters.first_step + 1) as usize;
+        let mut clock = SensorClock::default();
+        loop {
+            while let Some(block) = scip.splitter.next_block() {
+                let lines: Vec<&[u8]> = block.iter().map(Vec::as_slice).collect();
+                let scan = Response::parse(&lines).and_then(|r| {
+                    r.expect_status(&["99"])?;
+                    Scan::from_response(&r)
+                });
+                let scan = match scan {
+                    Ok(scan) if scan.ranges_mm.len() == beams => scan,
+                    Ok(scan) => {
+                        bad.record(
+                            "beam_count",
+                            &format!("{} ranges, {beams} expected", scan.ranges_mm.len()),
+                        );
+                        continue;
+                    }
+                    Err(e) => {
+                        bad.record(e.reason(), &e);
+                        continue;
+                    }
+                };
+                let stamp_ns = clock.stamp_ns(scan.timestamp_ms, now_ns());
+                let in_limits =
+                    |mm: u32| mm >= parameters.min_range_mm && mm <= parameters.max_range_mm;
+                let message = LaserScan {
+                    header: Header::new(
+                        robot.as_str(),
+                        format!("lidar/{}", args.sensor),
+                        seq,
+                        stamp_ns,
+                    ),
+                    angle_min_rad: parameters.angle_rad(parameters.first_step) as f32,
+                    angle_increment_rad: increment as f32,
+                    time_increment_s: (scan_period_s / f64::from(parameters.steps_per_turn)) as f32,
+                    range_min_m: parameters.min_range_mm as f32 / 1000.0,
+                    range_max_m: parameters.max_range_mm as f32 / 1000.0,
+                    ranges_m: scan
+                        .ranges_mm
+                        .iter()
+                        .map(|mm| {
+                            if in_limits(*mm) {
+                                *mm as f32 / 1000.0
+                            } else {
+                                f32::INFINITY
+                            }
+                        })
+                        .collect(),
+                    intensities: Vec::new(),
+                };
+                seq += 1;
+                health.heard(&ctx.session).await?;
+                scans.put(&message).await?;
+            }
+            if scip.splitter.pending() > 1 << 20 {
+                bad.record(
+                    "unterminated",
+                    &"over 1 MiB without the end of a response; resynchronising",
+                );
+                scip.splitter = BlockSplitter::default();
+            }
+            tokio::select! {
+                read = scip.stream.read(&mut scip.buffer) => match read {
+                    Ok(n) if n > 0 => scip.splitter.push(&scip.buffer[..n]),
+                    other => {
+                        tracing::warn!("the Hokuyo connection ended ({other:?}); reconnecting");
+                        break;
+                    }
+                },
+                _ = check.tick() => health.check(),
             }
         }
     }

@@ -8,8 +8,10 @@
 //! - [`vibration::VibrationMonitor`]: standard deviation of vertical acceleration over a sliding
 //!   window.
 //! - [`watchdog::Watchdog`]: a sensor that stops sending turns stale after a set time.
+//! - [`scip`]: the Hokuyo SCIP 2.0 protocol (encoding, checksums, responses, scans).
 
 pub mod replay;
+pub mod scip;
 pub mod servo;
 pub mod vibration;
 pub mod watchdog;
