@@ -10,6 +10,7 @@ mod convert;
 mod demo;
 mod node;
 mod nodes;
+mod recording;
 
 use clap::{Parser, Subcommand};
 
@@ -36,6 +37,10 @@ enum Command {
     Monitor(nodes::monitor::MonitorArgs),
     /// A Zenoh router (the base station's), built on the same zenoh as every process.
     Router(nodes::router::RouterArgs),
+    /// Record every stream under `fleet/**` to an MCAP file (opens in Foxglove).
+    Record(recording::RecordArgs),
+    /// Play an MCAP recording back onto the bus.
+    Replay(recording::ReplayArgs),
     /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
     /// CARMEN to CSV, ...).
     Convert(convert::ConvertArgs),
@@ -84,6 +89,18 @@ fn main() -> anyhow::Result<()> {
             Command::Router(args) => nodes::router::run(args).await,
             Command::Bench(command) => bench::run(command).await,
             Command::Convert(args) => convert::run(args),
+            Command::Record(args) => {
+                node::serve("record", args.node.clone(), |ctx| {
+                    recording::record(ctx, args)
+                })
+                .await
+            }
+            Command::Replay(args) => {
+                node::serve("replay", args.node.clone(), |ctx| {
+                    recording::replay(ctx, args)
+                })
+                .await
+            }
         }
     })
 }

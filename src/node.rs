@@ -23,7 +23,7 @@ pub struct NodeArgs {
 }
 
 /// Processes that run on the base station by default.
-const BASE_PROCESSES: [&str; 1] = ["monitor"];
+const BASE_PROCESSES: [&str; 3] = ["monitor", "record", "replay"];
 
 impl NodeArgs {
     /// `--robot`, or the process's default.

@@ -204,6 +204,25 @@ pub fn peek_header(bytes: &[u8]) -> Result<(MessageKind, Header), DecodeError> {
     Ok((kind, header))
 }
 
+/// The same message with its header's acquisition time replaced, without knowing its type (the
+/// header is the first field of every message): for replaying recordings on the wall clock.
+pub fn restamp(bytes: &[u8], stamp_ns: u64) -> Result<Vec<u8>, DecodeError> {
+    let (kind, body) = check_preamble(bytes, DEFAULT_MAX_MESSAGE_BYTES, None)?;
+    let (mut header, rest) =
+        postcard::take_from_bytes::<Header>(body).map_err(|source| DecodeError::Malformed {
+            kind: kind.name(),
+            source,
+        })?;
+    header.stamp_ns = stamp_ns;
+    let mut out = bytes[..PREAMBLE_LEN].to_vec();
+    postcard::to_io(&header, &mut out).map_err(|source| DecodeError::Malformed {
+        kind: kind.name(),
+        source,
+    })?;
+    out.extend_from_slice(rest);
+    Ok(out)
+}
+
 fn check_preamble(
     bytes: &[u8],
     max_bytes: usize,
@@ -288,6 +307,16 @@ mod tests {
         round_trip(testutil::alert());
         round_trip(testutil::truth());
         round_trip(testutil::vibration());
+    }
+
+    #[test]
+    fn restamping_changes_only_the_stamp() {
+        let cloud = testutil::cloud();
+        let bytes = restamp(&encode(&cloud).unwrap(), 42).unwrap();
+        let back: crate::sensors::PointCloud = decode(&bytes).unwrap();
+        assert_eq!(back.header.stamp_ns, 42);
+        assert_eq!(back.points, cloud.points);
+        assert_eq!(back.header.seq, cloud.header.seq);
     }
 
     #[test]

@@ -29,8 +29,8 @@ pub mod sim;
 pub mod topics;
 
 pub use codec::{
-    decode, decode_with_limit, encode, peek_header, DecodeError, EncodeError, Message, MessageKind,
-    DEFAULT_MAX_MESSAGE_BYTES, SCHEMA_VERSION,
+    decode, decode_with_limit, encode, peek_header, restamp, DecodeError, EncodeError, Message,
+    MessageKind, DEFAULT_MAX_MESSAGE_BYTES, SCHEMA_VERSION,
 };
 pub use header::{Frame, Header};
 pub use keys::{RobotId, RobotIdError};
