@@ -55,7 +55,7 @@ pub fn guess_format(path: &Path, bytes: &[u8]) -> anyhow::Result<InputFormat> {
         "pcd" => InputFormat::Pcd,
         "log" | "clf" | "carmen" => InputFormat::Carmen,
         "csv" => InputFormat::Csv,
-        "bin" if bytes.len() % PACKET_BYTES == 0 && bytes.starts_with(&[0xff, 0xee]) => {
+        "bin" if bytes.len().is_multiple_of(PACKET_BYTES) && bytes.starts_with(&[0xff, 0xee]) => {
             InputFormat::Vlp16Raw
         }
         "bin" => InputFormat::Kitti,

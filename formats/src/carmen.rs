@@ -325,8 +325,8 @@ mod tests {
 
     #[test]
     fn the_third_line_of_the_log_parses_field_by_field() {
-        let line = format!("FLASER 3 1.0 2.0 81.83 0.600266 -0.032033 -0.354665 0.698000 -0.015000 -0.463373 976052890.244111 intel 976052890.244111");
-        let Some(Record::Laser(r)) = parse_line(&line, 3).unwrap() else {
+        let line = "FLASER 3 1.0 2.0 81.83 0.600266 -0.032033 -0.354665 0.698000 -0.015000 -0.463373 976052890.244111 intel 976052890.244111";
+        let Some(Record::Laser(r)) = parse_line(line, 3).unwrap() else {
             panic!()
         };
         assert_eq!(r.ranges_m, vec![1.0, 2.0, 81.83]);

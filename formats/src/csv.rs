@@ -173,8 +173,8 @@ mod tests {
     fn rows_round_trip_with_and_without_poses() {
         let row = ScanRow {
             stamp_ns: 976052890244111000,
-            angle_min_rad: -1.5707963267948966,
-            angle_increment_rad: 0.017453292519943295,
+            angle_min_rad: -std::f64::consts::FRAC_PI_2,
+            angle_increment_rad: 1f64.to_radians(),
             range_min_m: 0.0,
             range_max_m: 81.83,
             pose: Some([0.6, -0.03, -0.35]),

@@ -182,7 +182,7 @@ impl Default for Decoder {
 
 /// Ring (0 = lowest elevation) of laser `laser` as fired.
 pub fn ring_of(laser: usize) -> u16 {
-    (if laser % 2 == 0 {
+    (if laser.is_multiple_of(2) {
         laser / 2
     } else {
         LASERS / 2 + laser / 2

@@ -203,7 +203,7 @@ impl Scan {
             .ok_or(ScipError::Missing("timestamp"))?;
         let timestamp_ms = decode(stamp, 3)?;
         let data: Vec<u8> = response.lines[1..].concat();
-        if data.len() % 3 != 0 {
+        if !data.len().is_multiple_of(3) {
             return Err(ScipError::Length {
                 found: data.len(),
                 width: 3,
