@@ -262,3 +262,145 @@ async fn the_hokuyo_driver_reads_scip_scans_skips_a_corrupt_one_and_reports_sile
     assert_eq!(metric(&body, "lidarfleet_decode_errors_total{stream=\"fleet/i3/lidar/front/scan\",reason=\"checksum\"}"), Some(1.0));
     emulator.join().unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_servo_sweep_becomes_one_cloud_with_the_floor_flat_at_zero() {
+    use lidarfleet_bus::Publisher;
+    use lidarfleet_proto::localisation::Pose2;
+    use lidarfleet_proto::sensors::{Imu, LaserScan, ServoAngle};
+    use lidarfleet_proto::Header;
+    use lidarfleet_sim::sensors::{Lidar2dConfig, Mount};
+    use lidarfleet_sim::world::World;
+    use rand::SeedableRng;
+
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "i4");
+    let robot = RobotId::new("i4").unwrap();
+    let _ingest = Process::start(lidarfleet().args([
+        "ingest",
+        "--robot",
+        "i4",
+        "--connect",
+        &endpoint,
+        "--servo-sweep",
+        "tilt",
+        "--sensor",
+        "servo",
+        "--servo-axis-m",
+        "0,0,0.5",
+        "--servo-offset-m",
+        "0,0,0",
+    ]));
+    let scans = Publisher::declare(&session, &topics::scan(&robot, "servo"), &metrics)
+        .await
+        .unwrap();
+    let angles = Publisher::declare(&session, &topics::servo_angle(&robot, "tilt"), &metrics)
+        .await
+        .unwrap();
+    let imu = Publisher::declare(&session, &topics::imu(&robot), &metrics)
+        .await
+        .unwrap();
+    for _ in 0..300 {
+        if scans.has_subscribers().await
+            && angles.has_subscribers().await
+            && imu.has_subscribers().await
+        {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let node = open_node("e2e_sweep_reader", &metrics).unwrap();
+    let key = keys::cloud(&robot, "servo-sweep");
+    let clouds = wait_for("the sweep's cloud service", Duration::from_secs(30), || {
+        CloudSubscriber::create(&node, &key).ok()
+    });
+
+    // The rig: a 2D LiDAR on the servo axis 0.5 m above an open floor, swept from 10 to 60 deg
+    // down and back. Scans are cast by the simulator's sensor model, without noise.
+    let world = World::open_floor(20.0, 2.6);
+    let scene = world.scene(0.0, Vec::new());
+    let tilts: Vec<f64> = (0..=25)
+        .chain((0..25).rev())
+        .map(|k| (10.0 + 2.0 * f64::from(k)).to_radians())
+        .collect();
+    let start = lidarfleet_bus::clock::now_ns();
+    for (k, tilt) in tilts.iter().enumerate() {
+        let stamp = start + k as u64 * 25_000_000;
+        let lidar = Lidar2dConfig {
+            range_sigma_m: 0.0,
+            artefact_probability: 0.0,
+            dropout_probability: 0.0,
+            mount: Mount {
+                x_m: 0.0,
+                y_m: 0.0,
+                z_m: 0.5,
+                roll_deg: 0.0,
+                pitch_down_deg: tilt.to_degrees(),
+                yaw_deg: 0.0,
+            },
+            ..Lidar2dConfig::default()
+        };
+        let (ranges_m, intensities) = lidar.scan(
+            &scene,
+            &Pose2 {
+                x_m: 0.0,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+            },
+            0,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        );
+        angles
+            .put(&ServoAngle {
+                header: Header::new("i4", "servo/tilt", k as u64, stamp),
+                tilt_rad: *tilt,
+            })
+            .await
+            .unwrap();
+        imu.put(&Imu {
+            header: Header::new("i4", "imu", k as u64, stamp),
+            linear_acceleration_mps2: [0.0, 0.0, 9.81],
+            angular_velocity_radps: [0.0; 3],
+        })
+        .await
+        .unwrap();
+        scans
+            .put(&LaserScan {
+                header: Header::new("i4", "lidar/servo", k as u64, stamp),
+                angle_min_rad: lidar.angle_min_rad() as f32,
+                angle_increment_rad: lidar.angle_increment_rad() as f32,
+                time_increment_s: 0.0,
+                range_min_m: 0.1,
+                range_max_m: 30.0,
+                ranges_m,
+                intensities,
+            })
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let sample = wait_for("the sweep's cloud", Duration::from_secs(20), || {
+        clouds.recv_timeout(Duration::from_millis(200)).unwrap()
+    });
+    let cloud = sample.payload();
+    // The first sweep holds the 26 scans down (10 to 60 deg). Beams reaching forward and down meet
+    // the floor, those turned back over the LiDAR meet the 2.6 m ceiling: every point lies on one
+    // of the two planes, in the base frame.
+    let on = |p: &lidarfleet_proto::shm::ShmPoint, z: f32| (p.z_m - z).abs() < 2e-3;
+    let floor = cloud.points().iter().filter(|p| on(p, 0.0)).count();
+    let off_planes: Vec<_> = cloud
+        .points()
+        .iter()
+        .filter(|p| !on(p, 0.0) && !on(p, 2.6))
+        .take(3)
+        .collect();
+    assert!(
+        off_planes.is_empty(),
+        "points off the floor and ceiling: {off_planes:?}"
+    );
+    assert!(floor > 26 * 300, "{floor} floor points of {}", cloud.len());
+    assert_eq!(cloud.header.frame(), lidarfleet_proto::Frame::Base);
+}

@@ -37,10 +37,11 @@ pub enum MessageKind {
     Alert = 9,
     GroundTruthPose = 10,
     Vibration = 11,
+    ServoAngle = 12,
 }
 
 impl MessageKind {
-    const ALL: [MessageKind; 11] = [
+    const ALL: [MessageKind; 12] = [
         MessageKind::LaserScan,
         MessageKind::PointCloud,
         MessageKind::Imu,
@@ -52,6 +53,7 @@ impl MessageKind {
         MessageKind::Alert,
         MessageKind::GroundTruthPose,
         MessageKind::Vibration,
+        MessageKind::ServoAngle,
     ];
 
     /// The kind whose tag is `tag`, if any.
@@ -73,6 +75,7 @@ impl MessageKind {
             MessageKind::Alert => "alert",
             MessageKind::GroundTruthPose => "ground_truth_pose",
             MessageKind::Vibration => "vibration",
+            MessageKind::ServoAngle => "servo_angle",
         }
     }
 }
@@ -307,6 +310,7 @@ mod tests {
         round_trip(testutil::alert());
         round_trip(testutil::truth());
         round_trip(testutil::vibration());
+        round_trip(testutil::servo());
     }
 
     #[test]

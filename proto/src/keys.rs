@@ -6,6 +6,7 @@
 //! fleet/<robot>/imu                      IMU                 (Imu)
 //! fleet/<robot>/imu/vibration            vertical vibration  (Vibration)
 //! fleet/<robot>/odom                     wheel odometry      (WheelOdometry)
+//! fleet/<robot>/servo/<servo>/angle      servo tilt          (ServoAngle)
 //! fleet/<robot>/camera/<camera>/detections                   (CameraDetections)
 //! fleet/<robot>/pose                     localisation        (PoseEstimate)
 //! fleet/<robot>/safety/state             go / slow / stop    (SafetyState)
@@ -124,6 +125,10 @@ pub fn imu(robot: &RobotId) -> String {
 
 pub fn vibration(robot: &RobotId) -> String {
     stream(robot, "imu/vibration")
+}
+
+pub fn servo_angle(robot: &RobotId, servo: &str) -> String {
+    stream(robot, &format!("servo/{servo}/angle"))
 }
 
 pub fn odometry(robot: &RobotId) -> String {

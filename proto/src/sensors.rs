@@ -345,3 +345,22 @@ impl Message for Vibration {
         Ok(())
     }
 }
+
+/// The tilt of a servo that sweeps a 2D LiDAR (DESIGN.md section 3), as its controller reports
+/// it: positive tilts the LiDAR's x axis towards the floor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServoAngle {
+    pub header: Header,
+    pub tilt_rad: f64,
+}
+
+impl Message for ServoAngle {
+    const KIND: MessageKind = MessageKind::ServoAngle;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.header.validate()?;
+        finite("tilt_rad", &[self.tilt_rad])
+    }
+}

@@ -6,11 +6,11 @@ use crate::safety::{
     Alert, Hazard, HazardKind, HazardList, InputAge, OrientedBox, SafetyDecision, SafetyState,
     Severity,
 };
-use crate::sensors::Vibration;
 use crate::sensors::{
     CameraDetections, CameraIntrinsics, Detection, ImageBox, Imu, LaserScan, Point, PointCloud,
     PointLabel, Pose3, WheelOdometry,
 };
+use crate::sensors::{ServoAngle, Vibration};
 use crate::sim::GroundTruthPose;
 
 pub fn header() -> Header {
@@ -180,5 +180,12 @@ pub fn vibration() -> Vibration {
         samples: 200,
         vertical_accel_mean_mps2: 9.81,
         vertical_accel_std_mps2: 0.31,
+    }
+}
+
+pub fn servo() -> ServoAngle {
+    ServoAngle {
+        header: header(),
+        tilt_rad: 0.4,
     }
 }

@@ -5,7 +5,9 @@ use std::marker::PhantomData;
 use crate::keys::{self, RobotId};
 use crate::localisation::PoseEstimate;
 use crate::safety::{Alert, HazardList, SafetyState};
-use crate::sensors::{CameraDetections, Imu, LaserScan, PointCloud, Vibration, WheelOdometry};
+use crate::sensors::{
+    CameraDetections, Imu, LaserScan, PointCloud, ServoAngle, Vibration, WheelOdometry,
+};
 use crate::sim::GroundTruthPose;
 
 /// How a stream must be delivered. The bus maps each class to Zenoh reliability, congestion
@@ -73,6 +75,9 @@ pub fn imu(robot: &RobotId) -> Topic<Imu> {
 }
 pub fn vibration(robot: &RobotId) -> Topic<Vibration> {
     Topic::new(keys::vibration(robot), DeliveryClass::Status)
+}
+pub fn servo_angle(robot: &RobotId, servo: &str) -> Topic<ServoAngle> {
+    Topic::new(keys::servo_angle(robot, servo), DeliveryClass::SensorData)
 }
 pub fn odometry(robot: &RobotId) -> Topic<WheelOdometry> {
     Topic::new(keys::odometry(robot), DeliveryClass::SafetyCritical)

@@ -18,6 +18,12 @@
 //!   repeated every `--period-s`), CARMEN logs (scans and odometry), scan CSV (scans).
 //!   Replayed messages are stamped with the wall-clock time they go out, keeping their spacing.
 //!
+//! With `--servo-sweep SERVO`, the scans of `--sensor` are paired with the servo's reported
+//! tilts (interpolated at each scan's stamp), turned into 3D with the rig's geometry
+//! (`--servo-axis-m`, `--servo-offset-m`), levelled by the mean accelerometer reading over the
+//! sweep when the robot's IMU publishes, and sent as one cloud per sweep (a sweep ends where the
+//! servo turns back) on `lidar/<sensor>-sweep/cloud`. Scans with no tilt to pair are counted.
+//!
 //! With `--vibration-window-s`, the process also follows the robot's IMU stream and publishes
 //! the standard deviation of vertical acceleration over that window, once a second, as a
 //! message (`fleet/<robot>/imu/vibration`) and a gauge.
@@ -41,6 +47,7 @@ use lidarfleet_bus::{lifecycle, Metrics, Publisher, Subscriber};
 use lidarfleet_formats::velodyne::{Decoder, Packet, RevolutionAssembler, PACKET_BYTES};
 use lidarfleet_formats::{carmen, csv, kitti, pcap, pcd};
 use lidarfleet_ingest::replay::{Pacer, Rate};
+use lidarfleet_ingest::servo::{SweepAssembler, SweepGeometry, TiltTrack};
 use lidarfleet_ingest::vibration::VibrationMonitor;
 use lidarfleet_ingest::watchdog::{Change, Watchdog};
 use lidarfleet_proto::sensors::{LaserScan, Point, Vibration, WheelOdometry};
@@ -83,6 +90,16 @@ pub struct IngestArgs {
     /// Follow the robot's IMU and publish its vertical vibration over this window.
     #[arg(long)]
     pub vibration_window_s: Option<f64>,
+    /// Assemble the scans of `--sensor` into one 3D cloud per sweep of this servo (its angles on
+    /// `fleet/<robot>/servo/<servo>/angle`), published as `lidar/<sensor>-sweep/cloud`.
+    #[arg(long)]
+    pub servo_sweep: Option<String>,
+    /// The servo axis in the base frame, metres: x,y,z.
+    #[arg(long, value_delimiter = ',', default_value = "0,0,0.5")]
+    pub servo_axis_m: Vec<f64>,
+    /// The LiDAR's optical centre relative to the servo axis at tilt 0, metres: x,y,z.
+    #[arg(long, value_delimiter = ',', default_value = "0,0,0")]
+    pub servo_offset_m: Vec<f64>,
 }
 
 /// Counts and logs (once per reason) the bad records of one stream.
@@ -122,6 +139,24 @@ pub async fn run(ctx: NodeContext, args: IngestArgs) -> anyhow::Result<()> {
         tokio::spawn(async move {
             if let Err(e) = vibration(ctx, robot, window).await {
                 tracing::error!("vibration: {e:#}");
+            }
+        });
+    }
+    if let Some(servo) = args.servo_sweep.clone() {
+        let [ax, ay, az] = args.servo_axis_m[..] else {
+            bail!("--servo-axis-m takes x,y,z")
+        };
+        let [ox, oy, oz] = args.servo_offset_m[..] else {
+            bail!("--servo-offset-m takes x,y,z")
+        };
+        let geometry = SweepGeometry {
+            axis_m: [ax, ay, az],
+            lidar_offset_m: [ox, oy, oz],
+        };
+        let (ctx, robot, sensor) = (ctx.clone(), robot.clone(), args.sensor.clone());
+        tokio::spawn(async move {
+            if let Err(e) = servo_sweep(ctx, robot, sensor, servo, geometry).await {
+                tracing::error!("servo sweep: {e:#}");
             }
         });
     }
@@ -808,6 +843,98 @@ async fn hokuyo(
                     }
                 },
                 _ = check.tick() => health.check(),
+            }
+        }
+    }
+}
+
+async fn servo_sweep(
+    ctx: NodeContext,
+    robot: RobotId,
+    sensor: String,
+    servo: String,
+    geometry: SweepGeometry,
+) -> anyhow::Result<()> {
+    let mut scans =
+        Subscriber::declare(&ctx.session, &topics::scan(&robot, &sensor), &ctx.metrics).await?;
+    let mut angles = Subscriber::declare(
+        &ctx.session,
+        &topics::servo_angle(&robot, &servo),
+        &ctx.metrics,
+    )
+    .await?;
+    let mut imu = Subscriber::declare(&ctx.session, &topics::imu(&robot), &ctx.metrics).await?;
+    let topic = topics::cloud(&robot, &format!("{sensor}-sweep"));
+    let output = CloudOutput::open(
+        &ctx.session,
+        &format!("ingest_{robot}_{sensor}_sweep"),
+        &topic,
+        &ctx.metrics,
+    )
+    .await?;
+    let mut bad = BadInput {
+        metrics: ctx.metrics.clone(),
+        stream: topic.key().to_string(),
+        logged: HashSet::new(),
+    };
+    let mut track = TiltTrack::default();
+    let mut assembler = SweepAssembler::new(geometry);
+    // Scans wait until the servo has reported past their stamp, so that their tilt interpolates.
+    let mut waiting: std::collections::VecDeque<LaserScan> = std::collections::VecDeque::new();
+    let (mut gravity_sum, mut gravity_samples) = ([0.0f64; 3], 0u32);
+    let (mut seq, mut sweep_start) = (0u64, None);
+    loop {
+        tokio::select! {
+            scan = scans.recv() => waiting.push_back(scan?.message),
+            accel = imu.recv() => {
+                let a = accel?.message.linear_acceleration_mps2;
+                for k in 0..3 {
+                    gravity_sum[k] += a[k];
+                }
+                gravity_samples += 1;
+            }
+            angle = angles.recv() => {
+                let angle = angle?.message;
+                let turned = track.push(angle.header.stamp_ns, angle.tilt_rad);
+                while waiting.front().is_some_and(|s| s.header.stamp_ns <= angle.header.stamp_ns) {
+                    let Some(scan) = waiting.pop_front() else { break };
+                    match track.at(scan.header.stamp_ns) {
+                        Some(tilt) => {
+                            sweep_start.get_or_insert(scan.header.stamp_ns);
+                            if let Err(e) = assembler.add(tilt, &scan) {
+                                bad.record("bad_tilt", &e);
+                            }
+                        }
+                        None => bad.record("no_tilt", &format!("scan {} has no servo angle near its stamp", scan.header.seq)),
+                    }
+                }
+                if waiting.len() > 256 {
+                    bad.record("no_tilt", &"scans arrive but the servo reports nothing; dropping the oldest");
+                    waiting.pop_front();
+                }
+                if turned {
+                    let gravity = (gravity_samples > 0).then(|| gravity_sum.map(|g| g / f64::from(gravity_samples)));
+                    let points = match assembler.finish(gravity) {
+                        Ok(points) => points,
+                        Err(e) => {
+                            bad.record("bad_gravity", &e);
+                            continue;
+                        }
+                    };
+                    (gravity_sum, gravity_samples) = ([0.0; 3], 0);
+                    if points.is_empty() {
+                        continue;
+                    }
+                    let header = Header::new(robot.as_str(), format!("lidar/{sensor}-sweep"), seq, sweep_start.take().unwrap_or_else(now_ns));
+                    seq += 1;
+                    output
+                        .publish(&header, Frame::Base, |cloud| {
+                            for p in points.iter().take(lidarfleet_proto::shm::CLOUD_CAPACITY) {
+                                let _ = cloud.push(ShmPoint::from(p));
+                            }
+                        })
+                        .await?;
+                }
             }
         }
     }

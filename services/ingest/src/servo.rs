@@ -234,3 +234,78 @@ mod tests {
         assert!(levelling([0.0, 0.0, -9.8]).is_ok());
     }
 }
+
+/// The servo's recent tilts, to find the tilt at which a scan was taken (linear interpolation
+/// between the controller's reports), and where a sweep ends (the tilt turns back).
+#[derive(Debug, Clone, Default)]
+pub struct TiltTrack {
+    samples: std::collections::VecDeque<(u64, f64)>,
+    direction: f64,
+}
+
+/// How far outside the reported tilts a scan may lie and still be given one.
+const TILT_SLACK_NS: u64 = 50_000_000;
+
+impl TiltTrack {
+    /// Adds a report; returns true when it turns the sweep around (the previous sweep ended).
+    /// Reports older than the newest are ignored.
+    pub fn push(&mut self, stamp_ns: u64, tilt_rad: f64) -> bool {
+        if self.samples.back().is_some_and(|(t, _)| stamp_ns <= *t) || !tilt_rad.is_finite() {
+            return false;
+        }
+        let mut turned = false;
+        if let Some((_, last)) = self.samples.back() {
+            let delta = tilt_rad - last;
+            if delta.abs() > 1e-6 {
+                turned = self.direction != 0.0 && delta.signum() != self.direction;
+                self.direction = delta.signum();
+            }
+        }
+        self.samples.push_back((stamp_ns, tilt_rad));
+        while self.samples.len() > 1024 {
+            self.samples.pop_front();
+        }
+        turned
+    }
+
+    /// The tilt at `stamp_ns`, if the reports cover it.
+    pub fn at(&self, stamp_ns: u64) -> Option<f64> {
+        let after = self.samples.iter().position(|(t, _)| *t >= stamp_ns);
+        match after {
+            Some(0) => {
+                let (t, tilt) = self.samples[0];
+                (t - stamp_ns <= TILT_SLACK_NS).then_some(tilt)
+            }
+            Some(i) => {
+                let ((t0, a0), (t1, a1)) = (self.samples[i - 1], self.samples[i]);
+                let f = (stamp_ns - t0) as f64 / (t1 - t0) as f64;
+                Some(a0 + f * (a1 - a0))
+            }
+            None => {
+                let (t, tilt) = *self.samples.back()?;
+                (stamp_ns - t <= TILT_SLACK_NS).then_some(tilt)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod track_tests {
+    use super::*;
+
+    #[test]
+    fn tilts_interpolate_and_a_reversal_ends_the_sweep() {
+        let mut track = TiltTrack::default();
+        let mut turns = Vec::new();
+        for (i, tilt) in [0.1, 0.2, 0.3, 0.4, 0.3, 0.2, 0.1, 0.2].iter().enumerate() {
+            turns.push(track.push(i as u64 * 100_000_000, *tilt));
+        }
+        assert_eq!(
+            turns,
+            [false, false, false, false, true, false, false, true]
+        );
+        assert!((track.at(650_000_000).unwrap() - 0.15).abs() < 1e-12);
+        assert!(track.at(900_000_000).is_none());
+        assert!(!track.push(100, 0.5), "an old report is ignored");
+    }
+}
