@@ -256,6 +256,16 @@ struct StreamSensor {
     sensor: String,
 }
 
+type SensorGauge = Gauge<f64, std::sync::atomic::AtomicU64>;
+
+/// Registers the gauge family `name` and returns its member for `sensor`.
+fn sensor_gauge(ctx: &NodeContext, name: &str, help: &str, sensor: String) -> SensorGauge {
+    let family: Family<StreamSensor, SensorGauge> = Family::default();
+    ctx.metrics.register(name, help, family.clone());
+    let gauge = family.get_or_create(&StreamSensor { sensor }).clone();
+    gauge
+}
+
 /// One thing to publish from a file, at its file time.
 enum Item {
     Revolution(Vec<[u8; PACKET_BYTES]>),
@@ -562,17 +572,12 @@ async fn vibration(ctx: NodeContext, robot: RobotId, window_s: f64) -> anyhow::R
     let mut imu = Subscriber::declare(&ctx.session, &topics::imu(&robot), &ctx.metrics).await?;
     let publisher =
         Publisher::declare(&ctx.session, &topics::vibration(&robot), &ctx.metrics).await?;
-    let gauge: Family<StreamSensor, Gauge<f64, std::sync::atomic::AtomicU64>> = Family::default();
-    ctx.metrics.register(
+    let gauge = sensor_gauge(
+        &ctx,
         "lidarfleet_imu_vertical_accel_std_mps2",
         "Standard deviation of vertical acceleration over the window",
-        gauge.clone(),
+        format!("{robot}/imu"),
     );
-    let gauge = gauge
-        .get_or_create(&StreamSensor {
-            sensor: format!("{robot}/imu"),
-        })
-        .clone();
     let mut monitor = VibrationMonitor::new(window_s);
     let mut latest = None;
     let mut seq = 0;
@@ -605,7 +610,7 @@ async fn vibration(ctx: NodeContext, robot: RobotId, window_s: f64) -> anyhow::R
 /// liveliness token, held only while it sends.
 struct Health {
     watchdog: Watchdog,
-    stale: Gauge,
+    stale: SensorGauge,
     key: String,
     token: Option<zenoh::liveliness::LivelinessToken>,
     started: Instant,
@@ -613,18 +618,13 @@ struct Health {
 
 impl Health {
     fn new(ctx: &NodeContext, robot: &RobotId, sensor: &str, stale_after_ms: u64) -> Self {
-        let family: Family<StreamSensor, Gauge> = Family::default();
-        ctx.metrics.register(
+        let stale = sensor_gauge(
+            ctx,
             "lidarfleet_sensor_stale",
             "1 while a live sensor has been silent longer than its limit",
-            family.clone(),
+            format!("{robot}/lidar/{sensor}"),
         );
-        let stale = family
-            .get_or_create(&StreamSensor {
-                sensor: format!("{robot}/lidar/{sensor}"),
-            })
-            .clone();
-        stale.set(1);
+        stale.set(1.0);
         Self {
             watchdog: Watchdog::new(Duration::from_millis(stale_after_ms)),
             stale,
@@ -636,7 +636,7 @@ impl Health {
 
     async fn heard(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
         if self.watchdog.feed(self.started.elapsed()) == Change::BecameFresh {
-            self.stale.set(0);
+            self.stale.set(0.0);
             self.token = Some(lifecycle::declare_alive(session, &self.key).await?);
             tracing::info!(key = self.key, "sensor is sending");
         }
@@ -645,7 +645,7 @@ impl Health {
 
     fn check(&mut self) {
         if self.watchdog.check(self.started.elapsed()) == Change::BecameStale {
-            self.stale.set(1);
+            self.stale.set(1.0);
             self.token = None;
             tracing::warn!(key = self.key, "sensor silent: stale");
         }

@@ -19,6 +19,14 @@ pub struct Ray {
 }
 
 impl Ray {
+    /// A ray from `origin` along `direction` (any length but zero; it is normalised).
+    pub fn towards(origin: [f64; 3], direction: [f64; 3]) -> Self {
+        Self {
+            origin: Point3::from(origin),
+            direction: Vector3::from(direction).normalize(),
+        }
+    }
+
     pub fn at(&self, t: f64) -> Point3<f64> {
         self.origin + self.direction * t
     }
@@ -322,10 +330,7 @@ mod tests {
     use super::*;
 
     fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
-        Ray {
-            origin: Point3::from(o),
-            direction: Vector3::from(d).normalize(),
-        }
+        Ray::towards(o, d)
     }
 
     #[test]

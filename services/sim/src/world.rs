@@ -597,10 +597,7 @@ mod tests {
     use super::*;
 
     fn ray(o: [f64; 3], d: [f64; 3]) -> Ray {
-        Ray {
-            origin: Point3::from(o),
-            direction: Vector3::from(d).normalize(),
-        }
+        Ray::towards(o, d)
     }
 
     #[test]
