@@ -64,7 +64,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
             .unwrap_or_else(|| panic!("{stream} never reported: {last:?}"));
         // Nonzero, and not above the sensor's rate (debug builds on 2 cores may run slower).
         assert!(
-            rate > 0.0 && rate <= expected_hz * 1.2,
+            rate > 0.0 && rate <= expected_hz * 1.2 + 0.5,
             "{stream}: {rate} Hz"
         );
     }

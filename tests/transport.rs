@@ -217,9 +217,12 @@ fn a_simulator_killed_with_sigkill_restarts_over_its_stale_shared_memory() {
             })
         },
     );
-    let cleaned = metric(&body, "lidarfleet_shm_stale_nodes_cleaned_total").unwrap();
+    // Whoever started first after the crash (this simulator, or any other lidarfleet process on
+    // the host) removed the dead node: none is left.
+    assert!(metric(&body, "lidarfleet_shm_stale_nodes_cleaned_total").is_some());
+    let dead = lidarfleet_bus::shm::dead_node_names();
     assert!(
-        cleaned >= 1.0,
-        "the dead simulator's node was cleaned up ({cleaned})"
+        !dead.iter().any(|n| n == "sim_t4"),
+        "dead nodes left: {dead:?}"
     );
 }

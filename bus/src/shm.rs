@@ -17,6 +17,7 @@
 
 use std::time::Duration;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as ShmPublisher;
@@ -65,6 +66,24 @@ pub fn cleanup_dead_nodes() -> u64 {
         CallbackProgression::Continue
     });
     cleaned
+}
+
+/// Names of the iceoryx2 nodes on this host whose processes are dead and whose resources nobody
+/// has removed yet.
+pub fn dead_node_names() -> Vec<String> {
+    let mut names = Vec::new();
+    let _ = Node::<ShmService>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            let name = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_default();
+            names.push(name);
+        }
+        CallbackProgression::Continue
+    });
+    names
 }
 
 fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
