@@ -1,5 +1,5 @@
-//! `lidarfleet demo`: a simulated fleet on this machine: per robot a simulator and an ingest
-//! process (IMU vibration), plus a monitor.
+//! `lidarfleet demo`: a simulated fleet on this machine: per robot a simulator, an ingest
+//! process (IMU vibration) and a preprocess process (push-broom pipeline), plus a monitor.
 //!
 //! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
 //! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
@@ -215,10 +215,23 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             ),
         ];
         children.spawn(format!("ingest {robot}"), &ingest)?;
+        let preprocess = vec![
+            "preprocess".to_string(),
+            "--robot".into(),
+            robot.clone(),
+            "--connect".into(),
+            rendezvous.clone(),
+            "--metrics-addr".into(),
+            format!(
+                "127.0.0.1:{}",
+                args.metrics_base_port + 1 + 2 * args.robots + index
+            ),
+        ];
+        children.spawn(format!("preprocess {robot}"), &preprocess)?;
     }
     eprintln!(
-        "lidarfleet demo: {} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {}, simulator of robot i {} + i, its ingest {} + {} + i; Ctrl-C stops",
-        args.robots, args.metrics_base_port, args.metrics_base_port, args.metrics_base_port, args.robots
+        "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + i, ingest {b} + {n} + i, preprocess {b} + {two_n} + i; Ctrl-C stops",
+        n = args.robots, b = args.metrics_base_port, two_n = 2 * args.robots
     );
     let duration = args
         .duration_s

@@ -31,6 +31,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Put real sensors (VLP-16 over UDP) and recorded files on the bus.
     Ingest(nodes::ingest::IngestArgs),
+    /// Turn raw scans into labelled points and projected scans (push-broom pipeline).
+    Preprocess(nodes::preprocess::PreprocessArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
     /// Print every stream's rate, latency percentiles and losses once a second.
@@ -74,6 +76,12 @@ fn main() -> anyhow::Result<()> {
             Command::Ingest(args) => {
                 node::serve("ingest", args.node.clone(), |ctx| {
                     nodes::ingest::run(ctx, args)
+                })
+                .await
+            }
+            Command::Preprocess(args) => {
+                node::serve("preprocess", args.node.clone(), |ctx| {
+                    nodes::preprocess::run(ctx, args)
                 })
                 .await
             }

@@ -8,11 +8,12 @@ mod common;
 use std::collections::HashMap;
 use std::time::Duration;
 
-use common::{free_port, lidarfleet, scrape, wait_for, Process};
+use common::{lidarfleet, scrape, wait_for, Process};
 
 #[test]
 fn the_demo_monitor_reports_every_simulator_stream() {
-    let base = free_port().saturating_sub(10).max(20_000);
+    let _serial = common::serial();
+    let base = common::free_port_range(8);
     let mut demo = Process::start(
         lidarfleet()
             .args([
@@ -57,6 +58,8 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         ("fleet/r1/camera/front/detections", 15.0),
         ("fleet/r1/sim/truth", 50.0),
         ("fleet/r1/imu/vibration", 1.0),
+        ("fleet/r1/lidar/front/labelled", 40.0),
+        ("fleet/r1/lidar/front/projected", 40.0),
     ] {
         let rate = last
             .get(stream)
@@ -77,7 +80,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         "{alive:?}"
     );
     // The closing usage report names every child with a plausible resident size.
-    for process in ["monitor", "sim r1", "ingest r1"] {
+    for process in ["monitor", "sim r1", "ingest r1", "preprocess r1"] {
         let resident = usage
             .get(process)
             .copied()
@@ -105,7 +108,8 @@ impl WaitOutput for std::process::Child {
 
 #[test]
 fn sigint_stops_the_demo_and_every_child_cleanly() {
-    let base = free_port().saturating_sub(10).max(20_000);
+    let _serial = common::serial();
+    let base = common::free_port_range(8);
     let mut demo = Process::start(
         lidarfleet()
             .args([

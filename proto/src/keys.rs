@@ -3,6 +3,8 @@
 //! ```text
 //! fleet/<robot>/lidar/<sensor>/scan      2D scans            (LaserScan)
 //! fleet/<robot>/lidar/<sensor>/cloud     3D clouds           (PointCloud; iceoryx2 on the host)
+//! fleet/<robot>/lidar/<sensor>/labelled  labelled 3D points  (PointCloud, base frame; iceoryx2 on the host)
+//! fleet/<robot>/lidar/<sensor>/projected kept points on the floor plane (PointCloud, base frame)
 //! fleet/<robot>/imu                      IMU                 (Imu)
 //! fleet/<robot>/imu/vibration            vertical vibration  (Vibration)
 //! fleet/<robot>/odom                     wheel odometry      (WheelOdometry)
@@ -117,6 +119,16 @@ pub fn scan(robot: &RobotId, sensor: &str) -> String {
 
 pub fn cloud(robot: &RobotId, sensor: &str) -> String {
     stream(robot, &cloud_stream(sensor))
+}
+
+/// Labelled 3D points of a sensor, in the base frame (preprocess output).
+pub fn labelled(robot: &RobotId, sensor: &str) -> String {
+    stream(robot, &format!("lidar/{sensor}/labelled"))
+}
+
+/// A sensor's points kept for localisation, projected onto the floor plane (preprocess output).
+pub fn projected(robot: &RobotId, sensor: &str) -> String {
+    stream(robot, &format!("lidar/{sensor}/projected"))
 }
 
 pub fn imu(robot: &RobotId) -> String {

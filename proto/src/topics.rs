@@ -70,6 +70,12 @@ pub fn scan(robot: &RobotId, sensor: &str) -> Topic<LaserScan> {
 pub fn cloud(robot: &RobotId, sensor: &str) -> Topic<PointCloud> {
     Topic::new(keys::cloud(robot, sensor), DeliveryClass::SensorData)
 }
+pub fn labelled(robot: &RobotId, sensor: &str) -> Topic<PointCloud> {
+    Topic::new(keys::labelled(robot, sensor), DeliveryClass::SensorData)
+}
+pub fn projected(robot: &RobotId, sensor: &str) -> Topic<PointCloud> {
+    Topic::new(keys::projected(robot, sensor), DeliveryClass::SensorData)
+}
 pub fn imu(robot: &RobotId) -> Topic<Imu> {
     Topic::new(keys::imu(robot), DeliveryClass::SensorData)
 }

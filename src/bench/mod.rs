@@ -4,6 +4,7 @@
 use clap::Subcommand;
 
 mod handoff;
+mod pushbroom;
 mod sim;
 mod transport;
 mod vlp16;
@@ -16,6 +17,8 @@ pub enum BenchCommand {
     Sim(sim::SimBenchArgs),
     /// Latency of handing a 124,668-point cloud to a consumer on this host: iceoryx2 and Zenoh.
     Handoff(handoff::HandoffBenchArgs),
+    /// Push-broom pipeline time per 1081-beam scan.
+    Pushbroom(pushbroom::PushBroomBenchArgs),
     /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
     Vlp16(vlp16::Vlp16BenchArgs),
 }
@@ -26,6 +29,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Sim(args) => sim::run(args),
         BenchCommand::Vlp16(args) => vlp16::run(args),
         BenchCommand::Handoff(args) => handoff::run(args).await,
+        BenchCommand::Pushbroom(args) => pushbroom::run(args),
     }
 }
 

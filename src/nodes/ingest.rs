@@ -102,6 +102,18 @@ pub struct IngestArgs {
     pub servo_offset_m: Vec<f64>,
 }
 
+/// Logs why a background task ended: quietly when its session closed (shutdown), loudly else.
+fn task_ended(task: &str, error: &anyhow::Error) {
+    if matches!(
+        error.downcast_ref::<lidarfleet_bus::BusError>(),
+        Some(lidarfleet_bus::BusError::Closed(_))
+    ) {
+        tracing::debug!("{task}: {error:#}");
+    } else {
+        tracing::error!("{task} stopped: {error:#}");
+    }
+}
+
 /// Counts and logs (once per reason) the bad records of one stream.
 struct BadInput {
     metrics: Metrics,
@@ -138,7 +150,7 @@ pub async fn run(ctx: NodeContext, args: IngestArgs) -> anyhow::Result<()> {
         let robot = robot.clone();
         tokio::spawn(async move {
             if let Err(e) = vibration(ctx, robot, window).await {
-                tracing::error!("vibration: {e:#}");
+                task_ended("vibration", &e);
             }
         });
     }
@@ -156,7 +168,7 @@ pub async fn run(ctx: NodeContext, args: IngestArgs) -> anyhow::Result<()> {
         let (ctx, robot, sensor) = (ctx.clone(), robot.clone(), args.sensor.clone());
         tokio::spawn(async move {
             if let Err(e) = servo_sweep(ctx, robot, sensor, servo, geometry).await {
-                tracing::error!("servo sweep: {e:#}");
+                task_ended("servo sweep", &e);
             }
         });
     }

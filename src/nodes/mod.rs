@@ -2,5 +2,6 @@
 
 pub mod ingest;
 pub mod monitor;
+pub mod preprocess;
 pub mod router;
 pub mod sim;

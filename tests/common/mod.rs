@@ -21,6 +21,18 @@ pub fn free_port() -> u16 {
         .port()
 }
 
+/// A port `p` such that `p..p + n` are all free now (for the demo's consecutive metrics ports).
+pub fn free_port_range(n: u16) -> u16 {
+    loop {
+        let base = free_port();
+        if base.checked_add(n).is_some()
+            && (0..n).all(|k| std::net::TcpListener::bind(("127.0.0.1", base + k)).is_ok())
+        {
+            return base;
+        }
+    }
+}
+
 /// A child process killed when the test ends, pass or fail.
 pub struct Process(pub Child);
 

@@ -1,0 +1,116 @@
+//! `lidarfleet preprocess`: a robot's raw scans into what localisation and safety consume.
+//!
+//! Now: the push-broom 2D pipeline (`lidarfleet_preprocess::pushbroom`). Each scan of
+//! `lidar/<sensor>/scan` becomes the labelled 3D points on `lidar/<sensor>/labelled` (iceoryx2 on
+//! this host, Zenoh for remote subscribers) and the points kept for localisation, on the floor
+//! plane, on `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
+//! `lidarfleet_missing_floor_beams_total{sensor}`, artefacts (ranges under 20 mm) in
+//! `lidarfleet_drops_total{reason="artefact"}`. The 3D pipeline and mirrors come with issue 4.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use lidarfleet_bus::shm::CloudOutput;
+use lidarfleet_bus::{Publisher, Subscriber};
+use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
+use lidarfleet_proto::sensors::PointCloud;
+use lidarfleet_proto::shm::ShmPoint;
+use lidarfleet_proto::{topics, Frame, Header, RobotId};
+use prometheus_client::metrics::counter::Counter;
+
+use crate::node::{NodeArgs, NodeContext};
+
+#[derive(Debug, Clone, Args)]
+pub struct PreprocessArgs {
+    #[command(flatten)]
+    pub node: NodeArgs,
+    /// The push-broom LiDAR's name in keys.
+    #[arg(long, default_value = "front")]
+    pub sensor: String,
+    /// The mount and thresholds (TOML: height_m, tilt_down_deg, roll_deg, yaw_deg, x_m, y_m,
+    /// min_range_m, ground_band_m, ceiling_m); the 380 mm, 25 deg mount by default.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
+    let robot: RobotId = args.node.member("preprocess").parse().context("--robot")?;
+    let config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| path.display().to_string())?
+        }
+        None => PushBroomConfig::default(),
+    };
+    let mut pipeline = PushBroom::new(config)?;
+    let mut scans = Subscriber::declare(
+        &ctx.session,
+        &topics::scan(&robot, &args.sensor),
+        &ctx.metrics,
+    )
+    .await?;
+    let labelled = CloudOutput::open(
+        &ctx.session,
+        &format!("preprocess_{robot}_{}", args.sensor),
+        &topics::labelled(&robot, &args.sensor),
+        &ctx.metrics,
+    )
+    .await?;
+    let projected = Publisher::declare(
+        &ctx.session,
+        &topics::projected(&robot, &args.sensor),
+        &ctx.metrics,
+    )
+    .await?;
+    let missing: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_missing_floor_beams",
+        "Beams whose floor return was missing",
+        missing.clone(),
+    );
+    let source = format!("lidar/{}", args.sensor);
+    loop {
+        let scan = scans.recv().await?.message;
+        let started = Instant::now();
+        let out = pipeline.process(&scan);
+        ctx.metrics.observe_stage("pushbroom", started);
+        missing.inc_by(out.missing_floor as u64);
+        if out.artefacts > 0 {
+            ctx.metrics
+                .drops
+                .get_or_create(&lidarfleet_bus::metrics::ReasonLabel {
+                    stream: scans_key(&robot, &args.sensor),
+                    reason: "artefact".into(),
+                })
+                .inc_by(out.artefacts as u64);
+        }
+        // The outputs keep the scan's acquisition time and sequence number.
+        let header = Header::new(
+            robot.as_str(),
+            source.clone(),
+            scan.header.seq,
+            scan.header.stamp_ns,
+        );
+        labelled
+            .publish(&header, Frame::Base, |cloud| {
+                for p in &out.labelled {
+                    let _ = cloud.push(ShmPoint::from(p));
+                }
+            })
+            .await?;
+        projected
+            .put(&PointCloud {
+                header,
+                frame: Frame::Base,
+                points: out.projected.clone(),
+            })
+            .await?;
+    }
+}
+
+fn scans_key(robot: &RobotId, sensor: &str) -> String {
+    lidarfleet_proto::keys::scan(robot, sensor)
+}
