@@ -1,7 +1,11 @@
-//! `lidarfleet ingest` against a VLP-16 emulator on loopback UDP replaying the real recording,
-//! and replaying a real CARMEN log.
+//! `lidarfleet ingest` against emulators that speak the real protocols over loopback (a VLP-16
+//! replaying the real recording over UDP, a Hokuyo over SCIP 2.0 on TCP), replaying a real CARMEN
+//! log, and assembling a servo sweep.
 
 #![allow(clippy::unwrap_used)]
+// The serial lock is held across awaits on purpose: each test owns its runtime, and the lock only
+// keeps tests that start processes from running at the same time.
+#![allow(clippy::await_holding_lock)]
 
 mod common;
 

@@ -65,13 +65,13 @@ impl PushBroomConfig {
                 format!("{} must be above the floor", self.height_m),
             );
         }
-        if !(self.tilt_down_deg.abs() < 90.0) {
+        if self.tilt_down_deg.is_nan() || self.tilt_down_deg.abs() >= 90.0 {
             return bad(
                 "tilt_down_deg",
                 format!("{} is not within +-90 deg", self.tilt_down_deg),
             );
         }
-        if !(self.roll_deg.abs() < 90.0) {
+        if self.roll_deg.is_nan() || self.roll_deg.abs() >= 90.0 {
             return bad(
                 "roll_deg",
                 format!("{} is not within +-90 deg", self.roll_deg),
