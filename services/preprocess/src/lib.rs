@@ -6,6 +6,7 @@
 //! projects what is neither ground nor ceiling onto the floor plane for localisation. The 3D
 //! pipeline and mirrors follow (issue 4).
 
+pub mod cloud3d;
 pub mod pushbroom;
 
 /// A configuration value that makes no physical sense.
