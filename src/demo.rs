@@ -215,7 +215,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             ),
         ];
         children.spawn(format!("ingest {robot}"), &ingest)?;
-        let preprocess = vec![
+        let mut preprocess = vec![
             "preprocess".to_string(),
             "--robot".into(),
             robot.clone(),
@@ -227,6 +227,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
                 args.metrics_base_port + 1 + 2 * args.robots + index
             ),
         ];
+        if !args.no_lidar3d {
+            preprocess.extend(["--cloud-sensor".to_string(), "top".to_string()]);
+        }
         children.spawn(format!("preprocess {robot}"), &preprocess)?;
     }
     eprintln!(

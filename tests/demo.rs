@@ -60,6 +60,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         ("fleet/r1/imu/vibration", 1.0),
         ("fleet/r1/lidar/front/labelled", 40.0),
         ("fleet/r1/lidar/front/projected", 40.0),
+        ("fleet/r1/lidar/top/labelled", 10.0),
     ] {
         let rate = last
             .get(stream)

@@ -13,7 +13,9 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use lidarfleet_bus::shm::CloudOutput;
+use lidarfleet_bus::shm::{open_node, CloudSubscriber};
 use lidarfleet_bus::{Publisher, Subscriber};
+use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
 use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::sensors::PointCloud;
 use lidarfleet_proto::shm::ShmPoint;
@@ -33,6 +35,12 @@ pub struct PreprocessArgs {
     /// min_range_m, ground_band_m, ceiling_m); the 380 mm, 25 deg mount by default.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// A 3D LiDAR on this host whose clouds (read in place from iceoryx2) are labelled too.
+    #[arg(long)]
+    pub cloud_sensor: Option<String>,
+    /// The 3D pipeline's settings (TOML, `Cloud3dConfig`); a VLP-16 0.5 m up by default.
+    #[arg(long)]
+    pub cloud_config: Option<PathBuf>,
 }
 
 pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
@@ -46,6 +54,17 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         None => PushBroomConfig::default(),
     };
     let mut pipeline = PushBroom::new(config)?;
+    if let Some(sensor) = args.cloud_sensor.clone() {
+        let config = match &args.cloud_config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                toml::from_str(&text).with_context(|| path.display().to_string())?
+            }
+            None => Cloud3dConfig::default(),
+        };
+        spawn_cloud_pipeline(&ctx, &robot, &sensor, Cloud3d::new(config)?).await?;
+    }
     let mut scans = Subscriber::declare(
         &ctx.session,
         &topics::scan(&robot, &args.sensor),
@@ -113,4 +132,89 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
 
 fn scans_key(robot: &RobotId, sensor: &str) -> String {
     lidarfleet_proto::keys::scan(robot, sensor)
+}
+
+/// Labels the clouds of `sensor` on a thread of its own: each cloud is read in place from the
+/// producer's shared memory, processed, and the labelled cloud written into a loaned sample of
+/// `lidar/<sensor>/labelled` (Zenoh too, for remote subscribers).
+async fn spawn_cloud_pipeline(
+    ctx: &NodeContext,
+    robot: &RobotId,
+    sensor: &str,
+    mut pipeline: Cloud3d,
+) -> anyhow::Result<()> {
+    let input_key = lidarfleet_proto::keys::cloud(robot, sensor);
+    let node = open_node(&format!("preprocess_{robot}_{sensor}_in"), &ctx.metrics)?;
+    let output = CloudOutput::open(
+        &ctx.session,
+        &format!("preprocess_{robot}_{sensor}_out"),
+        &topics::labelled(robot, sensor),
+        &ctx.metrics,
+    )
+    .await?;
+    let metrics = ctx.metrics.clone();
+    let runtime = tokio::runtime::Handle::current();
+    let source = format!("lidar/{sensor}");
+    let robot = robot.clone();
+    std::thread::Builder::new()
+        .name("cloud3d".into())
+        .spawn(move || {
+            // The producer may start after us: retry until its service exists.
+            let subscriber = loop {
+                match CloudSubscriber::create(&node, &input_key) {
+                    Ok(s) => break s,
+                    Err(_) => std::thread::sleep(std::time::Duration::from_millis(200)),
+                }
+            };
+            loop {
+                let sample = match subscriber.recv_timeout(std::time::Duration::from_millis(500)) {
+                    Ok(Some(sample)) => sample,
+                    Ok(None) => continue,
+                    Err(e) => {
+                        tracing::warn!("reading {input_key}: {e}");
+                        std::thread::sleep(std::time::Duration::from_millis(200));
+                        continue;
+                    }
+                };
+                let cloud = sample.payload();
+                let started = Instant::now();
+                let out = pipeline.process(
+                    cloud
+                        .points()
+                        .iter()
+                        .map(lidarfleet_proto::sensors::Point::from),
+                    None,
+                );
+                metrics.observe_stage("cloud3d", started);
+                for (reason, count) in [
+                    ("non_finite", out.dropped_non_finite),
+                    ("outlier", out.dropped_outliers),
+                ] {
+                    if count > 0 {
+                        metrics
+                            .drops
+                            .get_or_create(&lidarfleet_bus::metrics::ReasonLabel {
+                                stream: input_key.clone(),
+                                reason: reason.into(),
+                            })
+                            .inc_by(count as u64);
+                    }
+                }
+                let header = Header::new(
+                    robot.as_str(),
+                    source.clone(),
+                    cloud.header.seq,
+                    cloud.header.stamp_ns,
+                );
+                let published = runtime.block_on(output.publish(&header, Frame::Base, |shm| {
+                    for p in &out.labelled {
+                        let _ = shm.push(ShmPoint::from(p));
+                    }
+                }));
+                if let Err(e) = published {
+                    tracing::warn!("labelled cloud not published: {e}");
+                }
+            }
+        })?;
+    Ok(())
 }

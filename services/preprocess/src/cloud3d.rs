@@ -157,6 +157,15 @@ struct Accumulator {
     count: u32,
 }
 
+/// One occupied voxel's centroid and what is kept of its points.
+#[derive(Debug, Clone, Copy)]
+struct Centroid {
+    position: [f64; 3],
+    intensity: f32,
+    ring: u16,
+    voxel: (i32, i32, i32),
+}
+
 /// The pipeline.
 #[derive(Debug, Clone)]
 pub struct Cloud3d {
@@ -164,7 +173,7 @@ pub struct Cloud3d {
     mount: UnitQuaternion<f64>,
     origin: Vector3<f64>,
     voxels: HashMap<(i32, i32, i32), Accumulator>,
-    centroids: Vec<([f64; 3], f32, u16, (i32, i32, i32))>,
+    centroids: Vec<Centroid>,
     zones: Vec<Vec<usize>>,
     output: Cloud3dOutput,
 }
@@ -284,20 +293,20 @@ impl Cloud3d {
                 }
             }
             let n = f64::from(v.count);
-            self.centroids.push((
-                [v.sum[0] / n, v.sum[1] / n, v.sum[2] / n],
-                v.intensity,
-                v.ring,
-                *key,
-            ));
+            self.centroids.push(Centroid {
+                position: [v.sum[0] / n, v.sum[1] / n, v.sum[2] / n],
+                intensity: v.intensity,
+                ring: v.ring,
+                voxel: *key,
+            });
         }
         // Deterministic order (the voxel map's is not).
-        self.centroids.sort_unstable_by_key(|(_, _, _, key)| *key);
+        self.centroids.sort_unstable_by_key(|c| c.voxel);
         // Zones around the sensor, in the levelled base frame.
         for zone in &mut self.zones {
             zone.clear();
         }
-        for (index, (p, ..)) in self.centroids.iter().enumerate() {
+        for (index, Centroid { position: p, .. }) in self.centroids.iter().enumerate() {
             let (dx, dy) = (p[0] - origin.x, p[1] - origin.y);
             let distance = dx.hypot(dy);
             let ring = RINGS_M
@@ -320,7 +329,7 @@ impl Cloud3d {
             }
             let plane = fit_ground(&self.centroids, zone, c.ground_band_m, floor_z);
             for &i in zone {
-                let p = self.centroids[i].0;
+                let p = self.centroids[i].position;
                 // A zone's plane is ground if it is upright enough, no higher or lower than the
                 // steepest allowed slope could take the floor this far out, and not the ceiling.
                 let distance = (p[0] - origin.x).hypot(p[1] - origin.y);
@@ -348,13 +357,14 @@ impl Cloud3d {
                 };
             }
         }
-        for ((p, intensity, ring, _), label) in self.centroids.iter().zip(labels) {
+        for (centroid, label) in self.centroids.iter().zip(labels) {
+            let p = centroid.position;
             out.labelled.push(Point {
                 x_m: p[0] as f32,
                 y_m: p[1] as f32,
                 z_m: p[2] as f32,
-                intensity: *intensity,
-                ring: *ring,
+                intensity: centroid.intensity,
+                ring: centroid.ring,
                 label,
             });
         }
@@ -365,12 +375,12 @@ impl Cloud3d {
 /// The plane `n . p + d = 0` (n upward, unit) through a zone's ground: seeded by its lowest
 /// points, refined on those within `band` of it. `None` when too few points.
 fn fit_ground(
-    points: &[([f64; 3], f32, u16, (i32, i32, i32))],
+    points: &[Centroid],
     zone: &[usize],
     band: f64,
     floor_z: f64,
 ) -> Option<(Vector3<f64>, f64)> {
-    let mut heights: Vec<f64> = zone.iter().map(|&i| points[i].0[2]).collect();
+    let mut heights: Vec<f64> = zone.iter().map(|&i| points[i].position[2]).collect();
     heights.sort_by(f64::total_cmp);
     let seeds = (heights.len() / 5).max(3).min(heights.len());
     let lowest_mean = heights[..seeds].iter().sum::<f64>() / seeds as f64;
@@ -379,7 +389,7 @@ fn fit_ground(
     let mut members: Vec<usize> = zone
         .iter()
         .copied()
-        .filter(|&i| points[i].0[2] <= seed_ceiling)
+        .filter(|&i| points[i].position[2] <= seed_ceiling)
         .collect();
     let mut plane = None;
     for _ in 0..3 {
@@ -387,12 +397,11 @@ fn fit_ground(
             return plane;
         }
         let n = members.len() as f64;
-        let mean = members
-            .iter()
-            .fold(Vector3::zeros(), |acc, &i| acc + Vector3::from(points[i].0))
-            / n;
+        let mean = members.iter().fold(Vector3::zeros(), |acc, &i| {
+            acc + Vector3::from(points[i].position)
+        }) / n;
         let covariance = members.iter().fold(Matrix3::zeros(), |acc, &i| {
-            let d = Vector3::from(points[i].0) - mean;
+            let d = Vector3::from(points[i].position) - mean;
             acc + d * d.transpose()
         }) / n;
         let eigen = covariance.symmetric_eigen();
@@ -406,7 +415,7 @@ fn fit_ground(
         members = zone
             .iter()
             .copied()
-            .filter(|&i| (normal.dot(&Vector3::from(points[i].0)) + d).abs() <= band)
+            .filter(|&i| (normal.dot(&Vector3::from(points[i].position)) + d).abs() <= band)
             .collect();
     }
     plane
