@@ -29,4 +29,13 @@ if ! "$venv/bin/python" -c "import velodyne_decoder, mcap, numpy" >/dev/null 2>&
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check "velodyne-decoder==3.1.0" "mcap==1.6.0" numpy
 fi
+# The speed peers of `lidarfleet bench preprocess` (not needed by the tests), on request:
+#   LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh
+if [ "${LIDARFLEET_BENCH_PEERS:-0}" = 1 ] && ! "$venv/bin/python" -c "import open3d, pypatchworkpp" >/dev/null 2>&1; then
+  echo "setup: installing Open3D and Patchwork++ into $venv"
+  sudo_cmd=()
+  [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
+  DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+  "$venv/bin/pip" install --quiet --disable-pip-version-check "open3d==0.20.0" "pypatchworkpp==1.4.1"
+fi
 echo "setup: ok"

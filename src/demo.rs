@@ -105,10 +105,18 @@ fn print_usage(names: &[String], usage: &[Usage], json: bool) {
 impl Children {
     fn spawn(&mut self, name: String, args: &[String]) -> anyhow::Result<()> {
         let exe = std::env::current_exe().context("locating the lidarfleet binary")?;
-        let child = Command::new(exe)
-            .args(args)
-            .stdin(Stdio::null())
-            .kill_on_drop(true)
+        let mut command = Command::new(exe);
+        command.args(args).stdin(Stdio::null()).kill_on_drop(true);
+        // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches no memory of the
+        // parent; it makes the kernel send SIGTERM to the child when the demo dies, however it
+        // dies (even SIGKILL), so no child outlives it.
+        unsafe {
+            command.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = command
             .spawn()
             .with_context(|| format!("starting {name}"))?;
         tracing::info!(name, pid = child.id(), "started");

@@ -136,3 +136,32 @@ fn sigint_stops_the_demo_and_every_child_cleanly() {
     // Its children are gone with it: nothing serves their metrics any more.
     assert!(scrape(base).is_none() && scrape(base + 1).is_none());
 }
+
+#[test]
+fn a_demo_killed_with_sigkill_takes_its_children_with_it() {
+    let _serial = common::serial();
+    let base = common::free_port_range(8);
+    let mut demo = Process::start(
+        lidarfleet()
+            .args([
+                "demo",
+                "--no-lidar3d",
+                "--metrics-base-port",
+                &base.to_string(),
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null()),
+    );
+    wait_for("the simulator", Duration::from_secs(30), || {
+        scrape(base + 1)
+    });
+    demo.kill_hard();
+    // Within a few seconds no child serves its metrics any more.
+    wait_for("the children to stop", Duration::from_secs(10), || {
+        (scrape(base).is_none()
+            && scrape(base + 1).is_none()
+            && scrape(base + 2).is_none()
+            && scrape(base + 3).is_none())
+        .then_some(())
+    });
+}

@@ -4,6 +4,7 @@
 use clap::Subcommand;
 
 mod handoff;
+mod preprocess;
 mod pushbroom;
 mod sim;
 mod transport;
@@ -17,6 +18,8 @@ pub enum BenchCommand {
     Sim(sim::SimBenchArgs),
     /// Latency of handing a 124,668-point cloud to a consumer on this host: iceoryx2 and Zenoh.
     Handoff(handoff::HandoffBenchArgs),
+    /// The 3D pipeline on a KITTI frame against Open3D and Patchwork++, with ground agreement.
+    Preprocess(preprocess::PreprocessBenchArgs),
     /// Push-broom pipeline time per 1081-beam scan.
     Pushbroom(pushbroom::PushBroomBenchArgs),
     /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
@@ -30,6 +33,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Vlp16(args) => vlp16::run(args),
         BenchCommand::Handoff(args) => handoff::run(args).await,
         BenchCommand::Pushbroom(args) => pushbroom::run(args),
+        BenchCommand::Preprocess(args) => preprocess::run(args),
     }
 }
 

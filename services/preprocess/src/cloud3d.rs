@@ -5,7 +5,8 @@
 //!    optional levelling by the IMU's gravity vector (the rotation taking the measured up onto +z).
 //! 2. Non-finite points are counted and dropped; range limits from the sensor.
 //! 3. Robot-body removal: points within `body_radius_m` of the sensor are labelled `Body`.
-//! 4. Voxel grid: one point per occupied voxel, the centroid of its points.
+//! 4. Voxel grid: one point per occupied voxel, the centroid of its points (voxels found by
+//!    sorting packed 64-bit keys, which is cache-friendly and leaves them in a fixed order).
 //! 5. Outliers: a voxel with fewer than `min_neighbours` occupied voxels among its 26 neighbours
 //!    is dropped (radius outlier removal at voxel resolution, O(n)).
 //! 6. Ground: the plane is fitted per zone, not once for the frame, so that slopes and uneven
@@ -19,8 +20,6 @@
 //!
 //! Buffers (voxel map, zone bins, outputs) are reused: no allocation per frame in steady state once
 //! they have grown to the largest frame.
-
-use std::collections::HashMap;
 
 use lidarfleet_proto::sensors::{Point, PointLabel};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -149,13 +148,70 @@ pub struct Cloud3dOutput {
 const RINGS_M: [f64; 5] = [0.0, 4.0, 10.0, 25.0, 1e9];
 const SECTORS: [usize; 4] = [8, 16, 32, 32];
 
-#[derive(Debug, Default, Clone, Copy)]
-struct Accumulator {
-    sum: [f64; 3],
+/// A point in the base frame with its voxel's packed key, for voxelising by sorting.
+#[derive(Debug, Clone, Copy)]
+struct Keyed {
+    key: u64,
+    position: [f32; 3],
     intensity: f32,
     ring: u16,
-    count: u32,
 }
+
+const KEY_OFFSET: i64 = 1 << 20;
+const KEY_MASK: u64 = (1 << 21) - 1;
+
+/// A voxel index as one integer whose order is the order of (x, y, z).
+fn pack((x, y, z): (i32, i32, i32)) -> u64 {
+    let field = |v: i32| (i64::from(v).clamp(-KEY_OFFSET, KEY_OFFSET - 1) + KEY_OFFSET) as u64;
+    (field(x) << 42) | (field(y) << 21) | field(z)
+}
+
+fn unpack(key: u64) -> (i32, i32, i32) {
+    let field = |shift: u32| (((key >> shift) & KEY_MASK) as i64 - KEY_OFFSET) as i32;
+    (field(42), field(21), field(0))
+}
+
+/// Whether at least `needed` of the 26 voxels around `voxel` are occupied.
+fn has_neighbours(occupied: &VoxelSet, (x, y, z): (i32, i32, i32), needed: u32) -> bool {
+    let mut found = 0;
+    for dx in -1..=1 {
+        for dy in -1..=1 {
+            for dz in -1..=1 {
+                if (dx, dy, dz) != (0, 0, 0) && occupied.contains(&pack((x + dx, y + dy, z + dz))) {
+                    found += 1;
+                    if found >= needed {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+    false
+}
+
+/// A fast hash for integer voxel keys (multiply-rotate, as rustc's FxHash): the default SipHash
+/// protects against adversarial keys, which voxel indices are not, at several times the cost.
+#[derive(Debug, Default, Clone, Copy)]
+struct VoxelHasher(u64);
+
+impl std::hash::Hasher for VoxelHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.write_u64(u64::from(*b));
+        }
+    }
+    fn write_i32(&mut self, value: i32) {
+        self.write_u64(u64::from(value as u32));
+    }
+    fn write_u64(&mut self, value: u64) {
+        self.0 = (self.0.rotate_left(5) ^ value).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type VoxelSet = std::collections::HashSet<u64, std::hash::BuildHasherDefault<VoxelHasher>>;
 
 /// One occupied voxel's centroid and what is kept of its points.
 #[derive(Debug, Clone, Copy)]
@@ -172,9 +228,14 @@ pub struct Cloud3d {
     config: Cloud3dConfig,
     mount: UnitQuaternion<f64>,
     origin: Vector3<f64>,
-    voxels: HashMap<(i32, i32, i32), Accumulator>,
+    keyed: Vec<Keyed>,
+    occupied: VoxelSet,
     centroids: Vec<Centroid>,
     zones: Vec<Vec<usize>>,
+    /// Labels of `centroids`, in the same order.
+    labels: Vec<PointLabel>,
+    /// The last frame's sensor-to-base transform.
+    last_transform: (UnitQuaternion<f64>, Vector3<f64>),
     output: Cloud3dOutput,
 }
 
@@ -198,9 +259,12 @@ impl Cloud3d {
             config,
             mount: UnitQuaternion::from_rotation_matrix(&rotation),
             origin: Vector3::new(config.x_m, config.y_m, config.z_m),
-            voxels: HashMap::new(),
+            keyed: Vec::new(),
+            occupied: VoxelSet::default(),
             centroids: Vec::new(),
             zones: vec![Vec::new(); zones],
+            labels: Vec::new(),
+            last_transform: (UnitQuaternion::identity(), Vector3::zeros()),
             output: Cloud3dOutput::default(),
         })
     }
@@ -220,6 +284,7 @@ impl Cloud3d {
             .unwrap_or_else(UnitQuaternion::identity);
         let to_base = level * self.mount;
         let origin = level * self.origin;
+        self.last_transform = (to_base, origin);
         let out = &mut self.output;
         out.labelled.clear();
         (
@@ -228,21 +293,24 @@ impl Cloud3d {
             out.dropped_outliers,
             out.body,
         ) = (0, 0, 0, 0);
-        self.voxels.clear();
+        self.keyed.clear();
         let inverse_voxel = 1.0 / c.voxel_m;
+        let rotation = to_base.to_rotation_matrix();
+        let (min_range_squared, max_range_squared) = (c.min_range_m.powi(2), c.max_range_m.powi(2));
+        let body_squared = c.body_radius_m.powi(2);
         for p in points {
             let local = Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
             if !local.iter().all(|v| v.is_finite()) {
                 out.dropped_non_finite += 1;
                 continue;
             }
-            let range = local.norm();
-            if range < c.min_range_m || range > c.max_range_m {
+            let range_squared = local.norm_squared();
+            if range_squared < min_range_squared || range_squared > max_range_squared {
                 out.dropped_range += 1;
                 continue;
             }
-            let b = to_base * local + origin;
-            if range < c.body_radius_m {
+            let b = rotation * local + origin;
+            if range_squared < body_squared {
                 out.body += 1;
                 out.labelled.push(Point {
                     x_m: b.x as f32,
@@ -254,54 +322,55 @@ impl Cloud3d {
                 });
                 continue;
             }
-            let key = (
+            let voxel = (
                 (b.x * inverse_voxel).floor() as i32,
                 (b.y * inverse_voxel).floor() as i32,
                 (b.z * inverse_voxel).floor() as i32,
             );
-            let voxel = self.voxels.entry(key).or_default();
-            voxel.sum[0] += b.x;
-            voxel.sum[1] += b.y;
-            voxel.sum[2] += b.z;
-            voxel.intensity = voxel.intensity.max(p.intensity);
-            voxel.ring = p.ring;
-            voxel.count += 1;
-        }
-        self.centroids.clear();
-        for (key, v) in &self.voxels {
-            if c.min_neighbours > 0 {
-                let mut neighbours = 0;
-                'count: for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for dz in -1..=1 {
-                            if (dx, dy, dz) != (0, 0, 0)
-                                && self
-                                    .voxels
-                                    .contains_key(&(key.0 + dx, key.1 + dy, key.2 + dz))
-                            {
-                                neighbours += 1;
-                                if neighbours >= c.min_neighbours {
-                                    break 'count;
-                                }
-                            }
-                        }
-                    }
-                }
-                if neighbours < c.min_neighbours {
-                    out.dropped_outliers += 1;
-                    continue;
-                }
-            }
-            let n = f64::from(v.count);
-            self.centroids.push(Centroid {
-                position: [v.sum[0] / n, v.sum[1] / n, v.sum[2] / n],
-                intensity: v.intensity,
-                ring: v.ring,
-                voxel: *key,
+            self.keyed.push(Keyed {
+                key: pack(voxel),
+                position: [b.x as f32, b.y as f32, b.z as f32],
+                intensity: p.intensity,
+                ring: p.ring,
             });
         }
-        // Deterministic order (the voxel map's is not).
-        self.centroids.sort_unstable_by_key(|c| c.voxel);
+        // Voxels by sorting packed keys: cache-friendly, and the centroids come out in key order.
+        self.keyed.sort_unstable_by_key(|k| k.key);
+        if c.min_neighbours > 0 {
+            self.occupied.clear();
+            self.occupied.extend(self.keyed.iter().map(|k| k.key));
+        }
+        self.centroids.clear();
+        let mut start = 0;
+        while start < self.keyed.len() {
+            let key = self.keyed[start].key;
+            let end = start
+                + self.keyed[start..]
+                    .iter()
+                    .position(|k| k.key != key)
+                    .unwrap_or(self.keyed.len() - start);
+            let voxel = unpack(key);
+            if c.min_neighbours > 0 && !has_neighbours(&self.occupied, voxel, c.min_neighbours) {
+                out.dropped_outliers += 1;
+                start = end;
+                continue;
+            }
+            let (mut sum, mut intensity) = ([0.0f64; 3], f32::MIN);
+            for k in &self.keyed[start..end] {
+                for axis in 0..3 {
+                    sum[axis] += f64::from(k.position[axis]);
+                }
+                intensity = intensity.max(k.intensity);
+            }
+            let n = (end - start) as f64;
+            self.centroids.push(Centroid {
+                position: [sum[0] / n, sum[1] / n, sum[2] / n],
+                intensity,
+                ring: self.keyed[end - 1].ring,
+                voxel,
+            });
+            start = end;
+        }
         // Zones around the sensor, in the levelled base frame.
         for zone in &mut self.zones {
             zone.clear();
@@ -322,7 +391,9 @@ impl Cloud3d {
         let floor_z = origin.z - c.z_m; // the base frame's floor, levelled
         let min_normal_z = c.max_slope_deg.to_radians().cos();
         let max_rise = c.max_slope_deg.to_radians().tan();
-        let mut labels = vec![PointLabel::Obstacle; self.centroids.len()];
+        let labels = &mut self.labels;
+        labels.clear();
+        labels.resize(self.centroids.len(), PointLabel::Obstacle);
         for zone in &self.zones {
             if zone.is_empty() {
                 continue;
@@ -357,7 +428,7 @@ impl Cloud3d {
                 };
             }
         }
-        for (centroid, label) in self.centroids.iter().zip(labels) {
+        for (centroid, &label) in self.centroids.iter().zip(labels.iter()) {
             let p = centroid.position;
             out.labelled.push(Point {
                 x_m: p[0] as f32,
@@ -369,6 +440,33 @@ impl Cloud3d {
             });
         }
         &self.output
+    }
+}
+
+impl Cloud3d {
+    /// The label the last frame gave to the voxel of `point` (sensor frame): what a per-point
+    /// comparison with another segmentation needs. `None` for points that were dropped (range,
+    /// body, outliers).
+    pub fn label_of(&self, point: &Point) -> Option<PointLabel> {
+        let (to_base, origin) = self.last_transform;
+        let b = to_base
+            * Vector3::new(
+                f64::from(point.x_m),
+                f64::from(point.y_m),
+                f64::from(point.z_m),
+            )
+            + origin;
+        let inverse = 1.0 / self.config.voxel_m;
+        let key = (
+            (b.x * inverse).floor() as i32,
+            (b.y * inverse).floor() as i32,
+            (b.z * inverse).floor() as i32,
+        );
+        let index = self
+            .centroids
+            .binary_search_by_key(&key, |c| c.voxel)
+            .ok()?;
+        self.labels.get(index).copied()
     }
 }
 
