@@ -357,8 +357,8 @@ impl Cloud3d {
             }
             let (mut sum, mut intensity) = ([0.0f64; 3], f32::MIN);
             for k in &self.keyed[start..end] {
-                for axis in 0..3 {
-                    sum[axis] += f64::from(k.position[axis]);
+                for (total, coordinate) in sum.iter_mut().zip(k.position) {
+                    *total += f64::from(coordinate);
                 }
                 intensity = intensity.max(k.intensity);
             }
