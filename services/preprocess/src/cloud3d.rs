@@ -234,6 +234,7 @@ pub struct Cloud3d {
     zones: Vec<Vec<usize>>,
     /// Labels of `centroids`, in the same order.
     labels: Vec<PointLabel>,
+    scratch: FitScratch,
     /// The last frame's sensor-to-base transform.
     last_transform: (UnitQuaternion<f64>, Vector3<f64>),
     output: Cloud3dOutput,
@@ -264,6 +265,7 @@ impl Cloud3d {
             centroids: Vec::new(),
             zones: vec![Vec::new(); zones],
             labels: Vec::new(),
+            scratch: FitScratch::default(),
             last_transform: (UnitQuaternion::identity(), Vector3::zeros()),
             output: Cloud3dOutput::default(),
         })
@@ -398,7 +400,13 @@ impl Cloud3d {
             if zone.is_empty() {
                 continue;
             }
-            let plane = fit_ground(&self.centroids, zone, c.ground_band_m, floor_z);
+            let plane = fit_ground(
+                &self.centroids,
+                zone,
+                c.ground_band_m,
+                floor_z,
+                &mut self.scratch,
+            );
             for &i in zone {
                 let p = self.centroids[i].position;
                 // A zone's plane is ground if it is upright enough, no higher or lower than the
@@ -472,23 +480,35 @@ impl Cloud3d {
 
 /// The plane `n . p + d = 0` (n upward, unit) through a zone's ground: seeded by its lowest
 /// points, refined on those within `band` of it. `None` when too few points.
+/// Reused between zones and frames, so that fitting allocates nothing in steady state.
+#[derive(Debug, Default, Clone)]
+struct FitScratch {
+    heights: Vec<f64>,
+    members: Vec<usize>,
+}
+
 fn fit_ground(
     points: &[Centroid],
     zone: &[usize],
     band: f64,
     floor_z: f64,
+    scratch: &mut FitScratch,
 ) -> Option<(Vector3<f64>, f64)> {
-    let mut heights: Vec<f64> = zone.iter().map(|&i| points[i].position[2]).collect();
-    heights.sort_by(f64::total_cmp);
+    let FitScratch { heights, members } = scratch;
+    heights.clear();
+    heights.extend(zone.iter().map(|&i| points[i].position[2]));
+    // Unstable: the stable sort allocates a scratch buffer.
+    heights.sort_unstable_by(f64::total_cmp);
     let seeds = (heights.len() / 5).max(3).min(heights.len());
     let lowest_mean = heights[..seeds].iter().sum::<f64>() / seeds as f64;
     // Seeds: points near the lowest ones (and not below the floor by much, which are holes).
     let seed_ceiling = lowest_mean.max(floor_z - band) + 2.0 * band;
-    let mut members: Vec<usize> = zone
-        .iter()
-        .copied()
-        .filter(|&i| points[i].position[2] <= seed_ceiling)
-        .collect();
+    members.clear();
+    members.extend(
+        zone.iter()
+            .copied()
+            .filter(|&i| points[i].position[2] <= seed_ceiling),
+    );
     let mut plane = None;
     for _ in 0..3 {
         if members.len() < 3 {
@@ -510,11 +530,12 @@ fn fit_ground(
         }
         let d = -normal.dot(&mean);
         plane = Some((normal, d));
-        members = zone
-            .iter()
-            .copied()
-            .filter(|&i| (normal.dot(&Vector3::from(points[i].position)) + d).abs() <= band)
-            .collect();
+        members.clear();
+        members.extend(
+            zone.iter()
+                .copied()
+                .filter(|&i| (normal.dot(&Vector3::from(points[i].position)) + d).abs() <= band),
+        );
     }
     plane
 }
