@@ -286,7 +286,7 @@ async fn a_servo_sweep_becomes_one_cloud_with_the_floor_flat_at_zero() {
     let _serial = common::serial();
     use lidarfleet_bus::Publisher;
     use lidarfleet_proto::localisation::Pose2;
-    use lidarfleet_proto::sensors::{Imu, LaserScan, ServoAngle};
+    use lidarfleet_proto::sensors::{Imu, ServoAngle};
     use lidarfleet_proto::Header;
     use lidarfleet_sim::sensors::{Lidar2dConfig, Mount};
     use lidarfleet_sim::world::World;
@@ -362,7 +362,7 @@ async fn a_servo_sweep_becomes_one_cloud_with_the_floor_flat_at_zero() {
             },
             ..Lidar2dConfig::default()
         };
-        let (ranges_m, intensities) = lidar.scan(
+        let sweep = lidar.scan(
             &scene,
             &Pose2 {
                 x_m: 0.0,
@@ -387,16 +387,7 @@ async fn a_servo_sweep_becomes_one_cloud_with_the_floor_flat_at_zero() {
         .await
         .unwrap();
         scans
-            .put(&LaserScan {
-                header: Header::new("i4", "lidar/servo", k as u64, stamp),
-                angle_min_rad: lidar.angle_min_rad() as f32,
-                angle_increment_rad: lidar.angle_increment_rad() as f32,
-                time_increment_s: 0.0,
-                range_min_m: 0.1,
-                range_max_m: 30.0,
-                ranges_m,
-                intensities,
-            })
+            .put(&lidar.message(Header::new("i4", "lidar/servo", k as u64, stamp), sweep))
             .await
             .unwrap();
         tokio::time::sleep(Duration::from_millis(5)).await;

@@ -6,7 +6,6 @@ use std::time::Instant;
 use clap::Args;
 use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::localisation::Pose2;
-use lidarfleet_proto::sensors::LaserScan;
 use lidarfleet_proto::Header;
 use lidarfleet_sim::sensors::Lidar2dConfig;
 use lidarfleet_sim::world::{World, WorldConfig};
@@ -30,22 +29,13 @@ pub fn run(args: PushBroomBenchArgs) -> anyhow::Result<()> {
         y_m: 6.2,
         yaw_rad: 0.0,
     };
-    let (ranges_m, intensities) = lidar.scan(
+    let sweep = lidar.scan(
         &world.scene(0.0, Vec::new()),
         &pose,
         0,
         &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
     );
-    let scan = LaserScan {
-        header: Header::new("r1", "lidar/front", 0, 0),
-        angle_min_rad: lidar.angle_min_rad() as f32,
-        angle_increment_rad: lidar.angle_increment_rad() as f32,
-        time_increment_s: 0.0,
-        range_min_m: lidar.range_min_m as f32,
-        range_max_m: lidar.range_max_m as f32,
-        ranges_m,
-        intensities,
-    };
+    let scan = lidar.message(Header::new("r1", "lidar/front", 0, 0), sweep);
     let mut pipeline = PushBroom::new(PushBroomConfig::default())?;
     pipeline.process(&scan);
     let mut times = Vec::with_capacity(args.scans);

@@ -256,22 +256,13 @@ mod tests {
             dropout_probability: 0.0,
             ..Lidar2dConfig::default()
         };
-        let (ranges_m, intensities) = lidar.scan(
+        let sweep = lidar.scan(
             &world.scene(0.0, Vec::new()),
             &pose,
             0,
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(3),
         );
-        LaserScan {
-            header: Header::new("r1", "lidar/front", 0, 0),
-            angle_min_rad: lidar.angle_min_rad() as f32,
-            angle_increment_rad: lidar.angle_increment_rad() as f32,
-            time_increment_s: 0.0,
-            range_min_m: 0.1,
-            range_max_m: 30.0,
-            ranges_m,
-            intensities,
-        }
+        lidar.message(Header::new("r1", "lidar/front", 0, 0), sweep)
     }
 
     const ORIGIN: Pose2 = Pose2 {

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
 use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::localisation::Pose2;
-use lidarfleet_proto::sensors::{LaserScan, Point};
+use lidarfleet_proto::sensors::Point;
 use lidarfleet_proto::Header;
 use lidarfleet_sim::sensors::{Lidar2dConfig, Lidar3dConfig};
 use lidarfleet_sim::world::{World, WorldConfig};
@@ -78,17 +78,10 @@ fn neither_pipeline_allocates_once_warm() {
     assert_eq!(steady, 0, "the 3D pipeline allocated in steady state");
 
     let lidar2d = Lidar2dConfig::default();
-    let (ranges_m, intensities) = lidar2d.scan(&scene, &pose, 0, &mut rng);
-    let scan = LaserScan {
-        header: Header::new("r1", "lidar/front", 0, 0),
-        angle_min_rad: lidar2d.angle_min_rad() as f32,
-        angle_increment_rad: lidar2d.angle_increment_rad() as f32,
-        time_increment_s: 0.0,
-        range_min_m: 0.1,
-        range_max_m: 30.0,
-        ranges_m,
-        intensities,
-    };
+    let scan = lidar2d.message(
+        Header::new("r1", "lidar/front", 0, 0),
+        lidar2d.scan(&scene, &pose, 0, &mut rng),
+    );
     let mut pushbroom = PushBroom::new(PushBroomConfig::default()).unwrap();
     pushbroom.process(&scan);
     let steady = allocations_during(|| {

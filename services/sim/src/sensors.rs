@@ -153,6 +153,25 @@ impl Lidar2dConfig {
         self.field_of_view_deg.to_radians() / (self.beams - 1) as f64
     }
 
+    /// The message for one sweep of this sensor (`ranges` and intensities from [`Self::scan`]).
+    pub fn message(
+        &self,
+        header: lidarfleet_proto::Header,
+        (ranges_m, intensities): (Vec<f32>, Vec<f32>),
+    ) -> lidarfleet_proto::sensors::LaserScan {
+        lidarfleet_proto::sensors::LaserScan {
+            header,
+            angle_min_rad: self.angle_min_rad() as f32,
+            angle_increment_rad: self.angle_increment_rad() as f32,
+            time_increment_s: (self.field_of_view_deg / 360.0 / self.rate_hz / self.beams as f64)
+                as f32,
+            range_min_m: self.range_min_m as f32,
+            range_max_m: self.range_max_m as f32,
+            ranges_m,
+            intensities,
+        }
+    }
+
     /// One sweep: a range per beam (`+inf` for no return) and an intensity per beam.
     pub fn scan(
         &self,

@@ -398,19 +398,10 @@ impl Simulator {
                     .expect("scheduled only when configured");
                 let scene = self.world.scene(time_s, bodies);
                 let (ranges_m, intensities) = config.scan(&scene, &pose, index, &mut rng);
-                Event::Scan(LaserScan {
-                    header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
-                    angle_min_rad: config.angle_min_rad() as f32,
-                    angle_increment_rad: config.angle_increment_rad() as f32,
-                    time_increment_s: (config.field_of_view_deg
-                        / 360.0
-                        / config.rate_hz
-                        / config.beams as f64) as f32,
-                    range_min_m: config.range_min_m as f32,
-                    range_max_m: config.range_max_m as f32,
-                    ranges_m,
-                    intensities,
-                })
+                Event::Scan(config.message(
+                    Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
+                    (ranges_m, intensities),
+                ))
             }
             Sensor::Lidar3d => {
                 let config = self
