@@ -107,11 +107,11 @@ impl WaitOutput for std::process::Child {
     }
 }
 
-#[test]
-fn sigint_stops_the_demo_and_every_child_cleanly() {
-    let _serial = common::serial();
+/// A demo without 3D LiDAR and without output, once its simulator serves metrics; and its
+/// metrics base port.
+fn quiet_demo_running() -> (Process, u16) {
     let base = common::free_port_range(8);
-    let mut demo = Process::start(
+    let demo = Process::start(
         lidarfleet()
             .args([
                 "demo",
@@ -125,6 +125,13 @@ fn sigint_stops_the_demo_and_every_child_cleanly() {
     wait_for("the simulator", Duration::from_secs(30), || {
         scrape(base + 1)
     });
+    (demo, base)
+}
+
+#[test]
+fn sigint_stops_the_demo_and_every_child_cleanly() {
+    let _serial = common::serial();
+    let (mut demo, base) = quiet_demo_running();
     // SAFETY: kill(2) on our own child with a valid signal.
     unsafe {
         libc::kill(demo.pid() as libc::pid_t, libc::SIGINT);
@@ -140,21 +147,7 @@ fn sigint_stops_the_demo_and_every_child_cleanly() {
 #[test]
 fn a_demo_killed_with_sigkill_takes_its_children_with_it() {
     let _serial = common::serial();
-    let base = common::free_port_range(8);
-    let mut demo = Process::start(
-        lidarfleet()
-            .args([
-                "demo",
-                "--no-lidar3d",
-                "--metrics-base-port",
-                &base.to_string(),
-            ])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null()),
-    );
-    wait_for("the simulator", Duration::from_secs(30), || {
-        scrape(base + 1)
-    });
+    let (mut demo, base) = quiet_demo_running();
     demo.kill_hard();
     // Within a few seconds no child serves its metrics any more.
     wait_for("the children to stop", Duration::from_secs(10), || {
