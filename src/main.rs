@@ -27,11 +27,13 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run a simulated fleet on this machine: simulators and a monitor, as separate processes.
+    /// Run a simulated fleet on this machine: per robot a simulator, ingest and preprocess, plus a
+    /// monitor, as separate processes.
     Demo(demo::DemoArgs),
-    /// Put real sensors (VLP-16 over UDP) and recorded files on the bus.
+    /// Put real sensors (VLP-16 over UDP, Hokuyo over SCIP 2.0) and recorded files on the bus;
+    /// servo sweeps and IMU vibration.
     Ingest(nodes::ingest::IngestArgs),
-    /// Turn raw scans into labelled points and projected scans (push-broom pipeline).
+    /// Turn raw scans and clouds into labelled points and floor-plane projections.
     Preprocess(nodes::preprocess::PreprocessArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
@@ -46,7 +48,8 @@ enum Command {
     /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
     /// CARMEN to CSV, ...).
     Convert(convert::ConvertArgs),
-    /// Measure: transport latency and throughput, simulator ray rate.
+    /// Measure against named peers: transport, simulator, VLP-16 decoding, cloud hand-off,
+    /// preprocessing.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
 }
