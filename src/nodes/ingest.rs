@@ -122,6 +122,14 @@ struct BadInput {
 }
 
 impl BadInput {
+    fn new(metrics: &Metrics, stream: String) -> Self {
+        Self {
+            metrics: metrics.clone(),
+            stream,
+            logged: HashSet::new(),
+        }
+    }
+
     fn record(&mut self, reason: &'static str, error: &dyn std::fmt::Display) {
         self.metrics
             .decode_errors
@@ -224,11 +232,7 @@ async fn vlp16_udp(
         &ctx.metrics,
     )
     .await?;
-    let mut bad = BadInput {
-        metrics: ctx.metrics.clone(),
-        stream: topic.key().to_string(),
-        logged: HashSet::new(),
-    };
+    let mut bad = BadInput::new(&ctx.metrics, topic.key().to_string());
     let mut health = Health::new(ctx, robot, &args.sensor, args.stale_after_ms);
     let decoder = Decoder::default();
     let mut assembler = RevolutionAssembler::default();
@@ -459,11 +463,7 @@ async fn replay(
     path: PathBuf,
 ) -> anyhow::Result<()> {
     let cloud_topic = topics::cloud(robot, &args.sensor);
-    let mut bad = BadInput {
-        metrics: ctx.metrics.clone(),
-        stream: format!("file:{}", path.display()),
-        logged: HashSet::new(),
-    };
+    let mut bad = BadInput::new(&ctx.metrics, format!("file:{}", path.display()));
     let items = load(args, robot, &path, &mut bad)?;
     if items.is_empty() {
         bail!("{} holds nothing to publish", path.display());
@@ -750,11 +750,7 @@ async fn hokuyo(
 
     let topic = topics::scan(robot, &args.sensor);
     let scans = Publisher::declare(&ctx.session, &topic, &ctx.metrics).await?;
-    let mut bad = BadInput {
-        metrics: ctx.metrics.clone(),
-        stream: topic.key().to_string(),
-        logged: HashSet::new(),
-    };
+    let mut bad = BadInput::new(&ctx.metrics, topic.key().to_string());
     let mut health = Health::new(ctx, robot, &args.sensor, args.stale_after_ms);
     let mut seq = 0u64;
     let mut check = tokio::time::interval(Duration::from_millis((args.stale_after_ms / 4).max(10)));
@@ -884,11 +880,7 @@ async fn servo_sweep(
         &ctx.metrics,
     )
     .await?;
-    let mut bad = BadInput {
-        metrics: ctx.metrics.clone(),
-        stream: topic.key().to_string(),
-        logged: HashSet::new(),
-    };
+    let mut bad = BadInput::new(&ctx.metrics, topic.key().to_string());
     let mut track = TiltTrack::default();
     let mut assembler = SweepAssembler::new(geometry);
     // Scans wait until the servo has reported past their stamp, so that their tilt interpolates.
