@@ -8,6 +8,7 @@
 mod bench;
 mod convert;
 mod demo;
+mod mirror_design;
 mod node;
 mod nodes;
 mod recording;
@@ -48,6 +49,9 @@ enum Command {
     /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
     /// CARMEN to CSV, ...).
     Convert(convert::ConvertArgs),
+    /// Solve the orientation of mirrors that fold a 3D LiDAR's rays onto the floor ahead, and
+    /// print the mirror size and floor area each gives.
+    MirrorDesign(mirror_design::MirrorDesignArgs),
     /// Measure against named peers: transport, simulator, VLP-16 decoding, cloud hand-off,
     /// preprocessing.
     #[command(subcommand)]
@@ -100,6 +104,7 @@ fn main() -> anyhow::Result<()> {
             Command::Router(args) => nodes::router::run(args).await,
             Command::Bench(command) => bench::run(command).await,
             Command::Convert(args) => convert::run(args),
+            Command::MirrorDesign(args) => mirror_design::run(args),
             Command::Record(args) => {
                 node::serve("record", args.node.clone(), |ctx| {
                     recording::record(ctx, args)

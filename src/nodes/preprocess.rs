@@ -5,7 +5,12 @@
 //! this host, Zenoh for remote subscribers) and the points kept for localisation, on the floor
 //! plane, on `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
 //! `lidarfleet_missing_floor_beams_total{sensor}`, artefacts (ranges under 20 mm) in
-//! `lidarfleet_drops_total{reason="artefact"}`. The 3D pipeline and mirrors come with issue 4.
+//! `lidarfleet_drops_total{reason="artefact"}`.
+//!
+//! With `--cloud-sensor`, the 3D pipeline (`lidarfleet_preprocess::cloud3d`, mirrors included)
+//! labels that sensor's clouds, read in place from iceoryx2. Empty clouds are counted
+//! (`reason="empty_cloud"`) and skipped, non-finite points and outliers counted and dropped,
+//! returns through mirrors counted in `lidarfleet_reflected_points_total`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -38,7 +43,8 @@ pub struct PreprocessArgs {
     /// A 3D LiDAR on this host whose clouds (read in place from iceoryx2) are labelled too.
     #[arg(long)]
     pub cloud_sensor: Option<String>,
-    /// The 3D pipeline's settings (TOML, `Cloud3dConfig`); a VLP-16 0.5 m up by default.
+    /// The 3D pipeline's settings (TOML, `Cloud3dConfig`, with `[[mirrors]]` tables as
+    /// `lidarfleet mirror-design` prints them); a VLP-16 0.5 m up by default.
     #[arg(long)]
     pub cloud_config: Option<PathBuf>,
 }
@@ -152,6 +158,12 @@ async fn spawn_cloud_pipeline(
         &ctx.metrics,
     )
     .await?;
+    let reflected: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_reflected_points",
+        "Returns measured through a mirror and reflected to their true positions",
+        reflected.clone(),
+    );
     let metrics = ctx.metrics.clone();
     let runtime = tokio::runtime::Handle::current();
     let source = format!("lidar/{sensor}");
@@ -177,6 +189,18 @@ async fn spawn_cloud_pipeline(
                     }
                 };
                 let cloud = sample.payload();
+                if cloud.points().is_empty() {
+                    // Nothing to label: counted, and no empty labelled cloud is published that
+                    // safety could take for "nothing in the way".
+                    metrics
+                        .drops
+                        .get_or_create(&lidarfleet_bus::metrics::ReasonLabel {
+                            stream: input_key.clone(),
+                            reason: "empty_cloud".into(),
+                        })
+                        .inc();
+                    continue;
+                }
                 let started = Instant::now();
                 let out = pipeline.process(
                     cloud
@@ -186,6 +210,7 @@ async fn spawn_cloud_pipeline(
                     None,
                 );
                 metrics.observe_stage("cloud3d", started);
+                reflected.inc_by(out.reflected as u64);
                 for (reason, count) in [
                     ("non_finite", out.dropped_non_finite),
                     ("outlier", out.dropped_outliers),

@@ -4,12 +4,14 @@
 //! 1. Mount alignment: `p = R_mount p_sensor + t` (`upside_down` adds half a turn about x), then
 //!    optional levelling by the IMU's gravity vector (the rotation taking the measured up onto +z).
 //! 2. Non-finite points are counted and dropped; range limits from the sensor.
-//! 3. Robot-body removal: points within `body_radius_m` of the sensor are labelled `Body`.
-//! 4. Voxel grid: one point per occupied voxel, the centroid of its points (voxels found by
+//! 3. Mirrors: returns that came through a configured mirror are reflected back across its plane
+//!    to their true positions (`crate::mirror`), before anything else looks at where they are.
+//! 4. Robot-body removal: other points within `body_radius_m` of the sensor are labelled `Body`.
+//! 5. Voxel grid: one point per occupied voxel, the centroid of its points (voxels found by
 //!    sorting packed 64-bit keys, which is cache-friendly and leaves them in a fixed order).
-//! 5. Outliers: a voxel with fewer than `min_neighbours` occupied voxels among its 26 neighbours
+//! 6. Outliers: a voxel with fewer than `min_neighbours` occupied voxels among its 26 neighbours
 //!    is dropped (radius outlier removal at voxel resolution, O(n)).
-//! 6. Ground: the plane is fitted per zone, not once for the frame, so that slopes and uneven
+//! 7. Ground: the plane is fitted per zone, not once for the frame, so that slopes and uneven
 //!    floors are followed: zones are rings of range x sectors of azimuth around the sensor (the
 //!    concentric zone model of Patchwork, Lim et al. 2021). In each zone the lowest points seed a
 //!    least-squares plane (PCA), refined twice on the points within `ground_band_m` of it; a zone's
@@ -25,9 +27,10 @@ use lidarfleet_proto::sensors::{Point, PointLabel};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
+use crate::mirror::{Mirror, MirrorConfig};
 use crate::ConfigError;
 
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Cloud3dConfig {
     /// The sensor's origin in the base frame and its orientation (roll, pitch down, yaw).
@@ -50,6 +53,9 @@ pub struct Cloud3dConfig {
     pub ceiling_m: f64,
     pub max_slope_deg: f64,
     pub max_ground_offset_m: f64,
+    /// Flat mirrors in front of some of the sensor's rays (`[[mirrors]]` tables; see
+    /// `lidarfleet mirror-design` for how to make them).
+    pub mirrors: Vec<MirrorConfig>,
 }
 
 impl Default for Cloud3dConfig {
@@ -71,6 +77,7 @@ impl Default for Cloud3dConfig {
             ceiling_m: 2.43,
             max_slope_deg: 20.0,
             max_ground_offset_m: 0.4,
+            mirrors: Vec::new(),
         }
     }
 }
@@ -143,6 +150,8 @@ pub struct Cloud3dOutput {
     pub dropped_range: usize,
     pub dropped_outliers: usize,
     pub body: usize,
+    /// Returns that came through a mirror and were reflected to their true positions.
+    pub reflected: usize,
 }
 
 const RINGS_M: [f64; 5] = [0.0, 4.0, 10.0, 25.0, 1e9];
@@ -226,6 +235,7 @@ struct Centroid {
 #[derive(Debug, Clone)]
 pub struct Cloud3d {
     config: Cloud3dConfig,
+    mirrors: Vec<Mirror>,
     mount: UnitQuaternion<f64>,
     origin: Vector3<f64>,
     keyed: Vec<Keyed>,
@@ -243,6 +253,11 @@ pub struct Cloud3d {
 impl Cloud3d {
     pub fn new(config: Cloud3dConfig) -> Result<Self, ConfigError> {
         config.validate()?;
+        let mirrors = config
+            .mirrors
+            .iter()
+            .map(Mirror::new)
+            .collect::<Result<Vec<_>, _>>()?;
         let mut rotation = Rotation3::from_euler_angles(
             config.roll_deg.to_radians(),
             config.pitch_down_deg.to_radians(),
@@ -256,10 +271,12 @@ impl Cloud3d {
             ));
         }
         let zones = SECTORS.iter().sum::<usize>();
+        let origin = Vector3::new(config.x_m, config.y_m, config.z_m);
         Ok(Self {
             config,
+            mirrors,
             mount: UnitQuaternion::from_rotation_matrix(&rotation),
-            origin: Vector3::new(config.x_m, config.y_m, config.z_m),
+            origin,
             keyed: Vec::new(),
             occupied: VoxelSet::default(),
             centroids: Vec::new(),
@@ -278,7 +295,7 @@ impl Cloud3d {
         points: impl IntoIterator<Item = Point>,
         gravity_up: Option<[f64; 3]>,
     ) -> &Cloud3dOutput {
-        let c = self.config;
+        let c = &self.config;
         let level = gravity_up
             .map(Vector3::from)
             .filter(|g| g.iter().all(|v| v.is_finite()) && g.norm() > 1e-6)
@@ -294,7 +311,8 @@ impl Cloud3d {
             out.dropped_range,
             out.dropped_outliers,
             out.body,
-        ) = (0, 0, 0, 0);
+            out.reflected,
+        ) = (0, 0, 0, 0, 0);
         self.keyed.clear();
         let inverse_voxel = 1.0 / c.voxel_m;
         let rotation = to_base.to_rotation_matrix();
@@ -311,8 +329,14 @@ impl Cloud3d {
                 out.dropped_range += 1;
                 continue;
             }
+            let (local, reflected) = if self.mirrors.is_empty() {
+                (local, false)
+            } else {
+                crate::mirror::unfold(&self.mirrors, p.ring, local)
+            };
+            out.reflected += usize::from(reflected);
             let b = rotation * local + origin;
-            if range_squared < body_squared {
+            if !reflected && range_squared < body_squared {
                 out.body += 1;
                 out.labelled.push(Point {
                     x_m: b.x as f32,

@@ -97,6 +97,28 @@ impl SolidBox {
     }
 }
 
+/// A sphere (a calibration target).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    pub center: Point3<f64>,
+    pub radius_m: f64,
+}
+
+impl Sphere {
+    pub fn hit(&self, ray: &Ray) -> Option<f64> {
+        // |o + t d - c| = r with |d| = 1: t^2 + 2 b t + c = 0.
+        let o = ray.origin - self.center;
+        let b = o.dot(&ray.direction);
+        let c = o.norm_squared() - self.radius_m * self.radius_m;
+        let discriminant = b * b - c;
+        if discriminant < 0.0 {
+            return None;
+        }
+        let root = discriminant.sqrt();
+        [-b - root, -b + root].into_iter().find(|&t| t > T_EPSILON)
+    }
+}
+
 /// An upright cylinder from `z_min_m` to `z_max_m` (a leg, a torso).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cylinder {

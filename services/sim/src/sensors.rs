@@ -228,6 +228,8 @@ pub struct Lidar3dConfig {
     pub range_max_m: f64,
     pub range_sigma_m: f64,
     pub mount: Mount,
+    /// Mirrors fixed to the sensor that fold some of its rays (none by default).
+    pub mirrors: Vec<MirrorSurface>,
 }
 
 impl Default for Lidar3dConfig {
@@ -248,6 +250,7 @@ impl Default for Lidar3dConfig {
                 pitch_down_deg: 0.0,
                 yaw_deg: 0.0,
             },
+            mirrors: Vec::new(),
         }
     }
 }
@@ -265,6 +268,9 @@ impl Lidar3dConfig {
         non_negative("lidar3d.range_min_m", self.range_min_m)?;
         positive("lidar3d.range_max_m", self.range_max_m - self.range_min_m)?;
         non_negative("lidar3d.range_sigma_m", self.range_sigma_m)?;
+        for mirror in &self.mirrors {
+            mirror.validate()?;
+        }
         if self.rays_per_frame() > lidarfleet_proto::shm::CLOUD_CAPACITY {
             return Err(SimError::Config {
                 field: "lidar3d.azimuth_step_deg",
@@ -294,6 +300,20 @@ impl Lidar3dConfig {
         rng: &mut impl Rng,
         mut sink: impl FnMut(Point),
     ) {
+        self.scan_traced(scene, pose, robot, rng, |p, _| sink(p));
+    }
+
+    /// One revolution, with each return's ground truth: what it hit, where (noise-free, world
+    /// frame) and through which mirror. A return through a mirror is reported as a real sensor
+    /// reports it: along the laser's own direction, at the length of the folded path.
+    pub fn scan_traced(
+        &self,
+        scene: &Scene<'_>,
+        pose: &Pose2,
+        robot: usize,
+        rng: &mut impl Rng,
+        mut sink: impl FnMut(Point, Trace),
+    ) {
         let (origin, rotation) = self.mount.in_world(pose);
         let noise = normal(self.range_sigma_m);
         let lasers: Vec<(f64, f64)> = self
@@ -307,28 +327,133 @@ impl Lidar3dConfig {
                 .sin_cos();
             for (ring, (sin_el, cos_el)) in lasers.iter().enumerate() {
                 let local = Vector3::new(cos_el * cos_az, cos_el * sin_az, *sin_el);
-                let ray = Ray {
-                    origin,
-                    direction: rotation * local,
+                let folded = self
+                    .mirrors
+                    .iter()
+                    .enumerate()
+                    .find_map(|(i, m)| m.fold(&local).map(|fold| (i, fold)));
+                let (ray, travelled, mirror) = match folded {
+                    Some((i, (t, at, reflected))) => (
+                        Ray {
+                            origin: origin + rotation * at,
+                            direction: rotation * reflected,
+                        },
+                        t,
+                        Some(i),
+                    ),
+                    None => (
+                        Ray {
+                            origin,
+                            direction: rotation * local,
+                        },
+                        0.0,
+                        None,
+                    ),
                 };
-                let Some(hit) = scene.cast(&ray, self.range_max_m, Some(robot)) else {
+                let Some(hit) = scene.cast(&ray, self.range_max_m - travelled, Some(robot)) else {
                     continue;
                 };
-                let range = hit.range_m + noise.sample(rng);
+                let true_range = travelled + hit.range_m;
+                let range = true_range + noise.sample(rng);
                 if range < self.range_min_m {
                     continue;
                 }
                 let p = local * range;
-                sink(Point {
-                    x_m: p.x as f32,
-                    y_m: p.y as f32,
-                    z_m: p.z as f32,
-                    intensity: intensity(hit.surface, hit.range_m),
-                    ring: ring as u16,
-                    label: PointLabel::Unlabelled,
-                });
+                sink(
+                    Point {
+                        x_m: p.x as f32,
+                        y_m: p.y as f32,
+                        z_m: p.z as f32,
+                        intensity: intensity(hit.surface, true_range),
+                        ring: ring as u16,
+                        label: PointLabel::Unlabelled,
+                    },
+                    Trace {
+                        surface: hit.surface,
+                        world_m: ray.at(hit.range_m),
+                        mirror,
+                    },
+                );
             }
         }
+    }
+}
+
+/// The ground truth of one simulated return.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Trace {
+    pub surface: Surface,
+    /// Where the ray really ended, noise-free, in the world frame.
+    pub world_m: Point3<f64>,
+    /// The index of the mirror it came through, if any.
+    pub mirror: Option<usize>,
+}
+
+/// A flat rectangular mirror fixed to a 3D LiDAR, in the sensor's frame (DESIGN.md section 5).
+/// Rays that meet its reflective face inside the rectangle are folded; its back is opaque to
+/// nothing (mirrors are placed where the rays would hit the robot anyway).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MirrorSurface {
+    pub center_m: [f64; 3],
+    /// Normal of the reflective face (any length), pointing towards the sensor.
+    pub normal: [f64; 3],
+    /// Horizontal and in-plane vertical extent.
+    pub width_m: f64,
+    pub height_m: f64,
+    /// The azimuth window (counter-clockwise from the sensor's x axis, min then max) outside
+    /// which the mirror is masked: a mirror cut to the wedge its rays need.
+    #[serde(default)]
+    pub azimuth_deg: Option<[f64; 2]>,
+}
+
+impl MirrorSurface {
+    fn validate(&self) -> Result<(), SimError> {
+        let n = Vector3::from(self.normal);
+        if !(n.iter().all(|v| v.is_finite()) && n.norm() > 1e-9) {
+            return Err(SimError::Config {
+                field: "lidar3d.mirrors.normal",
+                reason: "must be a finite, non-zero vector".into(),
+            });
+        }
+        positive("lidar3d.mirrors.width_m", self.width_m)?;
+        positive("lidar3d.mirrors.height_m", self.height_m)?;
+        if n.normalize().dot(&Vector3::from(self.center_m)) > -1e-3 {
+            return Err(SimError::Config {
+                field: "lidar3d.mirrors.center_m",
+                reason: "the reflective face must face the sensor, at least 1 mm from it".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Where a ray from the sensor along unit `direction` meets the mirror: the distance, the
+    /// point and the reflected direction, all in the sensor frame.
+    pub fn fold(&self, direction: &Vector3<f64>) -> Option<(f64, Vector3<f64>, Vector3<f64>)> {
+        let n = Vector3::from(self.normal).normalize();
+        let c = Vector3::from(self.center_m);
+        let facing = n.dot(direction);
+        if facing > -1e-9 {
+            return None;
+        }
+        if let Some([min, max]) = self.azimuth_deg {
+            let azimuth = direction.y.atan2(direction.x).to_degrees();
+            if (azimuth - min).rem_euclid(360.0) > (max - min).rem_euclid(360.0) {
+                return None;
+            }
+        }
+        let t = n.dot(&c) / facing;
+        let at = direction * t;
+        let across = if n.z.abs() < 0.99 {
+            Vector3::z().cross(&n).normalize()
+        } else {
+            Vector3::x().cross(&n).normalize()
+        };
+        let up = n.cross(&across);
+        let offset = at - c;
+        let inside = offset.dot(&across).abs() <= self.width_m / 2.0
+            && offset.dot(&up).abs() <= self.height_m / 2.0;
+        inside.then(|| (t, at, direction - n * (2.0 * facing)))
     }
 }
 

@@ -7,7 +7,7 @@ use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
 use nalgebra::{Point3, Vector3};
 use serde::Deserialize;
 
-use crate::raycast::{Cylinder, Ray, SolidBox, WallGrid, T_EPSILON};
+use crate::raycast::{Cylinder, Ray, SolidBox, Sphere, WallGrid, T_EPSILON};
 use crate::SimError;
 
 /// What a ray hit; ground truth for tests and for intensities.
@@ -24,6 +24,8 @@ pub enum Surface {
     Person(usize),
     /// Another robot's body.
     Robot(usize),
+    /// `spheres[i]` of the world (calibration targets).
+    Sphere(usize),
 }
 
 impl Surface {
@@ -33,7 +35,7 @@ impl Surface {
             Surface::Floor | Surface::Pit => 0.35,
             Surface::Ceiling => 0.7,
             Surface::Wall => 0.6,
-            Surface::Box(_) => 0.5,
+            Surface::Box(_) | Surface::Sphere(_) => 0.5,
             Surface::Person(_) => 0.3,
             Surface::Robot(_) => 0.8,
         }
@@ -140,6 +142,8 @@ pub struct World {
     pub map: OccupancyMap,
     pub ceiling_m: f64,
     pub boxes: Vec<SolidBox>,
+    /// Calibration targets (none in the built-in worlds; tests place them).
+    pub spheres: Vec<Sphere>,
     pub pits: Vec<Pit>,
     pub people: Vec<Person>,
     /// Routes robots drive (robot `i` drives `routes[i % len]`).
@@ -197,6 +201,7 @@ impl World {
             map,
             ceiling_m: config.ceiling_m,
             boxes,
+            spheres: Vec::new(),
             pits,
             people: config
                 .people
@@ -271,6 +276,9 @@ impl Scene<'_> {
         }
         for (i, b) in world.boxes.iter().enumerate() {
             keep(&mut best, b.hit(ray), Surface::Box(i));
+        }
+        for (i, sphere) in world.spheres.iter().enumerate() {
+            keep(&mut best, sphere.hit(ray), Surface::Sphere(i));
         }
         for (i, body) in self.people.iter().enumerate() {
             for part in body {
@@ -585,6 +593,7 @@ impl World {
             map,
             ceiling_m,
             boxes: Vec::new(),
+            spheres: Vec::new(),
             pits: Vec::new(),
             people: Vec::new(),
             routes: vec![vec![[0.0, 0.0], [1.0, 0.0]]],
