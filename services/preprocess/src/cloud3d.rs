@@ -156,9 +156,11 @@ pub struct Cloud3dOutput {
 
 const RINGS_M: [f64; 5] = [0.0, 4.0, 10.0, 25.0, 1e9];
 const SECTORS: [usize; 4] = [8, 16, 32, 32];
+/// The first zone of each ring.
+const SECTOR_OFFSETS: [usize; 4] = [0, 8, 24, 56];
 
 /// A point in the base frame with its voxel's packed key, for voxelising by sorting.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 struct Keyed {
     key: u64,
     position: [f32; 3],
@@ -169,6 +171,17 @@ struct Keyed {
 const KEY_OFFSET: i64 = 1 << 20;
 const KEY_MASK: u64 = (1 << 21) - 1;
 
+/// The voxel holding `p`: floor of each coordinate over the voxel size. (Floor by truncation and
+/// a correction: `f64::floor` is a libm call on baseline x86-64, three per point.)
+fn voxel_of(p: &Vector3<f64>, inverse_voxel: f64) -> (i32, i32, i32) {
+    let floor = |v: f64| {
+        let scaled = v * inverse_voxel;
+        let truncated = scaled as i32;
+        truncated - i32::from(f64::from(truncated) > scaled)
+    };
+    (floor(p.x), floor(p.y), floor(p.z))
+}
+
 /// A voxel index as one integer whose order is the order of (x, y, z).
 fn pack((x, y, z): (i32, i32, i32)) -> u64 {
     let field = |v: i32| (i64::from(v).clamp(-KEY_OFFSET, KEY_OFFSET - 1) + KEY_OFFSET) as u64;
@@ -178,6 +191,73 @@ fn pack((x, y, z): (i32, i32, i32)) -> u64 {
 fn unpack(key: u64) -> (i32, i32, i32) {
     let field = |shift: u32| (((key >> shift) & KEY_MASK) as i64 - KEY_OFFSET) as i32;
     (field(42), field(21), field(0))
+}
+
+/// The voxels of one frame as keys of as few bits as its extent needs: each axis relative to the
+/// frame's smallest index, x above y above z, so keys sort in (x, y, z) order like `pack`'s.
+#[derive(Debug, Clone, Copy, Default)]
+struct CompactKeys {
+    min: [u64; 3],
+    bits: [u32; 3],
+}
+
+impl CompactKeys {
+    /// From the smallest and largest `pack` fields of the frame's voxels, per axis.
+    fn new(min: [u64; 3], max: [u64; 3]) -> Self {
+        let bits =
+            std::array::from_fn(|a| u64::BITS - (max[a].saturating_sub(min[a])).leading_zeros());
+        Self { min, bits }
+    }
+
+    fn total_bits(&self) -> u32 {
+        self.bits.iter().sum()
+    }
+
+    fn compact(&self, packed: u64) -> u64 {
+        let field = |shift: u32, axis: usize| ((packed >> shift) & KEY_MASK) - self.min[axis];
+        (field(42, 0) << (self.bits[1] + self.bits[2]))
+            | (field(21, 1) << self.bits[2])
+            | field(0, 2)
+    }
+
+    fn voxel(&self, key: u64) -> (i32, i32, i32) {
+        let mask = |bits: u32| (1u64 << bits) - 1;
+        let x = (key >> (self.bits[1] + self.bits[2])) + self.min[0];
+        let y = ((key >> self.bits[2]) & mask(self.bits[1])) + self.min[1];
+        let z = (key & mask(self.bits[2])) + self.min[2];
+        unpack((x << 42) | (y << 21) | z)
+    }
+}
+
+/// Least-significant-digit radix sort on `key`'s low `bits` bits, 11 bits a pass through
+/// `scratch` (three passes for a 100 m frame at 0.1 m): several times faster than a comparison
+/// sort on a frame of 10^5 points, and no allocation once both buffers have grown.
+fn radix_sort(items: &mut Vec<Keyed>, scratch: &mut Vec<Keyed>, bits: u32) {
+    const DIGIT: u32 = 11;
+    const BUCKETS: usize = 1 << DIGIT;
+    scratch.clear();
+    scratch.resize(items.len(), Keyed::default());
+    let mut counts = [0usize; BUCKETS];
+    for pass in 0..bits.div_ceil(DIGIT) {
+        let shift = pass * DIGIT;
+        let digit = |k: &Keyed| ((k.key >> shift) as usize) & (BUCKETS - 1);
+        counts.fill(0);
+        for k in items.iter() {
+            counts[digit(k)] += 1;
+        }
+        let mut total = 0;
+        for count in counts.iter_mut() {
+            let n = *count;
+            *count = total;
+            total += n;
+        }
+        for k in items.iter() {
+            let slot = &mut counts[digit(k)];
+            scratch[*slot] = *k;
+            *slot += 1;
+        }
+        std::mem::swap(items, scratch);
+    }
 }
 
 /// Whether at least `needed` of the 26 voxels around `voxel` are occupied.
@@ -239,9 +319,15 @@ pub struct Cloud3d {
     mount: UnitQuaternion<f64>,
     origin: Vector3<f64>,
     keyed: Vec<Keyed>,
+    sort_scratch: Vec<Keyed>,
     occupied: VoxelSet,
     centroids: Vec<Centroid>,
-    zones: Vec<Vec<usize>>,
+    /// Centroid indices grouped by zone (`zone_start[z]..zone_start[z + 1]`), with their
+    /// positions alongside so that each zone's fit reads contiguous memory.
+    zone_of: Vec<u16>,
+    zone_start: Vec<usize>,
+    zone_members: Vec<u32>,
+    zone_points: Vec<[f64; 3]>,
     /// Labels of `centroids`, in the same order.
     labels: Vec<PointLabel>,
     scratch: FitScratch,
@@ -278,9 +364,13 @@ impl Cloud3d {
             mount: UnitQuaternion::from_rotation_matrix(&rotation),
             origin,
             keyed: Vec::new(),
+            sort_scratch: Vec::new(),
             occupied: VoxelSet::default(),
             centroids: Vec::new(),
-            zones: vec![Vec::new(); zones],
+            zone_of: Vec::new(),
+            zone_start: vec![0; zones + 1],
+            zone_members: Vec::new(),
+            zone_points: Vec::new(),
             labels: Vec::new(),
             scratch: FitScratch::default(),
             last_transform: (UnitQuaternion::identity(), Vector3::zeros()),
@@ -318,6 +408,7 @@ impl Cloud3d {
         let rotation = to_base.to_rotation_matrix();
         let (min_range_squared, max_range_squared) = (c.min_range_m.powi(2), c.max_range_m.powi(2));
         let body_squared = c.body_radius_m.powi(2);
+        let (mut voxel_min, mut voxel_max) = ([i32::MAX; 3], [i32::MIN; 3]);
         for p in points {
             let local = Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
             if !local.iter().all(|v| v.is_finite()) {
@@ -348,23 +439,43 @@ impl Cloud3d {
                 });
                 continue;
             }
-            let voxel = (
-                (b.x * inverse_voxel).floor() as i32,
-                (b.y * inverse_voxel).floor() as i32,
-                (b.z * inverse_voxel).floor() as i32,
-            );
+            let voxel = voxel_of(&b, inverse_voxel);
+            let key = pack(voxel);
+            for (axis, v) in [voxel.0, voxel.1, voxel.2].into_iter().enumerate() {
+                voxel_min[axis] = voxel_min[axis].min(v);
+                voxel_max[axis] = voxel_max[axis].max(v);
+            }
             self.keyed.push(Keyed {
-                key: pack(voxel),
+                key,
                 position: [b.x as f32, b.y as f32, b.z as f32],
                 intensity: p.intensity,
                 ring: p.ring,
             });
         }
-        // Voxels by sorting packed keys: cache-friendly, and the centroids come out in key order.
-        self.keyed.sort_unstable_by_key(|k| k.key);
+        // Voxels by sorting keys: cache-friendly, and the centroids come out in (x, y, z) order.
+        // Keys are first narrowed to the bits this frame's extent needs, so that a radix sort
+        // takes three passes instead of six.
+        let field = |v: [i32; 3]| {
+            let key = pack((v[0], v[1], v[2]));
+            [
+                (key >> 42) & KEY_MASK,
+                (key >> 21) & KEY_MASK,
+                key & KEY_MASK,
+            ]
+        };
+        let compact = CompactKeys::new(field(voxel_min), field(voxel_max));
+        for k in &mut self.keyed {
+            k.key = compact.compact(k.key);
+        }
+        radix_sort(
+            &mut self.keyed,
+            &mut self.sort_scratch,
+            compact.total_bits(),
+        );
         if c.min_neighbours > 0 {
             self.occupied.clear();
-            self.occupied.extend(self.keyed.iter().map(|k| k.key));
+            self.occupied
+                .extend(self.keyed.iter().map(|k| pack(compact.voxel(k.key))));
         }
         self.centroids.clear();
         let mut start = 0;
@@ -375,7 +486,7 @@ impl Cloud3d {
                     .iter()
                     .position(|k| k.key != key)
                     .unwrap_or(self.keyed.len() - start);
-            let voxel = unpack(key);
+            let voxel = compact.voxel(key);
             if c.min_neighbours > 0 && !has_neighbours(&self.occupied, voxel, c.min_neighbours) {
                 out.dropped_outliers += 1;
                 start = end;
@@ -397,22 +508,46 @@ impl Cloud3d {
             });
             start = end;
         }
-        // Zones around the sensor, in the levelled base frame.
-        for zone in &mut self.zones {
-            zone.clear();
-        }
-        for (index, Centroid { position: p, .. }) in self.centroids.iter().enumerate() {
+        // Zones around the sensor, in the levelled base frame, by counting sort so that each
+        // zone's points are contiguous.
+        let ring_limits: [f64; 4] = std::array::from_fn(|r| RINGS_M[r + 1] * RINGS_M[r + 1]);
+        let zone_count = SECTORS.iter().sum::<usize>();
+        self.zone_of.clear();
+        self.zone_start.iter_mut().for_each(|s| *s = 0);
+        for Centroid { position: p, .. } in &self.centroids {
             let (dx, dy) = (p[0] - origin.x, p[1] - origin.y);
-            let distance = dx.hypot(dy);
-            let ring = RINGS_M
-                .windows(2)
-                .position(|w| distance >= w[0] && distance < w[1])
+            let squared = dx * dx + dy * dy;
+            let ring = ring_limits
+                .iter()
+                .position(|&limit| squared < limit)
                 .unwrap_or(SECTORS.len() - 1);
             let sectors = SECTORS[ring];
-            let azimuth = dy.atan2(dx).rem_euclid(std::f64::consts::TAU);
+            let azimuth = fast_atan2(dy, dx).rem_euclid(std::f64::consts::TAU);
             let sector = ((azimuth / std::f64::consts::TAU) * sectors as f64) as usize % sectors;
-            let zone = SECTORS[..ring].iter().sum::<usize>() + sector;
-            self.zones[zone].push(index);
+            let zone = SECTOR_OFFSETS[ring] + sector;
+            self.zone_of.push(zone as u16);
+            self.zone_start[zone + 1] += 1;
+        }
+        for z in 0..zone_count {
+            self.zone_start[z + 1] += self.zone_start[z];
+        }
+        self.zone_members.clear();
+        self.zone_members.resize(self.centroids.len(), 0);
+        self.zone_points.clear();
+        self.zone_points.resize(self.centroids.len(), [0.0; 3]);
+        {
+            // zone_start[z] walks through zone z's slots; restored below.
+            let cursor = &mut self.zone_start;
+            for (index, &zone) in self.zone_of.iter().enumerate() {
+                let slot = &mut cursor[usize::from(zone)];
+                self.zone_members[*slot] = index as u32;
+                self.zone_points[*slot] = self.centroids[index].position;
+                *slot += 1;
+            }
+            for z in (1..=zone_count).rev() {
+                cursor[z] = cursor[z - 1];
+            }
+            cursor[0] = 0;
         }
         let floor_z = origin.z - c.z_m; // the base frame's floor, levelled
         let min_normal_z = c.max_slope_deg.to_radians().cos();
@@ -420,19 +555,14 @@ impl Cloud3d {
         let labels = &mut self.labels;
         labels.clear();
         labels.resize(self.centroids.len(), PointLabel::Obstacle);
-        for zone in &self.zones {
-            if zone.is_empty() {
+        for z in 0..zone_count {
+            let range = self.zone_start[z]..self.zone_start[z + 1];
+            if range.is_empty() {
                 continue;
             }
-            let plane = fit_ground(
-                &self.centroids,
-                zone,
-                c.ground_band_m,
-                floor_z,
-                &mut self.scratch,
-            );
-            for &i in zone {
-                let p = self.centroids[i].position;
+            let zone = &self.zone_points[range.clone()];
+            let plane = fit_ground(zone, c.ground_band_m, floor_z, &mut self.scratch);
+            for (p, &index) in zone.iter().zip(&self.zone_members[range]) {
                 // A zone's plane is ground if it is upright enough, no higher or lower than the
                 // steepest allowed slope could take the floor this far out, and not the ceiling.
                 let distance = (p[0] - origin.x).hypot(p[1] - origin.y);
@@ -449,7 +579,7 @@ impl Cloud3d {
                     // No acceptable plane here: heights from the floor the mount implies.
                     _ => p[2] - floor_z,
                 };
-                labels[i] = if p[2] > c.ceiling_m {
+                labels[index as usize] = if p[2] > c.ceiling_m {
                     PointLabel::Ceiling
                 } else if height.abs() <= c.ground_band_m {
                     PointLabel::Ground
@@ -488,12 +618,7 @@ impl Cloud3d {
                 f64::from(point.z_m),
             )
             + origin;
-        let inverse = 1.0 / self.config.voxel_m;
-        let key = (
-            (b.x * inverse).floor() as i32,
-            (b.y * inverse).floor() as i32,
-            (b.z * inverse).floor() as i32,
-        );
+        let key = voxel_of(&b, 1.0 / self.config.voxel_m);
         let index = self
             .centroids
             .binary_search_by_key(&key, |c| c.voxel)
@@ -508,60 +633,98 @@ impl Cloud3d {
 #[derive(Debug, Default, Clone)]
 struct FitScratch {
     heights: Vec<f64>,
-    members: Vec<usize>,
 }
 
+/// A zone's ground plane `(normal, d)` with `normal . p + d = 0` and the normal up: the lowest
+/// fifth of the points seed it, then it is refitted twice on the points within `band` of it.
 fn fit_ground(
-    points: &[Centroid],
-    zone: &[usize],
+    points: &[[f64; 3]],
     band: f64,
     floor_z: f64,
     scratch: &mut FitScratch,
 ) -> Option<(Vector3<f64>, f64)> {
-    let FitScratch { heights, members } = scratch;
+    let heights = &mut scratch.heights;
     heights.clear();
-    heights.extend(zone.iter().map(|&i| points[i].position[2]));
-    // Unstable: the stable sort allocates a scratch buffer.
-    heights.sort_unstable_by(f64::total_cmp);
+    heights.extend(points.iter().map(|p| p[2]));
     let seeds = (heights.len() / 5).max(3).min(heights.len());
+    if seeds < heights.len() {
+        heights.select_nth_unstable_by(seeds, f64::total_cmp);
+    }
     let lowest_mean = heights[..seeds].iter().sum::<f64>() / seeds as f64;
     // Seeds: points near the lowest ones (and not below the floor by much, which are holes).
     let seed_ceiling = lowest_mean.max(floor_z - band) + 2.0 * band;
-    members.clear();
-    members.extend(
-        zone.iter()
-            .copied()
-            .filter(|&i| points[i].position[2] <= seed_ceiling),
-    );
-    let mut plane = None;
-    for _ in 0..3 {
-        if members.len() < 3 {
-            return plane;
+    let mut plane = plane_through(points.iter().filter(|p| p[2] <= seed_ceiling))?;
+    for _ in 0..2 {
+        let (normal, d) = plane;
+        let near = points
+            .iter()
+            .filter(|p| (normal.dot(&Vector3::from(**p)) + d).abs() <= band);
+        match plane_through(near) {
+            Some(refined) => plane = refined,
+            None => break,
         }
-        let n = members.len() as f64;
-        let mean = members.iter().fold(Vector3::zeros(), |acc, &i| {
-            acc + Vector3::from(points[i].position)
-        }) / n;
-        let covariance = members.iter().fold(Matrix3::zeros(), |acc, &i| {
-            let d = Vector3::from(points[i].position) - mean;
-            acc + d * d.transpose()
-        }) / n;
-        let eigen = covariance.symmetric_eigen();
-        let smallest = eigen.eigenvalues.imin();
-        let mut normal: Vector3<f64> = eigen.eigenvectors.column(smallest).into_owned();
-        if normal.z < 0.0 {
-            normal = -normal;
-        }
-        let d = -normal.dot(&mean);
-        plane = Some((normal, d));
-        members.clear();
-        members.extend(
-            zone.iter()
-                .copied()
-                .filter(|&i| (normal.dot(&Vector3::from(points[i].position)) + d).abs() <= band),
-        );
     }
-    plane
+    Some(plane)
+}
+
+/// The least-squares plane through points (PCA on their moments, accumulated in one pass
+/// relative to the first point for precision); `None` under three points.
+fn plane_through<'a>(points: impl Iterator<Item = &'a [f64; 3]>) -> Option<(Vector3<f64>, f64)> {
+    let mut points = points.peekable();
+    let origin = Vector3::from(**points.peek()?);
+    let (mut n, mut sum, mut outer) = (0usize, Vector3::zeros(), Matrix3::zeros());
+    for p in points {
+        let d = Vector3::from(*p) - origin;
+        n += 1;
+        sum += d;
+        outer += d * d.transpose();
+    }
+    if n < 3 {
+        return None;
+    }
+    let mean = sum / n as f64;
+    let covariance = outer / n as f64 - mean * mean.transpose();
+    let eigen = covariance.symmetric_eigen();
+    let mut normal: Vector3<f64> = eigen
+        .eigenvectors
+        .column(eigen.eigenvalues.imin())
+        .into_owned();
+    if normal.z < 0.0 {
+        normal = -normal;
+    }
+    Some((normal, -normal.dot(&(mean + origin))))
+}
+
+/// atan2 to about 1e-5 rad (a minimax polynomial for atan on [-1, 1] and the octant folded in):
+/// plenty to put points into azimuth sectors, at a fraction of libm's cost.
+fn fast_atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    let (ax, ay) = (x.abs(), y.abs());
+    if ax == 0.0 && ay == 0.0 {
+        return 0.0;
+    }
+    let (z, swapped) = if ay > ax {
+        (ax / ay, true)
+    } else {
+        (ay / ax, false)
+    };
+    let z2 = z * z;
+    let mut a = z
+        * (0.999_977_26
+            + z2 * (-0.332_623_47
+                + z2 * (0.193_543_46
+                    + z2 * (-0.116_432_87 + z2 * (0.052_653_32 - z2 * 0.011_721_20)))));
+    if swapped {
+        a = FRAC_PI_2 - a;
+    }
+    if x < 0.0 {
+        a = PI - a;
+    }
+    if y < 0.0 {
+        -a
+    } else {
+        a
+    }
 }
 
 #[cfg(test)]
@@ -593,6 +756,79 @@ mod tests {
             |p| points.push(p),
         );
         points
+    }
+
+    #[test]
+    fn radix_sort_orders_like_a_comparison_sort() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for bits in [1, 11, 12, 28, 33, 63] {
+            let mut items: Vec<Keyed> = (0..5000)
+                .map(|i| Keyed {
+                    key: rand::Rng::random::<u64>(&mut rng) >> (64 - bits),
+                    ring: i as u16,
+                    ..Keyed::default()
+                })
+                .collect();
+            let mut expected: Vec<(u64, u16)> = items.iter().map(|k| (k.key, k.ring)).collect();
+            expected.sort_by_key(|&(key, _)| key); // stable, as LSD radix sort is
+            radix_sort(&mut items, &mut Vec::new(), bits);
+            let got: Vec<(u64, u16)> = items.iter().map(|k| (k.key, k.ring)).collect();
+            assert_eq!(got, expected, "{bits} bits");
+        }
+    }
+
+    #[test]
+    fn compact_keys_keep_the_order_and_the_voxel() {
+        let voxels = [
+            (-800, 3, -2),
+            (-800, 3, 40),
+            (0, -700, 0),
+            (799, 799, -17),
+            (5, -1, 1),
+        ];
+        let packed: Vec<u64> = voxels.iter().map(|&v| pack(v)).collect();
+        let field = |k: u64, shift: u32| (k >> shift) & KEY_MASK;
+        let min = std::array::from_fn(|a| {
+            packed
+                .iter()
+                .map(|&k| field(k, [42, 21, 0][a]))
+                .min()
+                .unwrap()
+        });
+        let max = std::array::from_fn(|a| {
+            packed
+                .iter()
+                .map(|&k| field(k, [42, 21, 0][a]))
+                .max()
+                .unwrap()
+        });
+        let compact = CompactKeys::new(min, max);
+        assert!(compact.total_bits() <= 11 + 11 + 6);
+        for (i, &v) in voxels.iter().enumerate() {
+            assert_eq!(compact.voxel(compact.compact(packed[i])), v);
+            for (j, &w) in voxels.iter().enumerate() {
+                assert_eq!(
+                    compact.compact(packed[i]).cmp(&compact.compact(packed[j])),
+                    v.cmp(&w)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fast_atan2_is_within_2e5_rad_everywhere() {
+        for i in 0..3600 {
+            let angle = (f64::from(i) / 10.0 - 180.0).to_radians();
+            for r in [1e-3, 1.0, 70.0] {
+                let (y, x) = (r * angle.sin(), r * angle.cos());
+                let error = (fast_atan2(y, x) - y.atan2(x)).abs();
+                assert!(
+                    error < 2e-5 || (error - std::f64::consts::TAU).abs() < 2e-5,
+                    "{angle}: {error}"
+                );
+            }
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 
     fn office_with_box() -> World {
