@@ -1,0 +1,242 @@
+//! Hazards from a labelled cloud in the robot's base frame (z up from the floor): obstacles
+//! above the ground band, holes below it, missing floor along the floor line (a stair or drop
+//! going down), and steps of a few centimetres (curbs, doorsteps). Each kind is clustered by
+//! DBSCAN; each cluster gets a minimum-area oriented box, its height from its points, its
+//! distance along the path and whether it lies in the corridor.
+
+use lidarfleet_proto::safety::{Hazard, HazardKind, OrientedBox};
+use lidarfleet_proto::sensors::{Point, PointLabel};
+use serde::Deserialize;
+
+use crate::cluster::{Dbscan, DbscanParams};
+use crate::corridor::Corridor;
+use crate::hull::min_area_rect;
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HazardParams {
+    pub eps_m: f64,
+    pub min_points: usize,
+    /// Obstacles entirely above this (the robot's height plus clearance) are not in its way.
+    pub max_height_m: f64,
+    /// Obstacles no taller than this are steps (curbs, doorsteps).
+    pub curb_max_m: f64,
+}
+
+impl Default for HazardParams {
+    fn default() -> Self {
+        Self {
+            eps_m: 0.15,
+            min_points: 3,
+            max_height_m: 1.5,
+            curb_max_m: 0.1,
+        }
+    }
+}
+
+/// Reused between frames.
+#[derive(Debug, Default)]
+pub struct Detector {
+    params: HazardParams,
+    dbscan: Dbscan,
+    positions: Vec<[f64; 3]>,
+    members: Vec<Vec<usize>>,
+    footprint: Vec<[f64; 2]>,
+}
+
+/// Which group a labelled point belongs to, if any. Missing-floor marks are the `Hole` points
+/// the push-broom pipeline puts exactly on the floor (z = 0) where a beam's floor return was
+/// missing.
+fn group_of(p: &Point, params: &HazardParams) -> Option<HazardKind> {
+    match p.label {
+        PointLabel::Obstacle if f64::from(p.z_m) <= params.max_height_m => {
+            Some(HazardKind::Obstacle)
+        }
+        PointLabel::Hole if p.z_m == 0.0 => Some(HazardKind::StairDown),
+        PointLabel::Hole => Some(HazardKind::Hole),
+        _ => None,
+    }
+}
+
+impl Detector {
+    pub fn new(params: HazardParams) -> Self {
+        Self {
+            params,
+            ..Self::default()
+        }
+    }
+
+    /// Every hazard in `points`, nearest first. `front_m` is how far the robot's front is ahead
+    /// of the base origin; distances are measured from it.
+    pub fn detect(&mut self, points: &[Point], corridor: &Corridor, front_m: f64) -> Vec<Hazard> {
+        let mut hazards = Vec::new();
+        for kind in [
+            HazardKind::Obstacle,
+            HazardKind::Hole,
+            HazardKind::StairDown,
+        ] {
+            self.positions.clear();
+            self.positions.extend(
+                points
+                    .iter()
+                    .filter(|p| group_of(p, &self.params) == Some(kind))
+                    .map(|p| [f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m)]),
+            );
+            if self.positions.len() < self.params.min_points {
+                continue;
+            }
+            let labels = self.dbscan.run(
+                &self.positions,
+                DbscanParams {
+                    eps_m: self.params.eps_m,
+                    min_points: self.params.min_points,
+                },
+            );
+            let clusters = labels.iter().flatten().max().map_or(0, |m| *m as usize + 1);
+            self.members.iter_mut().for_each(Vec::clear);
+            if self.members.len() < clusters {
+                self.members.resize(clusters, Vec::new());
+            }
+            for (i, label) in labels.iter().enumerate() {
+                if let Some(l) = label {
+                    self.members[*l as usize].push(i);
+                }
+            }
+            let groups = std::mem::take(&mut self.members);
+            for members in &groups[..clusters] {
+                if let Some(h) = self.hazard(kind, members, corridor, front_m) {
+                    hazards.push(h);
+                }
+            }
+            self.members = groups;
+        }
+        hazards.sort_by(|a, b| {
+            b.in_path
+                .cmp(&a.in_path)
+                .then(a.distance_m.total_cmp(&b.distance_m))
+        });
+        hazards
+    }
+
+    fn hazard(
+        &mut self,
+        kind: HazardKind,
+        members: &[usize],
+        corridor: &Corridor,
+        front_m: f64,
+    ) -> Option<Hazard> {
+        self.footprint.clear();
+        let (mut z_min, mut z_max) = (f64::INFINITY, f64::NEG_INFINITY);
+        let (mut in_path, mut nearest_in, mut nearest_any) = (false, f64::INFINITY, f64::INFINITY);
+        for &i in members {
+            let p = self.positions[i];
+            self.footprint.push([p[0], p[1]]);
+            z_min = z_min.min(p[2]);
+            z_max = z_max.max(p[2]);
+            let c = corridor.locate(p[0], p[1]);
+            let ahead = (c.along_m - front_m).max(0.0);
+            nearest_any =
+                nearest_any.min(ahead.hypot((c.lateral_m.abs() - corridor.half_width_m).max(0.0)));
+            if corridor.contains(c, front_m) {
+                in_path = true;
+                nearest_in = nearest_in.min(ahead);
+            }
+        }
+        let rect = min_area_rect(&self.footprint)?;
+        let kind = match kind {
+            HazardKind::Obstacle if z_max <= self.params.curb_max_m => HazardKind::Curb,
+            other => other,
+        };
+        Some(Hazard {
+            kind,
+            bounding_box: OrientedBox {
+                center_m: [rect.center[0], rect.center[1], (z_min + z_max) / 2.0],
+                size_m: [rect.length_m, rect.width_m, z_max - z_min],
+                yaw_rad: rect.yaw_rad,
+            },
+            distance_m: if in_path { nearest_in } else { nearest_any },
+            in_path,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(x: f64, y: f64, z: f64, label: PointLabel) -> Point {
+        Point {
+            x_m: x as f32,
+            y_m: y as f32,
+            z_m: z as f32,
+            intensity: 0.0,
+            ring: 0,
+            label,
+        }
+    }
+
+    /// The faces of a box seen from the robot: a grid of points over its front and top.
+    fn boxed(x: f64, y: f64, size: [f64; 3]) -> Vec<Point> {
+        let mut out = Vec::new();
+        for i in 0..=10 {
+            for j in 0..=10 {
+                let (a, b) = (f64::from(i) / 10.0, f64::from(j) / 10.0);
+                let w = y - size[1] / 2.0 + a * size[1];
+                out.push(point(x, w, b * size[2], PointLabel::Obstacle));
+                out.push(point(x + b * size[0], w, size[2], PointLabel::Obstacle));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_box_ahead_is_one_obstacle_in_path_with_its_size() {
+        let mut points = boxed(1.5, 0.1, [0.225, 0.08, 0.155]);
+        points.extend(
+            (0..100).map(|i| point(0.5 + f64::from(i) * 0.02, 0.0, 0.0, PointLabel::Ground)),
+        );
+        let corridor = Corridor::new(0.35, 4.0, 1.0, 0.0);
+        let hazards = Detector::new(HazardParams::default()).detect(&points, &corridor, 0.3);
+        assert_eq!(hazards.len(), 1, "{hazards:?}");
+        let h = &hazards[0];
+        assert_eq!(h.kind, HazardKind::Obstacle);
+        assert!(h.in_path);
+        assert!((h.distance_m - 1.2).abs() < 1e-6, "{}", h.distance_m);
+        let s = h.bounding_box.size_m;
+        assert!(
+            (s[0] - 0.225).abs() < 1e-6
+                && (s[1] - 0.08).abs() < 1e-6
+                && (s[2] - 0.155).abs() < 1e-6,
+            "{s:?}"
+        );
+    }
+
+    #[test]
+    fn kinds_come_from_labels_and_height() {
+        let mut points = Vec::new();
+        // A doorstep 4 cm high across the path, a hole to the side, missing floor ahead.
+        points.extend(
+            (0..40).map(|i| point(1.0, -0.4 + f64::from(i) * 0.02, 0.06, PointLabel::Obstacle)),
+        );
+        points
+            .extend((0..10).map(|i| point(0.9 + f64::from(i) * 0.01, 1.2, -0.2, PointLabel::Hole)));
+        points.extend(
+            (0..50).map(|i| point(0.8, -0.3 + f64::from(i) * 0.012, 0.0, PointLabel::Hole)),
+        );
+        // Far overhead: not a hazard; a lone point: noise.
+        points.push(point(1.0, 0.0, 2.0, PointLabel::Obstacle));
+        points.push(point(2.5, 0.0, 0.5, PointLabel::Obstacle));
+        let corridor = Corridor::new(0.35, 4.0, 1.0, 0.0);
+        let hazards = Detector::new(HazardParams::default()).detect(&points, &corridor, 0.3);
+        let kinds: Vec<_> = hazards.iter().map(|h| (h.kind, h.in_path)).collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (HazardKind::StairDown, true),
+                (HazardKind::Curb, true),
+                (HazardKind::Hole, false)
+            ]
+        );
+        assert!((hazards[0].distance_m - 0.5).abs() < 1e-6);
+    }
+}
