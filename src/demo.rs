@@ -1,5 +1,6 @@
 //! `lidarfleet demo`: a simulated fleet on this machine: per robot a simulator, an ingest
-//! process (IMU vibration) and a preprocess process (push-broom pipeline), plus a monitor.
+//! process (IMU vibration), a preprocess process (push-broom and 3D pipelines) and a safety
+//! process whose speed limit the simulated robot obeys, plus a monitor.
 //!
 //! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
 //! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
@@ -207,6 +208,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         if args.no_lidar3d {
             sim.push("--no-lidar3d".into());
         }
+        sim.push("--obey-safety".into());
         children.spawn(format!("sim {robot}"), &sim)?;
         let ingest = vec![
             "ingest".to_string(),
@@ -239,10 +241,23 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             preprocess.extend(["--cloud-sensor".to_string(), "top".to_string()]);
         }
         children.spawn(format!("preprocess {robot}"), &preprocess)?;
+        let safety = vec![
+            "safety".to_string(),
+            "--robot".into(),
+            robot.clone(),
+            "--connect".into(),
+            rendezvous.clone(),
+            "--metrics-addr".into(),
+            format!(
+                "127.0.0.1:{}",
+                args.metrics_base_port + 1 + 3 * args.robots + index
+            ),
+        ];
+        children.spawn(format!("safety {robot}"), &safety)?;
     }
     eprintln!(
-        "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + i, ingest {b} + {n} + i, preprocess {b} + {two_n} + i; Ctrl-C stops",
-        n = args.robots, b = args.metrics_base_port, two_n = 2 * args.robots
+        "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + 1 + i, ingest {b} + 1 + {n} + i, preprocess {b} + 1 + {two_n} + i, safety {b} + 1 + {three_n} + i; Ctrl-C stops",
+        n = args.robots, b = args.metrics_base_port, two_n = 2 * args.robots, three_n = 3 * args.robots
     );
     let duration = args
         .duration_s

@@ -36,6 +36,9 @@ enum Command {
     Ingest(nodes::ingest::IngestArgs),
     /// Turn raw scans and clouds into labelled points and floor-plane projections.
     Preprocess(nodes::preprocess::PreprocessArgs),
+    /// Go / slow / stop for one robot from its labelled clouds and odometry; stops on any
+    /// missing or stale input.
+    Safety(nodes::safety::SafetyArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
     /// Print every stream's rate, latency percentiles and losses once a second.
@@ -89,6 +92,12 @@ fn main() -> anyhow::Result<()> {
             Command::Preprocess(args) => {
                 node::serve("preprocess", args.node.clone(), |ctx| {
                     nodes::preprocess::run(ctx, args)
+                })
+                .await
+            }
+            Command::Safety(args) => {
+                node::serve("safety", args.node.clone(), |ctx| {
+                    nodes::safety::run(ctx, args)
                 })
                 .await
             }

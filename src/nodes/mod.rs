@@ -4,4 +4,5 @@ pub mod ingest;
 pub mod monitor;
 pub mod preprocess;
 pub mod router;
+pub mod safety;
 pub mod sim;

@@ -47,6 +47,11 @@ pub struct SimArgs {
     /// Leave out the camera.
     #[arg(long)]
     pub no_camera: bool,
+    /// Drive only as fast as this robot's safety process allows (`safety/state`), and stand
+    /// still while its last state is older than 200 ms or none has arrived: the robot's drive
+    /// controller failing safe.
+    #[arg(long)]
+    pub obey_safety: bool,
 }
 
 impl SimArgs {
@@ -145,9 +150,15 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
 
     // Wake at each physics step's wall-clock time, so that a measurement leaves as soon as the
     // step that took it is done.
+    let limit = if args.obey_safety {
+        Some(spawn_safety_listener(&ctx, &robot).await?)
+    } else {
+        None
+    };
     let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
     let mut ticker = tokio::time::interval_at(started + step, step);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut applied_limit = f64::NAN;
     loop {
         ticker.tick().await;
         let target = now_ns().saturating_sub(epoch);
@@ -164,6 +175,18 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
                 skipped,
                 "simulation fell behind real time; skipped measurements"
             );
+        }
+        if let Some(limit) = &limit {
+            let latest = *limit.lock().unwrap_or_else(|e| e.into_inner());
+            let allowed = match latest {
+                Some((mps, at)) if at.elapsed() <= SAFETY_STATE_MAX_AGE => mps,
+                _ => 0.0,
+            };
+            if allowed != applied_limit {
+                tracing::debug!(allowed, "speed limit from safety");
+                applied_limit = allowed;
+            }
+            sim.set_speed_limit(0, allowed);
         }
         for event in sim.advance(target) {
             match event {
@@ -187,6 +210,30 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
             }
         }
     }
+}
+
+/// How old the last safety state may be before the simulated drive stops on its own.
+const SAFETY_STATE_MAX_AGE: Duration = Duration::from_millis(200);
+
+/// The latest speed limit from `safety/state` and when it arrived.
+type SharedLimit = std::sync::Arc<std::sync::Mutex<Option<(f64, Instant)>>>;
+
+async fn spawn_safety_listener(ctx: &NodeContext, robot: &RobotId) -> anyhow::Result<SharedLimit> {
+    let mut states = lidarfleet_bus::Subscriber::declare(
+        &ctx.session,
+        &topics::safety_state(robot),
+        &ctx.metrics,
+    )
+    .await?;
+    let shared: SharedLimit = Default::default();
+    let writer = shared.clone();
+    tokio::spawn(async move {
+        while let Ok(received) = states.recv().await {
+            let limit = f64::from(received.message.speed_limit_mps);
+            *writer.lock().unwrap_or_else(|e| e.into_inner()) = Some((limit, Instant::now()));
+        }
+    });
+    Ok(shared)
 }
 
 /// Starts the thread that casts 3D frames straight into loaned shared-memory samples, and

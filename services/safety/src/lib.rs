@@ -16,3 +16,4 @@ pub mod corridor;
 pub mod decision;
 pub mod hazards;
 pub mod hull;
+pub mod memory;

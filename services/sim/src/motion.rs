@@ -11,8 +11,13 @@ pub struct DriveLimits {
     pub max_angular_radps: f64,
     pub max_linear_accel_mps2: f64,
     pub max_angular_accel_radps2: f64,
+    /// Braking when a speed limit (from safety) is below the current speed.
+    pub max_brake_mps2: f64,
     /// A waypoint closer than this counts as reached.
     pub waypoint_tolerance_m: f64,
+    /// Held at a standstill by a speed limit of zero this long, the robot gives up on its
+    /// current waypoint and heads for the next (a stand-in for replanning).
+    pub detour_after_s: f64,
 }
 
 impl Default for DriveLimits {
@@ -22,7 +27,9 @@ impl Default for DriveLimits {
             max_angular_radps: 1.2,
             max_linear_accel_mps2: 0.8,
             max_angular_accel_radps2: 3.0,
+            max_brake_mps2: 1.5,
             waypoint_tolerance_m: 0.3,
+            detour_after_s: 3.0,
         }
     }
 }
@@ -38,6 +45,9 @@ pub struct RouteFollower {
     waypoints: Vec<[f64; 2]>,
     next: usize,
     limits: DriveLimits,
+    /// The highest speed allowed from outside (safety); infinite when none.
+    pub speed_limit_mps: f64,
+    held_s: f64,
 }
 
 fn wrap_angle(a: f64) -> f64 {
@@ -64,6 +74,8 @@ impl RouteFollower {
             waypoints,
             next,
             limits,
+            speed_limit_mps: f64::INFINITY,
+            held_s: 0.0,
         }
     }
 
@@ -78,12 +90,25 @@ impl RouteFollower {
         let l = &self.limits;
         let wanted_angular = (2.0 * heading_error).clamp(-l.max_angular_radps, l.max_angular_radps);
         // Turn on the spot when facing away, slow down in curves.
-        let wanted_linear = l.max_linear_mps * heading_error.cos().max(0.0).powi(4);
+        let wanted_linear = (l.max_linear_mps * heading_error.cos().max(0.0).powi(4))
+            .min(self.speed_limit_mps.max(0.0));
         let previous = self.linear_mps;
-        self.linear_mps += (wanted_linear - self.linear_mps).clamp(
-            -l.max_linear_accel_mps2 * dt_s,
-            l.max_linear_accel_mps2 * dt_s,
-        );
+        let brake = if wanted_linear < self.linear_mps {
+            l.max_brake_mps2.max(l.max_linear_accel_mps2)
+        } else {
+            l.max_linear_accel_mps2
+        };
+        self.linear_mps +=
+            (wanted_linear - self.linear_mps).clamp(-brake * dt_s, l.max_linear_accel_mps2 * dt_s);
+        if self.speed_limit_mps <= 0.0 && self.linear_mps.abs() < 1e-3 {
+            self.held_s += dt_s;
+            if self.held_s >= l.detour_after_s {
+                self.next = (self.next + 1) % self.waypoints.len();
+                self.held_s = 0.0;
+            }
+        } else {
+            self.held_s = 0.0;
+        }
         self.angular_radps += (wanted_angular - self.angular_radps).clamp(
             -l.max_angular_accel_radps2 * dt_s,
             l.max_angular_accel_radps2 * dt_s,

@@ -262,6 +262,11 @@ impl Simulator {
         self.robots[index].motion.pose
     }
 
+    /// Caps robot `index`'s speed (a safety process's limit); `f64::INFINITY` lifts the cap.
+    pub fn set_speed_limit(&mut self, index: usize, limit_mps: f64) {
+        self.robots[index].motion.speed_limit_mps = limit_mps;
+    }
+
     /// Places robot `index` at `pose` (for tests and experiments).
     pub fn place_robot(&mut self, index: usize, pose: Pose2) {
         self.robots[index].motion.pose = pose;

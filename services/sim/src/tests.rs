@@ -315,3 +315,26 @@ fn walls_of_the_office_bound_every_ray() {
         assert_ne!(hit.surface, Surface::Floor);
     }
 }
+
+#[test]
+fn a_speed_limit_of_zero_brakes_the_robot_to_a_standstill_and_then_it_detours() {
+    let robots = [RobotId::new("r1").unwrap()];
+    let mut sim = Simulator::new(SimConfig::default(), &robots, 0).unwrap();
+    sim.advance(3_000_000_000);
+    let moving = sim.true_pose(0);
+    assert!(moving.x_m > 4.0, "{moving:?}");
+    sim.set_speed_limit(0, 0.0);
+    // From about 1 m/s at 1.5 m/s^2: stopped within 0.7 s and 0.4 m.
+    sim.advance(4_000_000_000);
+    let stopped = sim.true_pose(0);
+    assert!(stopped.x_m - moving.x_m < 0.45, "{moving:?} -> {stopped:?}");
+    sim.advance(5_000_000_000);
+    let still = sim.true_pose(0);
+    assert!((still.x_m - stopped.x_m).abs() < 1e-9 && (still.y_m - stopped.y_m).abs() < 1e-9);
+    sim.set_speed_limit(0, f64::INFINITY);
+    sim.advance(8_000_000_000);
+    assert!(
+        sim.true_pose(0).x_m > still.x_m + 1.0,
+        "drives on once the limit is lifted"
+    );
+}

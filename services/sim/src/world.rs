@@ -421,7 +421,8 @@ impl WorldConfig {
 
     /// The built-in office: a corridor with rooms on both sides, a stair going down at the east
     /// end of the corridor, a stair going up in the first north room, boxes along the corridor
-    /// walls, three people walking, and a route up and down the corridor.
+    /// walls and one on the route, three people walking, and a route up the corridor to the
+    /// stair and back.
     pub fn office() -> Self {
         let stair = |start_m, yaw_deg, width_m, steps| StairConfig {
             start_m,
@@ -444,12 +445,14 @@ impl WorldConfig {
                 boxed([16.5, 7.15], [0.8, 0.5, 0.9]),
                 // The detection experiment's small box: 225 x 80 x 155 mm.
                 boxed([20.0, 5.3], [0.225, 0.08, 0.155]),
+                // On the route's way back: robots must stop before it.
+                boxed([14.0, 6.8], [0.4, 0.3, 0.4]),
             ],
             stairs_up: vec![stair([2.0, 9.0], 90.0, 1.2, 6)],
             stairs_down: vec![stair([27.5, 6.25], 0.0, 2.4, 8)],
             people: vec![
                 PersonConfig {
-                    path_m: vec![[4.0, 6.95], [22.0, 6.95]],
+                    path_m: vec![[4.0, 7.35], [22.0, 7.35]],
                     speed_mps: 1.1,
                 },
                 PersonConfig {
@@ -461,8 +464,10 @@ impl WorldConfig {
                     speed_mps: 0.9,
                 },
             ],
+            // Up the corridor towards the stair going down (its edge at x = 27.5), back along
+            // the other side past a box: safety must stop the robot before both.
             routes: vec![RouteConfig {
-                waypoints_m: vec![[3.0, 6.0], [24.5, 6.0], [24.5, 6.5], [3.0, 6.5]],
+                waypoints_m: vec![[3.0, 6.0], [27.3, 6.0], [27.3, 6.75], [3.0, 6.75]],
             }],
         }
     }

@@ -1,0 +1,466 @@
+//! `lidarfleet safety`: go / slow / stop for one robot, on the robot, never waiting on the network.
+//!
+//! Inputs: the labelled clouds of the push-broom LiDARs (`--scan-sensor`, stale after
+//! `scan_stale_ms`) and of 3D LiDARs (`--cloud-sensor`, `cloud_stale_ms`), read in place from
+//! iceoryx2 on this host, and wheel odometry (`odom`, for speed and yaw rate). Each labelled
+//! cloud is turned into hazards on a thread of its own (`lidarfleet_safety::hazards`), against
+//! the corridor of the robot's latest velocity; the decision (`lidarfleet_safety::decision`) is
+//! made and published as soon as a cloud's hazards are known, and at `rate_hz` in any case, so a
+//! silent sensor shows up as a stale input and a stop.
+//!
+//! Outputs: `safety/state` (every cycle), `safety/hazards` (per processed cloud),
+//! `safety/alert` (when its words change, and once a second). Metrics: decision latency from a
+//! cloud's acquisition to the published state (`lidarfleet_safety_decision_seconds{input}`),
+//! decisions by kind, and rejected clouds (`lidarfleet_drops_total{reason}`: `non_finite`,
+//! `empty_cloud`).
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use lidarfleet_bus::clock::now_ns;
+use lidarfleet_bus::shm::{open_node, CloudSubscriber};
+use lidarfleet_bus::{Publisher, Subscriber};
+use lidarfleet_proto::localisation::Pose2;
+use lidarfleet_proto::safety::{
+    Alert, Hazard, HazardList, InputAge, SafetyDecision, SafetyState, Severity,
+};
+use lidarfleet_proto::sensors::Point;
+use lidarfleet_proto::{keys, topics, Header, RobotId};
+use lidarfleet_safety::alerts::alert;
+use lidarfleet_safety::corridor::Corridor;
+use lidarfleet_safety::decision::{Decider, SafetyConfig, Situation};
+use lidarfleet_safety::hazards::{Detector, HazardParams};
+use lidarfleet_safety::memory::TerrainMemory;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::histogram::Histogram;
+use serde::Deserialize;
+use tokio::sync::mpsc;
+
+use crate::node::{NodeArgs, NodeContext};
+
+#[derive(Debug, Clone, Args)]
+pub struct SafetyArgs {
+    #[command(flatten)]
+    pub node: NodeArgs,
+    /// Push-broom LiDARs whose labelled scans are required (stale after `scan_stale_ms`).
+    #[arg(long = "scan-sensor", default_value = "front")]
+    pub scan_sensors: Vec<String>,
+    /// 3D LiDARs whose labelled clouds are required too (stale after `cloud_stale_ms`).
+    #[arg(long = "cloud-sensor")]
+    pub cloud_sensors: Vec<String>,
+    /// The robot and policy (`[robot]`, `SafetyConfig`) and clustering (`[hazards]`), TOML;
+    /// the default robot of DESIGN.md section 1 otherwise.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run without wheel odometry (a robot that cannot report its speed is assumed to drive at
+    /// full speed straight ahead).
+    #[arg(long)]
+    pub no_odometry: bool,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct SafetyFile {
+    robot: SafetyConfig,
+    hazards: HazardParams,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct InputLabel {
+    input: String,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct DecisionLabel {
+    decision: String,
+}
+
+/// What a cloud thread reports.
+#[derive(Debug)]
+struct Frame {
+    input: usize,
+    stamp_ns: u64,
+    seq: u64,
+    /// The odometry pose when the cloud was processed.
+    pose: Pose2,
+    /// `Err(reason)` for a frame that was refused (it counts as an unhealthy input).
+    hazards: Result<Vec<Hazard>, String>,
+}
+
+/// One required input's state.
+#[derive(Debug)]
+struct Input {
+    name: String,
+    stale_ms: f64,
+    last_stamp_ns: Option<u64>,
+    fault: Option<String>,
+    hazards: Vec<Hazard>,
+}
+
+impl Input {
+    fn age_ms(&self, now: u64) -> Option<f64> {
+        self.last_stamp_ns
+            .map(|s| now.saturating_sub(s) as f64 / 1e6)
+    }
+
+    /// Why this input cannot be trusted now, if it cannot.
+    fn problem(&self, now: u64) -> Option<String> {
+        match self.age_ms(now) {
+            None => Some(format!("no input yet from {}", self.name)),
+            Some(age) if age > self.stale_ms => Some(format!(
+                "stale input {} ({age:.0} ms > {:.0} ms)",
+                self.name, self.stale_ms
+            )),
+            Some(_) => self
+                .fault
+                .as_ref()
+                .map(|f| format!("unhealthy input {}: {f}", self.name)),
+        }
+    }
+}
+
+/// The robot's latest odometry, shared with the cloud threads for their corridors.
+#[derive(Debug, Clone, Copy)]
+struct Velocity {
+    linear_mps: f64,
+    angular_radps: f64,
+    pose: Pose2,
+    stamp_ns: Option<u64>,
+}
+
+impl Default for Velocity {
+    fn default() -> Self {
+        Self {
+            linear_mps: 0.0,
+            angular_radps: 0.0,
+            pose: Pose2 {
+                x_m: 0.0,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+            },
+            stamp_ns: None,
+        }
+    }
+}
+
+pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
+    let robot: RobotId = args.node.member("safety").parse().context("--robot")?;
+    let file: SafetyFile = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| path.display().to_string())?
+        }
+        None => SafetyFile::default(),
+    };
+    let mut decider = Decider::new(file.robot).context("safety config")?;
+    let config = *decider.config();
+    if args.scan_sensors.is_empty() && args.cloud_sensors.is_empty() {
+        anyhow::bail!("safety needs at least one --scan-sensor or --cloud-sensor");
+    }
+    let velocity = Arc::new(Mutex::new(Velocity {
+        // Without odometry, assume the worst: full speed.
+        linear_mps: if args.no_odometry {
+            config.max_speed_mps
+        } else {
+            0.0
+        },
+        ..Velocity::default()
+    }));
+    let (frames_tx, mut frames) = mpsc::channel::<Frame>(16);
+    let mut inputs = Vec::new();
+    let sensors = args
+        .scan_sensors
+        .iter()
+        .map(|s| (s, config.scan_stale_ms))
+        .chain(
+            args.cloud_sensors
+                .iter()
+                .map(|s| (s, config.cloud_stale_ms)),
+        );
+    for (index, (sensor, stale_ms)) in sensors.enumerate() {
+        let key = keys::labelled(&robot, sensor);
+        inputs.push(Input {
+            name: format!("lidar/{sensor}/labelled"),
+            stale_ms,
+            last_stamp_ns: None,
+            fault: None,
+            hazards: Vec::new(),
+        });
+        spawn_cloud_thread(
+            &ctx,
+            &robot,
+            sensor,
+            key,
+            index,
+            Detector::new(file.hazards),
+            config,
+            velocity.clone(),
+            frames_tx.clone(),
+        )?;
+    }
+    drop(frames_tx);
+    let mut odometry = if args.no_odometry {
+        None
+    } else {
+        Some(Subscriber::declare(&ctx.session, &topics::odometry(&robot), &ctx.metrics).await?)
+    };
+    let state_out =
+        Publisher::declare(&ctx.session, &topics::safety_state(&robot), &ctx.metrics).await?;
+    let hazards_out =
+        Publisher::declare(&ctx.session, &topics::hazards(&robot), &ctx.metrics).await?;
+    let alert_out = Publisher::declare(&ctx.session, &topics::alert(&robot), &ctx.metrics).await?;
+
+    let decision_latency: Family<InputLabel, Histogram, fn() -> Histogram> =
+        Family::new_with_constructor(|| {
+            Histogram::new([0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5])
+        });
+    ctx.metrics.register(
+        "lidarfleet_safety_decision_seconds",
+        "From a labelled cloud's acquisition to the safety state published on it",
+        decision_latency.clone(),
+    );
+    let decisions: Family<DecisionLabel, Counter> = Family::default();
+    ctx.metrics.register(
+        "lidarfleet_safety_decisions",
+        "Safety states published, by decision",
+        decisions.clone(),
+    );
+
+    let started = Instant::now();
+    let mut memory = TerrainMemory::default();
+    let period = Duration::from_secs_f64(1.0 / config.rate_hz);
+    let mut ticker = tokio::time::interval(period);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut seq = 0u64;
+    let mut last_decision = None;
+    let (mut last_alert, mut last_alert_at) = (String::new(), None::<Instant>);
+    let odometry_name = "odom".to_string();
+    tracing::info!(%robot, stop_mm = config.stop_distance_m() * 1e3, "safety running");
+    loop {
+        // What woke us: a processed cloud (decide now, for latency), odometry, or the tick.
+        let mut trigger: Option<(usize, u64)> = None;
+        tokio::select! {
+            frame = frames.recv() => {
+                let Some(frame) = frame else { anyhow::bail!("every cloud thread has stopped") };
+                let input = &mut inputs[frame.input];
+                input.last_stamp_ns = Some(frame.stamp_ns.max(input.last_stamp_ns.unwrap_or(0)));
+                match frame.hazards {
+                    Ok(hazards) => {
+                        input.fault = None;
+                        memory.remember(&hazards, &frame.pose, started.elapsed().as_secs_f64());
+                        hazards_out
+                            .put(&HazardList {
+                                header: Header::new(robot.as_str(), format!("safety/{}", input.name), frame.seq, frame.stamp_ns),
+                                hazards: hazards.clone(),
+                            })
+                            .await?;
+                        input.hazards = hazards;
+                    }
+                    Err(reason) => input.fault = Some(reason),
+                }
+                trigger = Some((frame.input, frame.stamp_ns));
+            }
+            received = async { odometry.as_mut().expect("guarded").recv().await }, if odometry.is_some() => {
+                let odom = received?.message;
+                let mut v = velocity.lock().unwrap_or_else(|e| e.into_inner());
+                *v = Velocity {
+                    linear_mps: odom.linear_mps,
+                    angular_radps: odom.angular_radps,
+                    pose: Pose2 { x_m: odom.x_m, y_m: odom.y_m, yaw_rad: odom.yaw_rad },
+                    stamp_ns: Some(odom.header.stamp_ns),
+                };
+                continue;
+            }
+            _ = ticker.tick() => {}
+        }
+        let now = now_ns();
+        let v = *velocity.lock().unwrap_or_else(|e| e.into_inner());
+        let mut fault = inputs.iter().find_map(|i| i.problem(now));
+        let mut ages: Vec<InputAge> = inputs
+            .iter()
+            .map(|i| InputAge {
+                input: i.name.clone(),
+                age_ms: i.age_ms(now).map(|a| a as f32),
+            })
+            .collect();
+        if !args.no_odometry {
+            let age = v.stamp_ns.map(|s| now.saturating_sub(s) as f64 / 1e6);
+            ages.push(InputAge {
+                input: odometry_name.clone(),
+                age_ms: age.map(|a| a as f32),
+            });
+            fault = fault.or(match age {
+                None => Some("no input yet from odom".into()),
+                Some(a) if a > config.odometry_stale_ms => Some(format!(
+                    "stale input odom ({a:.0} ms > {:.0} ms)",
+                    config.odometry_stale_ms
+                )),
+                _ => None,
+            });
+        }
+        // The nearest in-path hazard: obstacles of every input, brought forward by the distance
+        // driven since their cloud was taken, and the remembered terrain where it is now.
+        let corridor = Corridor::new(
+            config.corridor_half_width_m(),
+            config.corridor_length_m,
+            v.linear_mps,
+            v.angular_radps,
+        );
+        let recalled = memory.recall(&v.pose, &corridor, config.front_m);
+        let nearest = inputs
+            .iter()
+            .flat_map(|i| {
+                let driven = v.linear_mps.max(0.0) * i.age_ms(now).unwrap_or(0.0) / 1e3;
+                i.hazards
+                    .iter()
+                    .filter(|h| h.in_path && !TerrainMemory::is_remembered(h.kind))
+                    .map(move |h| (h, (h.distance_m - driven).max(0.0)))
+            })
+            .chain(
+                recalled
+                    .iter()
+                    .filter(|h| h.in_path)
+                    .map(|h| (h, h.distance_m)),
+            )
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        let verdict = decider.decide(
+            &Situation {
+                nearest_in_path_m: nearest.map(|(_, d)| d),
+                speed_mps: v.linear_mps,
+                input_fault: fault,
+            },
+            started.elapsed().as_secs_f64(),
+        );
+        seq += 1;
+        let state = SafetyState {
+            header: Header::new(robot.as_str(), "safety".to_string(), seq, now),
+            decision: verdict.decision,
+            speed_limit_mps: verdict.speed_limit_mps as f32,
+            reason: verdict.reason,
+            nearest_hazard: nearest.map(|(h, _)| h.clone()),
+            input_ages: ages,
+        };
+        if Some(state.decision) != last_decision {
+            tracing::debug!(decision = ?state.decision, limit = state.speed_limit_mps, reason = %state.reason, "safety state");
+            last_decision = Some(state.decision);
+        }
+        state_out.put(&state).await?;
+        decisions
+            .get_or_create(&DecisionLabel {
+                decision: format!("{:?}", state.decision).to_lowercase(),
+            })
+            .inc();
+        if let Some((input, stamp)) = trigger {
+            decision_latency
+                .get_or_create(&InputLabel {
+                    input: inputs[input].name.clone(),
+                })
+                .observe(now_ns().saturating_sub(stamp) as f64 / 1e9);
+        }
+        let all: Vec<Hazard> = inputs
+            .iter()
+            .flat_map(|i| i.hazards.iter().cloned())
+            .collect();
+        let (severity, text) = match state.decision {
+            SafetyDecision::Stop if nearest.is_none() => {
+                (Severity::Critical, format!("Stopped: {}.", state.reason))
+            }
+            _ => alert(&all, config.stop_distance_m()),
+        };
+        let due = last_alert_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
+        if text != last_alert || due {
+            alert_out
+                .put(&Alert {
+                    header: Header::new(robot.as_str(), "safety".to_string(), seq, now),
+                    severity,
+                    text: text.clone(),
+                })
+                .await?;
+            (last_alert, last_alert_at) = (text, Some(Instant::now()));
+        }
+    }
+}
+
+/// Reads one labelled cloud stream in place and turns each cloud into hazards.
+#[allow(clippy::too_many_arguments)]
+fn spawn_cloud_thread(
+    ctx: &NodeContext,
+    robot: &RobotId,
+    sensor: &str,
+    key: String,
+    input: usize,
+    mut detector: Detector,
+    config: SafetyConfig,
+    velocity: Arc<Mutex<Velocity>>,
+    frames: mpsc::Sender<Frame>,
+) -> anyhow::Result<()> {
+    let node = open_node(&format!("safety_{robot}_{sensor}"), &ctx.metrics)?;
+    let metrics = ctx.metrics.clone();
+    std::thread::Builder::new()
+        .name(format!("safety-{sensor}"))
+        .spawn(move || {
+            let subscriber = loop {
+                match CloudSubscriber::create(&node, &key) {
+                    Ok(s) => break s,
+                    Err(_) => std::thread::sleep(Duration::from_millis(100)),
+                }
+            };
+            let mut points: Vec<Point> = Vec::new();
+            loop {
+                let sample = match subscriber.recv_timeout(Duration::from_millis(200)) {
+                    Ok(Some(sample)) => sample,
+                    Ok(None) => continue,
+                    Err(e) => {
+                        tracing::warn!("reading {key}: {e}");
+                        std::thread::sleep(Duration::from_millis(100));
+                        continue;
+                    }
+                };
+                let cloud = sample.payload();
+                let (stamp_ns, seq) = (cloud.header.stamp_ns, cloud.header.seq);
+                let started = Instant::now();
+                points.clear();
+                points.extend(cloud.points().iter().map(Point::from));
+                drop(sample);
+                let non_finite = points
+                    .iter()
+                    .filter(|p| !(p.x_m.is_finite() && p.y_m.is_finite() && p.z_m.is_finite()))
+                    .count();
+                let hazards = if points.is_empty() {
+                    metrics.count_drop(&key, "empty_cloud");
+                    Err("empty cloud".to_string())
+                } else if non_finite > 0 {
+                    metrics.count_drop(&key, "non_finite");
+                    Err(format!("{non_finite} non-finite points"))
+                } else {
+                    let v = *velocity.lock().unwrap_or_else(|e| e.into_inner());
+                    let corridor = Corridor::new(
+                        config.corridor_half_width_m(),
+                        config.corridor_length_m,
+                        v.linear_mps,
+                        v.angular_radps,
+                    );
+                    Ok(detector.detect(&points, &corridor, config.front_m))
+                };
+                metrics.observe_stage("hazards", started);
+                let pose = velocity.lock().unwrap_or_else(|e| e.into_inner()).pose;
+                let frame = Frame {
+                    input,
+                    stamp_ns,
+                    seq,
+                    pose,
+                    hazards,
+                };
+                if frames.blocking_send(frame).is_err() {
+                    return; // the decision loop has ended
+                }
+            }
+        })?;
+    Ok(())
+}

@@ -1,0 +1,149 @@
+//! Safety in the closed loop: `lidarfleet demo` drives the simulated robot up the office
+//! corridor towards the stair going down and back past a box on its route, with the robot's
+//! speed capped by its safety process. Against the simulator's ground truth, the robot never
+//! enters a hazard, yet it does drive up to them (it is stopped, not parked).
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{free_port, free_port_range, lidarfleet, metric, scrape, Process};
+use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
+use lidarfleet_proto::localisation::Pose2;
+use lidarfleet_proto::{topics, RobotId};
+use lidarfleet_sim::world::{World, WorldConfig};
+
+/// The robot's footprint (0.6 x 0.45 m) at `pose`, sampled on a grid.
+fn footprint(pose: &Pose2) -> Vec<[f64; 2]> {
+    let (s, c) = pose.yaw_rad.sin_cos();
+    let mut out = Vec::new();
+    for i in 0..=6 {
+        for j in 0..=4 {
+            let (u, v) = (-0.3 + 0.1 * f64::from(i), -0.225 + 0.1125 * f64::from(j));
+            out.push([pose.x_m + c * u - s * v, pose.y_m + s * u + c * v]);
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+// The guard only keeps other process-spawning tests (other threads) out; nothing here awaits it.
+#[allow(clippy::await_holding_lock)]
+async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard() {
+    let _serial = common::serial();
+    let port = free_port();
+    let base = free_port_range(8);
+    let mut demo = Process::start(lidarfleet().args([
+        "demo",
+        "--robots",
+        "1",
+        "--no-lidar3d",
+        "--duration-s",
+        "75",
+        "--zenoh-port",
+        &port.to_string(),
+        "--metrics-base-port",
+        &base.to_string(),
+    ]));
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let session = loop {
+        if let Ok(s) = open_session(&TransportOptions::peer(&[], &[&endpoint])).await {
+            break s;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let metrics = Metrics::new("test", "base");
+    let robot = RobotId::new("r1").unwrap();
+    let mut truth = Subscriber::declare(&session, &topics::ground_truth(&robot), &metrics)
+        .await
+        .unwrap();
+    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+        .await
+        .unwrap();
+    // The decisions as they change, with their reasons: what to read when this test fails.
+    tokio::spawn(async move {
+        let mut last = None;
+        while let Ok(received) = states.recv().await {
+            let s = received.message;
+            let key = (s.decision, s.reason.clone());
+            if last.as_ref() != Some(&key) {
+                let hazard = s
+                    .nearest_hazard
+                    .as_ref()
+                    .map(|h| (h.kind, h.bounding_box.center_m, h.bounding_box.size_m));
+                println!(
+                    "safety: {:?} {:.2} m/s: {} {hazard:?} ages {:?}",
+                    s.decision,
+                    s.speed_limit_mps,
+                    s.reason,
+                    s.input_ages.iter().map(|a| a.age_ms).collect::<Vec<_>>()
+                );
+                last = Some(key);
+            }
+        }
+    });
+    let world = World::from_config(&WorldConfig::office()).unwrap();
+    let (mut poses, started) = (Vec::new(), Instant::now());
+    while started.elapsed() < Duration::from_secs(70) && demo.is_running() {
+        let Ok(Ok(received)) = tokio::time::timeout(Duration::from_secs(5), truth.recv()).await
+        else {
+            continue;
+        };
+        let pose = received.message.pose;
+        for p in footprint(&pose) {
+            assert!(
+                world.has_floor(p[0], p[1]),
+                "the robot at {pose:?} is over the stair going down at {p:?}"
+            );
+            let inside = world
+                .boxes
+                .iter()
+                .position(|b| b.contains(&nalgebra::Point3::new(p[0], p[1], 0.05)));
+            assert!(
+                inside.is_none(),
+                "the robot at {pose:?} is inside box {inside:?}"
+            );
+        }
+        if poses.len() % 250 == 0 {
+            println!(
+                "t {:.0} s: robot at ({:.2}, {:.2}) heading {:.0} deg",
+                started.elapsed().as_secs_f64(),
+                pose.x_m,
+                pose.y_m,
+                pose.yaw_rad.to_degrees()
+            );
+        }
+        poses.push(pose);
+    }
+    let safety = scrape(base + 4).unwrap_or_default();
+    let stops = metric(
+        &safety,
+        "lidarfleet_safety_decisions_total{decision=\"stop\"}",
+    )
+    .unwrap_or(0.0);
+    let gos = metric(
+        &safety,
+        "lidarfleet_safety_decisions_total{decision=\"go\"}",
+    )
+    .unwrap_or(0.0);
+    drop(demo);
+    assert!(poses.len() > 1000, "{} ground-truth poses", poses.len());
+    let furthest = poses.iter().map(|p| p.x_m).fold(f64::MIN, f64::max);
+    // The stair's edge is at x = 27.5 and the route's turn beyond it: the robot came within
+    // 1.5 m of it (its base; its front is 0.3 m further) and then turned back.
+    assert!(furthest > 26.0, "the robot only got to x = {furthest}");
+    let back = poses
+        .iter()
+        .skip_while(|p| p.x_m < furthest)
+        .map(|p| p.x_m)
+        .fold(f64::MAX, f64::min);
+    assert!(
+        back < furthest - 3.0,
+        "it turned back from the stair (x {furthest} -> {back})"
+    );
+    // Near the box on the way back (x = 14, y = 6.5), or still on its way there.
+    assert!(stops > 0.0 && gos > 0.0, "stops {stops}, gos {gos}");
+    println!("furthest x {furthest:.2}, then back to {back:.2}; {stops} stop and {gos} go states");
+}
