@@ -4,6 +4,7 @@
 use clap::Subcommand;
 
 mod handoff;
+mod hazards;
 mod preprocess;
 mod pushbroom;
 mod sim;
@@ -20,6 +21,8 @@ pub enum BenchCommand {
     Handoff(handoff::HandoffBenchArgs),
     /// The 3D pipeline on a KITTI frame against Open3D and Patchwork++, with ground agreement.
     Preprocess(preprocess::PreprocessBenchArgs),
+    /// Ground + DBSCAN + minimum-area boxes on a KITTI frame, against Open3D.
+    Hazards(hazards::HazardsBenchArgs),
     /// Push-broom pipeline time per 1081-beam scan.
     Pushbroom(pushbroom::PushBroomBenchArgs),
     /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
@@ -34,6 +37,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Handoff(args) => handoff::run(args).await,
         BenchCommand::Pushbroom(args) => pushbroom::run(args),
         BenchCommand::Preprocess(args) => preprocess::run(args),
+        BenchCommand::Hazards(args) => hazards::run(args),
     }
 }
 

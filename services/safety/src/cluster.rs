@@ -1,12 +1,18 @@
-//! DBSCAN (Ester et al. 1996) on a uniform grid.
+//! DBSCAN (Ester et al. 1996) on a uniform grid (Gunawan 2013).
 //!
-//! Points are bucketed into cubic cells of side `eps` (by sorting their cell keys), so a point's
-//! neighbours within `eps` lie in its own cell and the 26 around it. Clusters are the connected
-//! components of core points (points with at least `min_points` neighbours, themselves
-//! included) under the `eps` relation, found with a union-find; each border point joins the
-//! cluster of a core point within `eps` of it (the first found, as in the original algorithm
-//! where border points are order-dependent); the rest is noise. O(n k) for k points per
-//! neighbourhood. Buffers are reused across calls.
+//! Points are bucketed into cubic cells of side `eps / sqrt(3)` (by sorting their cell keys), so
+//! any two points of one cell are within `eps` of each other, and a point's neighbours lie in the
+//! 5 x 5 x 5 cells around its own. That gives three shortcuts over point-by-point DBSCAN:
+//! - a cell holding at least `min_points` points is all core points, with no distance computed;
+//! - all core points of a cell are in one cluster, so clusters are a union-find over cells, and
+//!   two neighbouring cells are joined as soon as one pair of their core points is within `eps`;
+//! - each cell's neighbour cells are found once, in one sweep over the sorted cell keys with a
+//!   cursor per (dx, dy) column offset (the z neighbours follow in key order).
+//!
+//! The result is exactly DBSCAN's: core points (at least `min_points` neighbours within `eps`,
+//! themselves included), clusters as connected components of core points, border points joined
+//! to the cluster of a core point within `eps` (the first found, as in the original algorithm
+//! where border points are order-dependent), the rest noise. Buffers are reused across calls.
 
 /// Cluster id per point, or `None` for noise.
 pub type Labels = Vec<Option<u32>>;
@@ -20,16 +26,22 @@ pub struct DbscanParams {
 #[derive(Debug, Default, Clone)]
 pub struct Dbscan {
     /// (cell key, point index), sorted by key.
-    cells: Vec<(u64, u32)>,
-    /// Unique cell keys and the start of each in `cells`.
-    starts: Vec<(u64, u32)>,
+    order: Vec<(u64, u32)>,
+    /// Per occupied cell: its key, and its points as a range of `order`.
+    cells: Vec<(u64, u32, u32)>,
+    /// Per cell, its neighbour cells (itself included) as a range of `neighbours`.
+    neighbour_ranges: Vec<(u32, u32)>,
+    neighbours: Vec<u32>,
     core: Vec<bool>,
+    cell_has_core: Vec<bool>,
     parent: Vec<u32>,
+    cell_of: Vec<u32>,
     root_id: Vec<u32>,
     labels: Labels,
 }
 
 const OFFSET: i64 = 1 << 20;
+const MASK: u64 = (1 << 21) - 1;
 
 fn cell_key(c: [i64; 3]) -> u64 {
     let f = |v: i64| (v.clamp(-OFFSET, OFFSET - 1) + OFFSET) as u64;
@@ -45,111 +57,176 @@ fn find(parent: &mut [u32], mut i: u32) -> u32 {
     i
 }
 
+fn squared(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
 impl Dbscan {
     /// Clusters `points`; the returned labels are numbered 0.. in order of each cluster's first
     /// point.
     pub fn run(&mut self, points: &[[f64; 3]], params: DbscanParams) -> &Labels {
         let n = points.len();
-        let eps = params.eps_m;
-        let eps_squared = eps * eps;
-        let cell_of =
-            |p: &[f64; 3]| -> [i64; 3] { std::array::from_fn(|a| (p[a] / eps).floor() as i64) };
+        let eps_squared = params.eps_m * params.eps_m;
+        let side = params.eps_m / 3f64.sqrt();
+        self.order.clear();
+        self.order.extend(points.iter().enumerate().map(|(i, p)| {
+            (
+                cell_key(std::array::from_fn(|a| (p[a] / side).floor() as i64)),
+                i as u32,
+            )
+        }));
+        self.order.sort_unstable();
         self.cells.clear();
-        self.cells.extend(
-            points
-                .iter()
-                .enumerate()
-                .map(|(i, p)| (cell_key(cell_of(p)), i as u32)),
-        );
-        self.cells.sort_unstable();
-        self.starts.clear();
-        for (slot, &(key, _)) in self.cells.iter().enumerate() {
-            if self.starts.last().is_none_or(|&(k, _)| k != key) {
-                self.starts.push((key, slot as u32));
+        for (slot, &(key, _)) in self.order.iter().enumerate() {
+            match self.cells.last_mut() {
+                Some(last) if last.0 == key => last.2 = slot as u32 + 1,
+                _ => self.cells.push((key, slot as u32, slot as u32 + 1)),
             }
         }
-        let cells = &self.cells;
-        let starts = &self.starts;
-        let members = |key: u64| -> &[(u64, u32)] {
-            match starts.binary_search_by_key(&key, |&(k, _)| k) {
-                Ok(i) => {
-                    let start = starts[i].1 as usize;
-                    let end = starts.get(i + 1).map_or(cells.len(), |&(_, s)| s as usize);
-                    &cells[start..end]
+        // Neighbour cells: offsets of up to two cells per axis (side * sqrt(3) = eps; a cell
+        // two away can still hold a point within eps, three away cannot).
+        self.neighbours.clear();
+        self.neighbour_ranges.clear();
+        // Cells come in key order, so for each (dx, dy) column offset the place where the
+        // neighbour column starts only moves forward: one cursor per offset sweeps the cells
+        // once, instead of a binary search per cell and offset.
+        // Nearest columns first, so that counting neighbours stops early in dense places.
+        let mut columns: [(i64, i64); 25] =
+            std::array::from_fn(|k| (k as i64 / 5 - 2, k as i64 % 5 - 2));
+        columns.sort_by_key(|&(dx, dy)| dx * dx + dy * dy);
+        let mut cursors = [0usize; 25];
+        for &(key, _, _) in &self.cells {
+            let start = self.neighbours.len() as u32;
+            let (x, y, z) = ((key >> 42) & MASK, (key >> 21) & MASK, key & MASK);
+            for (&(dx, dy), cursor) in columns.iter().zip(cursors.iter_mut()) {
+                let (cx, cy) = (x as i64 + dx, y as i64 + dy);
+                if !(0..=MASK as i64).contains(&cx) || !(0..=MASK as i64).contains(&cy) {
+                    continue;
                 }
-                Err(_) => &[],
+                let column = ((cx as u64) << 42) | ((cy as u64) << 21);
+                let low = column | z.saturating_sub(2);
+                let high = column | (z + 2).min(MASK);
+                while *cursor < self.cells.len() && self.cells[*cursor].0 < low {
+                    *cursor += 1;
+                }
+                for (j, c) in self.cells[*cursor..].iter().enumerate() {
+                    if c.0 > high {
+                        break;
+                    }
+                    self.neighbours.push((*cursor + j) as u32);
+                }
             }
+            self.neighbour_ranges
+                .push((start, self.neighbours.len() as u32));
+        }
+        let (order, cells) = (&self.order, &self.cells);
+        let members = |cell: u32| {
+            let (_, s, e) = cells[cell as usize];
+            order[s as usize..e as usize]
+                .iter()
+                .map(|&(_, i)| i as usize)
         };
-        // Calls `f` with every neighbour of point `i` within eps (itself included).
-        let for_neighbours = |i: usize, f: &mut dyn FnMut(usize)| {
-            let p = &points[i];
-            let c = cell_of(p);
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        for &(_, j) in members(cell_key([c[0] + dx, c[1] + dy, c[2] + dz])) {
-                            let q = &points[j as usize];
-                            let d = (p[0] - q[0]).powi(2)
-                                + (p[1] - q[1]).powi(2)
-                                + (p[2] - q[2]).powi(2);
-                            if d <= eps_squared {
-                                f(j as usize);
+        // Core points.
+        self.core.clear();
+        self.core.resize(n, false);
+        for (c, &(_, s, e)) in cells.iter().enumerate() {
+            if (e - s) as usize >= params.min_points {
+                for i in members(c as u32) {
+                    self.core[i] = true;
+                }
+                continue;
+            }
+            let (ns, ne) = self.neighbour_ranges[c];
+            for i in members(c as u32) {
+                // Every point of its own cell is within eps.
+                let mut count = (e - s) as usize;
+                'count: for &other in &self.neighbours[ns as usize..ne as usize] {
+                    if other as usize == c {
+                        continue;
+                    }
+                    for j in members(other) {
+                        if squared(&points[i], &points[j]) <= eps_squared {
+                            count += 1;
+                            if count >= params.min_points {
+                                break 'count;
                             }
                         }
                     }
                 }
+                self.core[i] = count >= params.min_points;
             }
-        };
-        self.core.clear();
-        self.core.extend((0..n).map(|i| {
-            let mut count = 0;
-            for_neighbours(i, &mut |_| count += 1);
-            count >= params.min_points
-        }));
+        }
+        // Clusters: union-find over cells with core points.
+        let core = &self.core;
+        self.cell_has_core.clear();
+        self.cell_has_core
+            .extend((0..cells.len() as u32).map(|c| members(c).any(|i| core[i])));
         self.parent.clear();
-        self.parent.extend(0..n as u32);
-        for i in 0..n {
-            if !self.core[i] {
+        self.parent.extend(0..cells.len() as u32);
+        for a in 0..cells.len() {
+            if !self.cell_has_core[a] {
                 continue;
             }
-            let (core, parent) = (&self.core, &mut self.parent);
-            for_neighbours(i, &mut |j| {
-                if core[j] {
-                    let (a, b) = (find(parent, i as u32), find(parent, j as u32));
-                    if a != b {
-                        parent[a.max(b) as usize] = a.min(b);
-                    }
+            let (ns, ne) = self.neighbour_ranges[a];
+            for &b in &self.neighbours[ns as usize..ne as usize] {
+                let b = b as usize;
+                if b <= a || !self.cell_has_core[b] {
+                    continue;
                 }
-            });
+                let (ra, rb) = (
+                    find(&mut self.parent, a as u32),
+                    find(&mut self.parent, b as u32),
+                );
+                if ra == rb {
+                    continue;
+                }
+                let close = members(a as u32).filter(|&i| core[i]).any(|i| {
+                    members(b as u32)
+                        .any(|j| core[j] && squared(&points[i], &points[j]) <= eps_squared)
+                });
+                if close {
+                    self.parent[ra.max(rb) as usize] = ra.min(rb);
+                }
+            }
         }
-        // Number clusters by first appearance; border points take a neighbouring core's cluster.
+        // Labels, numbered by first appearance; border points take a core neighbour's cluster.
+        let cell_of = &mut self.cell_of;
+        cell_of.clear();
+        cell_of.resize(n, 0);
+        for (c, _) in cells.iter().enumerate() {
+            for i in members(c as u32) {
+                cell_of[i] = c as u32;
+            }
+        }
+        let cell_of = &self.cell_of;
+        self.root_id.clear();
+        self.root_id.resize(cells.len(), u32::MAX);
         self.labels.clear();
         self.labels.resize(n, None);
-        self.root_id.clear();
-        self.root_id.resize(n, u32::MAX);
         let mut next = 0u32;
         for i in 0..n {
-            if self.core[i] {
-                let root = find(&mut self.parent, i as u32) as usize;
+            let cell = if core[i] {
+                Some(cell_of[i])
+            } else {
+                let c = cell_of[i] as usize;
+                let (ns, ne) = self.neighbour_ranges[c];
+                self.neighbours[ns as usize..ne as usize]
+                    .iter()
+                    .copied()
+                    .filter(|&other| self.cell_has_core[other as usize])
+                    .find(|&other| {
+                        members(other)
+                            .any(|j| core[j] && squared(&points[i], &points[j]) <= eps_squared)
+                    })
+            };
+            if let Some(cell) = cell {
+                let root = find(&mut self.parent, cell) as usize;
                 if self.root_id[root] == u32::MAX {
                     self.root_id[root] = next;
                     next += 1;
                 }
                 self.labels[i] = Some(self.root_id[root]);
             }
-        }
-        for i in 0..n {
-            if self.core[i] {
-                continue;
-            }
-            let mut joined = None;
-            let (core, labels) = (&self.core, &self.labels);
-            for_neighbours(i, &mut |j| {
-                if joined.is_none() && core[j] {
-                    joined = labels[j];
-                }
-            });
-            self.labels[i] = joined;
         }
         &self.labels
     }
