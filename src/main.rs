@@ -8,6 +8,7 @@
 mod bench;
 mod convert;
 mod demo;
+mod experiment;
 mod mirror_design;
 mod node;
 mod nodes;
@@ -52,6 +53,9 @@ enum Command {
     /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
     /// CARMEN to CSV, ...).
     Convert(convert::ConvertArgs),
+    /// Experiments in the simulator (the push-broom tilt sweep).
+    #[command(subcommand)]
+    Experiment(experiment::ExperimentCommand),
     /// Solve the orientation of mirrors that fold a 3D LiDAR's rays onto the floor ahead, and
     /// print the mirror size and floor area each gives.
     MirrorDesign(mirror_design::MirrorDesignArgs),
@@ -114,6 +118,7 @@ fn main() -> anyhow::Result<()> {
             Command::Bench(command) => bench::run(command).await,
             Command::Convert(args) => convert::run(args),
             Command::MirrorDesign(args) => mirror_design::run(args),
+            Command::Experiment(command) => experiment::run(command),
             Command::Record(args) => {
                 node::serve("record", args.node.clone(), |ctx| {
                     recording::record(ctx, args)

@@ -588,6 +588,18 @@ fn stair_down(stair: &StairConfig) -> (Pit, Vec<SolidBox>) {
 }
 
 impl World {
+    /// Adds a stair going up (its steps as boxes).
+    pub fn add_stair_up(&mut self, stair: &StairConfig) {
+        self.boxes.extend(stair_up_steps(stair));
+    }
+
+    /// Adds a stair going down (a pit with its steps inside).
+    pub fn add_stair_down(&mut self, stair: &StairConfig) {
+        let (pit, steps) = stair_down(stair);
+        self.pits.push(pit);
+        self.boxes.extend(steps);
+    }
+
     /// A square of open floor `size_m` wide centred on the origin, with nothing on it: the
     /// known geometry of tests.
     pub fn open_floor(size_m: f64, ceiling_m: f64) -> Self {
