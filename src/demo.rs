@@ -43,7 +43,7 @@ fn free_port() -> anyhow::Result<u16> {
     Ok(listener.local_addr()?.port())
 }
 
-struct Children(Vec<(String, Child)>);
+pub(crate) struct Children(pub(crate) Vec<(String, Child)>);
 
 /// What a child used while the demo ran.
 #[derive(Debug, Default, Clone)]
@@ -104,7 +104,7 @@ fn print_usage(names: &[String], usage: &[Usage], json: bool) {
 }
 
 impl Children {
-    fn spawn(&mut self, name: String, args: &[String]) -> anyhow::Result<()> {
+    pub(crate) fn spawn(&mut self, name: String, args: &[String]) -> anyhow::Result<()> {
         let exe = std::env::current_exe().context("locating the lidarfleet binary")?;
         let mut command = Command::new(exe);
         command.args(args).stdin(Stdio::null()).kill_on_drop(true);
@@ -126,7 +126,7 @@ impl Children {
     }
 
     /// SIGTERM to every child still running, then wait up to 5 s each before killing it.
-    async fn stop(&mut self) {
+    pub(crate) async fn stop(&mut self) {
         for (_, child) in &self.0 {
             if let Some(pid) = child.id() {
                 // SAFETY: kill(2) on a pid we own, with a valid signal number; no memory involved.

@@ -147,3 +147,103 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     assert!(stops > 0.0 && gos > 0.0, "stops {stops}, gos {gos}");
     println!("furthest x {furthest:.2}, then back to {back:.2}; {stops} stop and {gos} go states");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_one_scan() {
+    let _serial = common::serial();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "base");
+    let robot = RobotId::new("s7").unwrap();
+    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+        .await
+        .unwrap();
+    let node = |process: &str, extra: &[&str]| {
+        let mut command = lidarfleet();
+        command
+            .args([process, "--robot", "s7", "--connect", &endpoint])
+            .args(extra);
+        Process::start(&mut command)
+    };
+    let _sim = node("sim", &["--no-lidar3d", "--no-camera", "--obey-safety"]);
+    let preprocess = node("preprocess", &[]);
+    let _safety = node("safety", &[]);
+    // Driving: the path has been clear for 50 states in a row.
+    let (started, mut clear) = (Instant::now(), 0);
+    while clear < 50 {
+        let state = tokio::time::timeout(Duration::from_secs(30), states.recv())
+            .await
+            .unwrap()
+            .unwrap()
+            .message;
+        clear = if state.decision == lidarfleet_proto::safety::SafetyDecision::Go {
+            clear + 1
+        } else {
+            0
+        };
+        assert!(
+            started.elapsed() < Duration::from_secs(40),
+            "never went: {}",
+            state.reason
+        );
+    }
+    // The scan stream stops (preprocess frozen): the state must turn to stop.
+    // SAFETY: kill(2) with SIGSTOP on a child we started; no memory involved.
+    unsafe { libc::kill(preprocess.pid() as libc::pid_t, libc::SIGSTOP) };
+    let frozen = Instant::now();
+    let stop = loop {
+        let state = tokio::time::timeout(Duration::from_secs(2), states.recv())
+            .await
+            .unwrap()
+            .unwrap()
+            .message;
+        if state.decision == lidarfleet_proto::safety::SafetyDecision::Stop {
+            break state;
+        }
+        assert!(
+            frozen.elapsed() < Duration::from_secs(1),
+            "still {:?} after 1 s",
+            state.decision
+        );
+    };
+    assert!(
+        stop.reason.contains("stale input lidar/front/labelled"),
+        "{}",
+        stop.reason
+    );
+    let age = stop
+        .input_ages
+        .iter()
+        .find(|a| a.input == "lidar/front/labelled")
+        .unwrap()
+        .age_ms
+        .unwrap();
+    // 100 ms stale limit + one scan period (25 ms at 40 Hz), + one 20 ms output period for the
+    // check itself to come round.
+    assert!(age <= 145.0, "stopped with the last scan {age} ms old");
+    println!(
+        "stopped {:?} after the freeze, the last scan {age:.1} ms old",
+        frozen.elapsed()
+    );
+    // SAFETY: as above, SIGCONT.
+    unsafe { libc::kill(preprocess.pid() as libc::pid_t, libc::SIGCONT) };
+    let resumed = Instant::now();
+    loop {
+        let state = tokio::time::timeout(Duration::from_secs(2), states.recv())
+            .await
+            .unwrap()
+            .unwrap()
+            .message;
+        if state.decision != lidarfleet_proto::safety::SafetyDecision::Stop {
+            break;
+        }
+        assert!(
+            resumed.elapsed() < Duration::from_secs(3),
+            "did not resume: {}",
+            state.reason
+        );
+    }
+}

@@ -7,6 +7,7 @@ mod handoff;
 mod hazards;
 mod preprocess;
 mod pushbroom;
+mod safety;
 mod sim;
 mod transport;
 mod vlp16;
@@ -23,6 +24,8 @@ pub enum BenchCommand {
     Preprocess(preprocess::PreprocessBenchArgs),
     /// Ground + DBSCAN + minimum-area boxes on a KITTI frame, against Open3D.
     Hazards(hazards::HazardsBenchArgs),
+    /// Safety decision latency through the bus, scan (and VLP-16 frame) to published state.
+    Safety(safety::SafetyBenchArgs),
     /// Push-broom pipeline time per 1081-beam scan.
     Pushbroom(pushbroom::PushBroomBenchArgs),
     /// VLP-16 decoding throughput, ours against velodyne-decoder on the same recording.
@@ -38,6 +41,7 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Pushbroom(args) => pushbroom::run(args),
         BenchCommand::Preprocess(args) => preprocess::run(args),
         BenchCommand::Hazards(args) => hazards::run(args),
+        BenchCommand::Safety(args) => safety::run(args).await,
     }
 }
 

@@ -1,0 +1,166 @@
+//! `lidarfleet bench safety --json`: decision latency through the real bus, from a scan's (or a
+//! VLP-16 frame's) acquisition to the safety state published on it. A simulated robot, its
+//! preprocess and its safety process run as separate processes on this host (labelled clouds
+//! over iceoryx2, states over Zenoh); this process subscribes to the states. Each state carries
+//! the age of every input when it was published, so the first state after a new frame of an
+//! input carries that frame's decision latency.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
+use lidarfleet_proto::{topics, RobotId};
+
+use crate::demo::Children;
+
+#[derive(Debug, Args)]
+pub struct SafetyBenchArgs {
+    /// How long to measure, after a few seconds of start-up.
+    #[arg(long, default_value_t = 20.0)]
+    duration_s: f64,
+    /// Leave out the VLP-16 (push-broom scans only).
+    #[arg(long)]
+    no_lidar3d: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[])).await?;
+    let robot = format!("bench{}", std::process::id());
+    let id = RobotId::new(&robot).context("robot id")?;
+    let metrics = Metrics::new("bench", "base");
+    let mut states = Subscriber::declare(&session, &topics::safety_state(&id), &metrics).await?;
+    // Scans as they reach this host's subscribers (as they reach preprocess), by stamp: what
+    // the simulator itself adds before publishing (its clock tick, casting the rays) is then
+    // told apart from the pipeline's share.
+    let mut scans = Subscriber::declare(&session, &topics::scan(&id, "front"), &metrics).await?;
+    let arrivals = std::sync::Arc::new(std::sync::Mutex::new(
+        std::collections::HashMap::<u64, u64>::new(),
+    ));
+    let writer = arrivals.clone();
+    tokio::spawn(async move {
+        while let Ok(received) = scans.recv().await {
+            let now = lidarfleet_bus::clock::now_ns();
+            writer
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(received.message.header.stamp_ns, now);
+        }
+    });
+    let mut pipeline_ms: Vec<f64> = Vec::new();
+    let node = |process: &str| -> Vec<String> {
+        [process, "--robot", &robot, "--connect", &endpoint]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let mut children = Children(Vec::new());
+    let mut sim = node("sim");
+    sim.extend(["--no-camera".to_string(), "--obey-safety".to_string()]);
+    let (mut preprocess, mut safety) = (node("preprocess"), node("safety"));
+    if args.no_lidar3d {
+        sim.push("--no-lidar3d".into());
+    } else {
+        preprocess.extend(["--cloud-sensor".to_string(), "top".to_string()]);
+        safety.extend(["--cloud-sensor".to_string(), "top".to_string()]);
+    }
+    children.spawn("sim".into(), &sim)?;
+    children.spawn("preprocess".into(), &preprocess)?;
+    children.spawn("safety".into(), &safety)?;
+
+    let (mut latencies, mut last_age): (Vec<Vec<f64>>, Vec<Option<f32>>) = (Vec::new(), Vec::new());
+    let mut names: Vec<String> = Vec::new();
+    let warm_up = Duration::from_secs(4);
+    let started = Instant::now();
+    let mut counted = 0usize;
+    let deadline = warm_up + Duration::from_secs_f64(args.duration_s);
+    while started.elapsed() < deadline {
+        let Ok(received) = tokio::time::timeout(Duration::from_secs(5), states.recv()).await else {
+            anyhow::bail!("no safety state for 5 s");
+        };
+        let state = received?.message;
+        if names.is_empty() {
+            names = state.input_ages.iter().map(|a| a.input.clone()).collect();
+            latencies = vec![Vec::new(); names.len()];
+            last_age = vec![None; names.len()];
+        }
+        let measuring = started.elapsed() >= warm_up;
+        counted += usize::from(measuring);
+        for (i, age) in state.input_ages.iter().enumerate().take(names.len()) {
+            // A younger input than in the previous state: a new frame triggered this state.
+            if let (Some(now), Some(before)) = (age.age_ms, last_age[i]) {
+                if now < before && measuring {
+                    latencies[i].push(f64::from(now));
+                    if names[i] == "lidar/front/labelled" {
+                        let frame_stamp = state
+                            .header
+                            .stamp_ns
+                            .saturating_sub((f64::from(now) * 1e6) as u64);
+                        let table = arrivals.lock().unwrap_or_else(|e| e.into_inner());
+                        // The age is rounded to f32 milliseconds: match within 20 us.
+                        if let Some((_, arrived)) =
+                            table.iter().find(|(s, _)| s.abs_diff(frame_stamp) < 20_000)
+                        {
+                            pipeline_ms
+                                .push(state.header.stamp_ns.saturating_sub(*arrived) as f64 / 1e6);
+                        }
+                    }
+                }
+            }
+            last_age[i] = age.age_ms;
+        }
+    }
+    children.stop().await;
+    let rate = counted as f64 / args.duration_s;
+    println!("| input | frames | p50 (ms) | p99 (ms) | max (ms) |\n|---|---:|---:|---:|---:|");
+    let mut figures = serde_json::Map::new();
+    for (name, values) in names.iter().zip(&mut latencies) {
+        if name == "odom" || values.is_empty() {
+            continue;
+        }
+        values.sort_by(f64::total_cmp);
+        let (p50, p99) = (
+            super::percentile(values, 0.5),
+            super::percentile(values, 0.99),
+        );
+        let max = values.last().copied().unwrap_or(0.0);
+        println!(
+            "| {name} | {} | {p50:.2} | {p99:.2} | {max:.2} |",
+            values.len()
+        );
+        let short = name
+            .trim_start_matches("lidar/")
+            .trim_end_matches("/labelled");
+        figures.insert(format!("{short}_p50_ms"), p50.into());
+        figures.insert(format!("{short}_p99_ms"), p99.into());
+    }
+    if !pipeline_ms.is_empty() {
+        pipeline_ms.sort_by(f64::total_cmp);
+        let (p50, p99) = (
+            super::percentile(&pipeline_ms, 0.5),
+            super::percentile(&pipeline_ms, 0.99),
+        );
+        println!(
+            "| of it, scan received -> state published (preprocess, iceoryx2, safety) | {} | {p50:.2} | {p99:.2} | {:.2} |",
+            pipeline_ms.len(),
+            pipeline_ms.last().copied().unwrap_or(0.0)
+        );
+        figures.insert("front_pipeline_p50_ms".into(), p50.into());
+        figures.insert("front_pipeline_p99_ms".into(), p99.into());
+    }
+    println!("safety states: {rate:.1} per second");
+    figures.insert("states_per_s".into(), rate.into());
+    if args.json {
+        println!("{}", serde_json::Value::Object(figures));
+    }
+    Ok(())
+}
