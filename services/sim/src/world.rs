@@ -467,7 +467,7 @@ impl WorldConfig {
             // Up the corridor towards the stair going down (its edge at x = 27.5), back along
             // the other side past a box: safety must stop the robot before both.
             routes: vec![RouteConfig {
-                waypoints_m: vec![[3.0, 6.0], [27.3, 6.0], [27.3, 6.75], [3.0, 6.75]],
+                waypoints_m: vec![[3.0, 6.0], [27.3, 6.0], [26.9, 6.75], [3.0, 6.75]],
             }],
         }
     }
