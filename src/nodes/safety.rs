@@ -237,7 +237,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
     let period = Duration::from_secs_f64(1.0 / config.rate_hz);
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut seq = 0u64;
+    let (mut seq, mut hazard_seq, mut alert_seq) = (0u64, 0u64, 0u64);
     let mut last_decision = None;
     let (mut last_alert, mut last_alert_at) = (String::new(), None::<Instant>);
     let odometry_name = "odom".to_string();
@@ -256,11 +256,15 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                         memory.remember(&hazards, &frame.pose, started.elapsed().as_secs_f64());
                         hazards_out
                             .put(&HazardList {
-                                header: Header::new(robot.as_str(), format!("safety/{}", input.name), frame.seq, frame.stamp_ns),
+                                // Its own sequence (one per list on this key, whichever
+                                // input it came from), so that receivers see no gaps; the
+                                // stamp is the cloud's.
+                                header: Header::new(robot.as_str(), format!("safety/{}", input.name), hazard_seq, frame.stamp_ns),
                                 hazards: hazards.clone(),
                             })
                             .await?;
                         input.hazards = hazards;
+                        hazard_seq += 1;
                     }
                     Err(reason) => input.fault = Some(reason),
                 }
@@ -375,9 +379,10 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
         };
         let due = last_alert_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
         if text != last_alert || due {
+            alert_seq += 1;
             alert_out
                 .put(&Alert {
-                    header: Header::new(robot.as_str(), "safety".to_string(), seq, now),
+                    header: Header::new(robot.as_str(), "safety".to_string(), alert_seq, now),
                     severity,
                     text: text.clone(),
                 })
