@@ -85,9 +85,10 @@ struct DecisionLabel {
 struct Frame {
     input: usize,
     stamp_ns: u64,
-    seq: u64,
     /// The odometry pose when the cloud was processed.
     pose: Pose2,
+    /// The stair ahead, measured from a 3D LiDAR's cloud.
+    stair: Option<lidarfleet_safety::stairs::StairGeometry>,
     /// `Err(reason)` for a frame that was refused (it counts as an unhealthy input).
     hazards: Result<Vec<Hazard>, String>,
 }
@@ -202,6 +203,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             config,
             velocity.clone(),
             frames_tx.clone(),
+            index >= args.scan_sensors.len(),
         )?;
     }
     drop(frames_tx);
@@ -234,6 +236,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
 
     let started = Instant::now();
     let mut memory = TerrainMemory::default();
+    let mut stair = None;
     let period = Duration::from_secs_f64(1.0 / config.rate_hz);
     let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -267,6 +270,9 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                         hazard_seq += 1;
                     }
                     Err(reason) => input.fault = Some(reason),
+                }
+                if frame.input >= args.scan_sensors.len() {
+                    stair = frame.stair;
                 }
                 trigger = Some((frame.input, frame.stamp_ns));
             }
@@ -371,12 +377,18 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             .iter()
             .flat_map(|i| i.hazards.iter().cloned())
             .collect();
-        let (severity, text) = match state.decision {
+        let (severity, mut text) = match state.decision {
             SafetyDecision::Stop if nearest.is_none() => {
                 (Severity::Critical, format!("Stopped: {}.", state.reason))
             }
             _ => alert(&all, config.stop_distance_m()),
         };
+        if let Some(g) = &stair {
+            text = format!(
+                "{text} {}",
+                lidarfleet_safety::stairs::describe(g, config.front_m)
+            );
+        }
         let due = last_alert_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
         if text != last_alert || due {
             alert_seq += 1;
@@ -404,6 +416,7 @@ fn spawn_cloud_thread(
     config: SafetyConfig,
     velocity: Arc<Mutex<Velocity>>,
     frames: mpsc::Sender<Frame>,
+    measure_stairs: bool,
 ) -> anyhow::Result<()> {
     let node = open_node(&format!("safety_{robot}_{sensor}"), &ctx.metrics)?;
     let metrics = ctx.metrics.clone();
@@ -428,7 +441,7 @@ fn spawn_cloud_thread(
                     }
                 };
                 let cloud = sample.payload();
-                let (stamp_ns, seq) = (cloud.header.stamp_ns, cloud.header.seq);
+                let stamp_ns = cloud.header.stamp_ns;
                 let started = Instant::now();
                 points.clear();
                 points.extend(cloud.points().iter().map(Point::from));
@@ -455,11 +468,21 @@ fn spawn_cloud_thread(
                 };
                 metrics.observe_stage("hazards", started);
                 let pose = velocity.lock().unwrap_or_else(|e| e.into_inner()).pose;
+                // Stairs need several lasers' lines: only 3D clouds (rings), not push-broom scans.
+                let stair = if measure_stairs && hazards.is_ok() {
+                    lidarfleet_safety::stairs::measure(
+                        &points,
+                        config.corridor_half_width_m(),
+                        config.corridor_length_m,
+                    )
+                } else {
+                    None
+                };
                 let frame = Frame {
                     input,
                     stamp_ns,
-                    seq,
                     pose,
+                    stair,
                     hazards,
                 };
                 if frames.blocking_send(frame).is_err() {

@@ -17,3 +17,4 @@ pub mod decision;
 pub mod hazards;
 pub mod hull;
 pub mod memory;
+pub mod stairs;
