@@ -329,7 +329,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                 let driven = v.linear_mps.max(0.0) * i.age_ms(now).unwrap_or(0.0) / 1e3;
                 i.hazards
                     .iter()
-                    .filter(|h| h.in_path && !TerrainMemory::is_remembered(h.kind))
+                    .filter(|h| h.in_path && !TerrainMemory::is_remembered(h))
                     .map(move |h| (h, (h.distance_m - driven).max(0.0)))
             })
             .chain(

@@ -14,6 +14,7 @@ pub fn describe(h: &Hazard) -> String {
     let bottom = b.center_m[2] - b.size_m[2] / 2.0;
     let what = match h.kind {
         HazardKind::Obstacle => format!("{} cm high", cm(top)),
+        HazardKind::Curb if b.center_m[2] < 0.0 => format!("a step {} cm down", cm(-bottom)),
         HazardKind::Curb => format!("a step {} cm high", cm(top)),
         HazardKind::Hole => format!("a hole {} cm deep", cm(-bottom)),
         HazardKind::StairDown => "a stair or drop going down".to_string(),

@@ -21,6 +21,12 @@ pub struct HazardParams {
     pub max_height_m: f64,
     /// Obstacles no taller than this are steps (curbs, doorsteps).
     pub curb_max_m: f64,
+    /// Steps lower than the ground band: the floor in the corridor ahead (within
+    /// `curb_look_m` of the front) lying this much above or below the floor as a whole, over
+    /// at least `curb_min_points` returns.
+    pub curb_min_m: f64,
+    pub curb_min_points: usize,
+    pub curb_look_m: f64,
 }
 
 impl Default for HazardParams {
@@ -30,6 +36,9 @@ impl Default for HazardParams {
             min_points: 3,
             max_height_m: 1.5,
             curb_max_m: 0.1,
+            curb_min_m: 0.02,
+            curb_min_points: 20,
+            curb_look_m: 1.5,
         }
     }
 }
@@ -110,12 +119,72 @@ impl Detector {
             }
             self.members = groups;
         }
+        if let Some(step) = self.floor_step(points, corridor, front_m) {
+            // The same step's noisiest returns may poke above the band as a low obstacle
+            // cluster: one step, measured by the floor's mean.
+            let c = step.bounding_box.center_m;
+            let reach = step.bounding_box.size_m[0].max(step.bounding_box.size_m[1]) / 2.0 + 0.1;
+            hazards.retain(|h| {
+                h.kind != HazardKind::Curb
+                    || (h.bounding_box.center_m[0] - c[0]).hypot(h.bounding_box.center_m[1] - c[1])
+                        > reach
+            });
+            hazards.push(step);
+        }
         hazards.sort_by(|a, b| {
             b.in_path
                 .cmp(&a.in_path)
                 .then(a.distance_m.total_cmp(&b.distance_m))
         });
         hazards
+    }
+
+    /// A step of a few centimetres, inside the ground band: the ground returns in the corridor
+    /// just ahead sit, on average, `curb_min_m` or more above or below the floor. Range noise
+    /// moves single returns by more than that; the mean of dozens of returns is millimetres
+    /// steady. (A ramp shifts that mean too; a ramp of more than a few per cent ahead is
+    /// reported as a step.)
+    fn floor_step(
+        &mut self,
+        points: &[Point],
+        corridor: &Corridor,
+        front_m: f64,
+    ) -> Option<Hazard> {
+        let p = &self.params;
+        self.footprint.clear();
+        let (mut sum, mut z_min, mut z_max, mut nearest) =
+            (0.0, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY);
+        for point in points.iter().filter(|q| q.label == PointLabel::Ground) {
+            let (x, y, z) = (
+                f64::from(point.x_m),
+                f64::from(point.y_m),
+                f64::from(point.z_m),
+            );
+            let c = corridor.locate(x, y);
+            if corridor.contains(c, front_m) && c.along_m <= front_m + p.curb_look_m {
+                self.footprint.push([x, y]);
+                sum += z;
+                (z_min, z_max) = (z_min.min(z), z_max.max(z));
+                nearest = nearest.min(c.along_m - front_m);
+            }
+        }
+        let n = self.footprint.len();
+        if n < p.curb_min_points || (sum / n as f64).abs() < p.curb_min_m {
+            return None;
+        }
+        let rect = min_area_rect(&self.footprint)?;
+        let level = sum / n as f64;
+        Some(Hazard {
+            kind: HazardKind::Curb,
+            bounding_box: OrientedBox {
+                // From the floor to the step's level.
+                center_m: [rect.center[0], rect.center[1], level / 2.0],
+                size_m: [rect.length_m, rect.width_m, level.abs()],
+                yaw_rad: rect.yaw_rad,
+            },
+            distance_m: nearest.max(0.0),
+            in_path: true,
+        })
     }
 
     fn hazard(
@@ -141,6 +210,15 @@ impl Detector {
                 in_path = true;
                 nearest_in = nearest_in.min(ahead);
             }
+        }
+        // A low cluster of a few returns is the floor's noise poking above the band (range
+        // noise of 30 mm puts a few returns a second 50 mm up); a real step is long and gives
+        // many returns.
+        if kind == HazardKind::Obstacle
+            && z_max <= self.params.curb_max_m
+            && members.len() < self.params.curb_min_points
+        {
+            return None;
         }
         let rect = min_area_rect(&self.footprint)?;
         let kind = match kind {
@@ -209,6 +287,41 @@ mod tests {
                 && (s[2] - 0.155).abs() < 1e-6,
             "{s:?}"
         );
+    }
+
+    #[test]
+    fn a_doorstep_inside_the_ground_band_is_found_from_the_mean_floor_height() {
+        let corridor = Corridor::new(0.35, 4.0, 1.0, 0.0);
+        let mut rng = 12345u64;
+        let mut noise = || {
+            // +-25 mm of uniform noise: each return alone says nothing about a 30 mm step.
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((rng >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.05
+        };
+        let line = |z: f64, noise: &mut dyn FnMut() -> f64| -> Vec<Point> {
+            (0..60)
+                .map(|i| {
+                    point(
+                        1.1,
+                        -0.3 + f64::from(i) * 0.01,
+                        z + noise(),
+                        PointLabel::Ground,
+                    )
+                })
+                .collect()
+        };
+        let mut detector = Detector::new(HazardParams::default());
+        let flat = detector.detect(&line(0.0, &mut noise), &corridor, 0.3);
+        assert!(flat.is_empty(), "{flat:?}");
+        let step = detector.detect(&line(0.03, &mut noise), &corridor, 0.3);
+        assert_eq!(step.len(), 1, "{step:?}");
+        assert_eq!((step[0].kind, step[0].in_path), (HazardKind::Curb, true));
+        assert!((step[0].distance_m - 0.8).abs() < 1e-6);
+        assert!((step[0].bounding_box.size_m[2] - 0.03).abs() < 0.01);
+        let down = detector.detect(&line(-0.03, &mut noise), &corridor, 0.3);
+        assert!(down[0].bounding_box.center_m[2] < 0.0);
     }
 
     #[test]

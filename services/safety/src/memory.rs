@@ -6,8 +6,8 @@
 //! drops and steps are remembered where they were seen, in the odometry frame, and brought back
 //! into the robot's frame every cycle: their distance shrinks as the robot drives towards them.
 //! A hazard seen again keeps its first place: for a drop-off that is where the edge is, later
-//! sightings lie beyond it. Obstacles are not remembered (people move; an obstacle is seen
-//! directly until it is close).
+//! sightings lie beyond it. Obstacles and raised steps are not remembered (people move; they
+//! are seen directly until they are close).
 //! Entries are forgotten after `max_age_s` or once more than `max_distance_m` away.
 
 use lidarfleet_proto::localisation::Pose2;
@@ -67,16 +67,29 @@ fn corners(b: &OrientedBox) -> [[f64; 2]; 4] {
 }
 
 impl TerrainMemory {
-    pub fn is_remembered(kind: HazardKind) -> bool {
-        matches!(
-            kind,
-            HazardKind::Hole | HazardKind::StairDown | HazardKind::Curb
-        )
+    /// Drops and holes, and steps inside the ground band (found from the floor's mean height).
+    /// Raised steps and everything else are seen directly as they come close: a cluster of low
+    /// returns may be a person's feet, which must not stay behind as a ghost.
+    pub fn is_remembered(hazard: &Hazard) -> bool {
+        match hazard.kind {
+            HazardKind::Hole | HazardKind::StairDown => true,
+            // A step found from the floor's mean reaches the floor (its box runs from the floor
+            // to the step's level); a cluster of low returns floats above it.
+            HazardKind::Curb => {
+                let (centre, size) = (
+                    hazard.bounding_box.center_m[2],
+                    hazard.bounding_box.size_m[2],
+                );
+                size <= 0.05
+                    && ((centre - size / 2.0).abs() < 0.005 || (centre + size / 2.0).abs() < 0.005)
+            }
+            _ => false,
+        }
     }
 
     /// Remembers the terrain hazards of a frame taken at odometry pose `pose`.
     pub fn remember(&mut self, hazards: &[Hazard], pose: &Pose2, now_s: f64) {
-        for h in hazards.iter().filter(|h| Self::is_remembered(h.kind)) {
+        for h in hazards.iter().filter(|h| Self::is_remembered(h)) {
             let b = &h.bounding_box;
             let entry = Remembered {
                 kind: h.kind,
