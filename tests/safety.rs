@@ -247,3 +247,161 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume() {
+    use lidarfleet_bus::shm::{open_node, CloudPublisher};
+    use lidarfleet_bus::Publisher;
+    use lidarfleet_proto::safety::SafetyDecision;
+    use lidarfleet_proto::sensors::WheelOdometry;
+    use lidarfleet_proto::shm::ShmPoint;
+    use lidarfleet_proto::{keys, Frame, Header};
+
+    let _serial = common::serial();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "s8");
+    let robot = RobotId::new("s8").unwrap();
+    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+        .await
+        .unwrap();
+    // This test is the robot's preprocess (labelled clouds in shared memory) and its odometry.
+    let node = open_node("safety_bad_input_test", &metrics).unwrap();
+    let clouds = CloudPublisher::create(&node, &keys::labelled(&robot, "front")).unwrap();
+    let odometry = Publisher::declare(&session, &topics::odometry(&robot), &metrics)
+        .await
+        .unwrap();
+    tokio::spawn(async move {
+        let mut seq = 0;
+        loop {
+            seq += 1;
+            let odom = WheelOdometry {
+                header: Header::new("s8", "odom", seq, lidarfleet_bus::clock::now_ns()),
+                x_m: 0.0,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+                linear_mps: 0.3,
+                angular_radps: 0.0,
+            };
+            if odometry.put(&odom).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+    let metrics_port = free_port();
+    let _safety = Process::start(lidarfleet().args([
+        "safety",
+        "--robot",
+        "s8",
+        "--connect",
+        &endpoint,
+        "--metrics-addr",
+        &format!("127.0.0.1:{metrics_port}"),
+    ]));
+    #[derive(Clone, Copy)]
+    enum Cloud {
+        Floor,
+        Nan,
+        Empty,
+    }
+    let mut seq = 0u64;
+    let mut publish = |kind: Cloud| {
+        seq += 1;
+        let header = Header::new("s8", "lidar/front", seq, lidarfleet_bus::clock::now_ns());
+        clouds
+            .publish(&header, Frame::Base, |cloud| {
+                let count = match kind {
+                    Cloud::Empty => 0,
+                    _ => 200,
+                };
+                for i in 0..count {
+                    let z = if matches!(kind, Cloud::Nan) && i == 100 {
+                        f32::NAN
+                    } else {
+                        0.0
+                    };
+                    let _ = cloud.push(ShmPoint {
+                        x_m: 1.1,
+                        y_m: -0.5 + i as f32 * 0.005,
+                        z_m: z,
+                        intensity: 50.0,
+                        ring: 0,
+                        label: lidarfleet_proto::sensors::PointLabel::Ground as u8,
+                        reserved: 0,
+                    });
+                }
+            })
+            .unwrap();
+    };
+    // Feeds good floor clouds at 40 Hz (with `bad` once at the start) until a state of `want`
+    // whose reason contains `reason` arrives; returns it.
+    async fn until(
+        states: &mut Subscriber<lidarfleet_proto::safety::SafetyState>,
+        publish: &mut impl FnMut(Cloud),
+        bad: Option<Cloud>,
+        want: SafetyDecision,
+        reason: &str,
+    ) -> lidarfleet_proto::safety::SafetyState {
+        if let Some(kind) = bad {
+            publish(kind);
+        }
+        let started = Instant::now();
+        loop {
+            assert!(
+                started.elapsed() < Duration::from_secs(20),
+                "no {want:?} ({reason}) state"
+            );
+            if bad.is_none() || started.elapsed() > Duration::from_millis(150) {
+                publish(Cloud::Floor);
+            }
+            let deadline = tokio::time::sleep(Duration::from_millis(25));
+            tokio::pin!(deadline);
+            loop {
+                tokio::select! {
+                    _ = &mut deadline => break,
+                    received = states.recv() => {
+                        let state = received.unwrap().message;
+                        if state.decision == want && state.reason.contains(reason) {
+                            return state;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    until(&mut states, &mut publish, None, SafetyDecision::Go, "clear").await;
+    let stopped = until(
+        &mut states,
+        &mut publish,
+        Some(Cloud::Nan),
+        SafetyDecision::Stop,
+        "non-finite",
+    )
+    .await;
+    assert!(
+        stopped
+            .reason
+            .contains("unhealthy input lidar/front/labelled"),
+        "{}",
+        stopped.reason
+    );
+    until(&mut states, &mut publish, None, SafetyDecision::Go, "clear").await;
+    until(
+        &mut states,
+        &mut publish,
+        Some(Cloud::Empty),
+        SafetyDecision::Stop,
+        "empty cloud",
+    )
+    .await;
+    until(&mut states, &mut publish, None, SafetyDecision::Go, "clear").await;
+    let body = scrape(metrics_port).unwrap();
+    for reason in ["non_finite", "empty_cloud"] {
+        let name = format!("lidarfleet_drops_total{{stream=\"fleet/s8/lidar/front/labelled\",reason=\"{reason}\"}}");
+        assert_eq!(metric(&body, &name), Some(1.0), "{name} in\n{body}");
+    }
+}
