@@ -405,3 +405,121 @@ async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume(
         assert_eq!(metric(&body, &name), Some(1.0), "{name} in\n{body}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn odometry_that_contradicts_the_localised_pose_stops_the_robot() {
+    use lidarfleet_bus::shm::{open_node, CloudPublisher};
+    use lidarfleet_bus::Publisher;
+    use lidarfleet_proto::localisation::{LocaliserStatus, PoseEstimate};
+    use lidarfleet_proto::safety::SafetyDecision;
+    use lidarfleet_proto::sensors::WheelOdometry;
+    use lidarfleet_proto::shm::ShmPoint;
+    use lidarfleet_proto::{keys, Frame, Header};
+
+    let _serial = common::serial();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "s9");
+    let robot = RobotId::new("s9").unwrap();
+    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+        .await
+        .unwrap();
+    let node = open_node("safety_pose_test", &metrics).unwrap();
+    let clouds = CloudPublisher::create(&node, &keys::labelled(&robot, "front")).unwrap();
+    let odometry = Publisher::declare(&session, &topics::odometry(&robot), &metrics)
+        .await
+        .unwrap();
+    let poses = Publisher::declare(&session, &topics::pose(&robot), &metrics)
+        .await
+        .unwrap();
+    let _safety = Process::start(lidarfleet().args([
+        "safety",
+        "--robot",
+        "s9",
+        "--pose",
+        "--connect",
+        &endpoint,
+    ]));
+    // The wheels say 0.5 m/s throughout; the localiser agrees for 3 s, then sees the robot
+    // standing still (wheels spinning on the spot).
+    let started = Instant::now();
+    let (mut seq, mut x, mut stop_reason) = (0u64, 0.0f64, None);
+    while started.elapsed() < Duration::from_secs(15) {
+        seq += 1;
+        let now = lidarfleet_bus::clock::now_ns();
+        let moving = started.elapsed() < Duration::from_secs(3);
+        if moving {
+            x += 0.5 * 0.025;
+        }
+        clouds
+            .publish(
+                &Header::new("s9", "lidar/front", seq, now),
+                Frame::Base,
+                |cloud| {
+                    for i in 0..200 {
+                        let _ = cloud.push(ShmPoint {
+                            x_m: 1.1,
+                            y_m: -0.5 + i as f32 * 0.005,
+                            z_m: 0.0,
+                            intensity: 50.0,
+                            ring: 0,
+                            label: lidarfleet_proto::sensors::PointLabel::Ground as u8,
+                            reserved: 0,
+                        });
+                    }
+                },
+            )
+            .unwrap();
+        let odom = WheelOdometry {
+            header: Header::new("s9", "odom", seq, now),
+            x_m: 0.0,
+            y_m: 0.0,
+            yaw_rad: 0.0,
+            linear_mps: 0.5,
+            angular_radps: 0.0,
+        };
+        odometry.put(&odom).await.unwrap();
+        let estimate = PoseEstimate {
+            header: Header::new("s9", "pose", seq, now),
+            frame: Frame::Map,
+            pose: Pose2 {
+                x_m: x,
+                y_m: 0.0,
+                yaw_rad: 0.0,
+            },
+            covariance: [0.0; 9],
+            match_quality: 0.9,
+            status: LocaliserStatus::Tracking,
+        };
+        poses.put(&estimate).await.unwrap();
+        let deadline = tokio::time::sleep(Duration::from_millis(25));
+        tokio::pin!(deadline);
+        loop {
+            tokio::select! {
+                _ = &mut deadline => break,
+                received = states.recv() => {
+                    let state = received.unwrap().message;
+                    assert!(
+                        !(moving && started.elapsed() > Duration::from_secs(2) && state.reason.contains("contradicts")),
+                        "agreeing speeds flagged: {}", state.reason
+                    );
+                    if state.decision == SafetyDecision::Stop && state.reason.contains("contradicts the pose") {
+                        stop_reason = Some((started.elapsed(), state.reason));
+                    }
+                }
+            }
+        }
+        if stop_reason.is_some() {
+            break;
+        }
+    }
+    let (at, reason) = stop_reason.expect("a stop for odometry contradicting the pose");
+    assert!(
+        at > Duration::from_secs(3) && at < Duration::from_secs(5),
+        "stopped at {at:?}: {reason}"
+    );
+    println!("stopped {at:?} in: {reason}");
+}

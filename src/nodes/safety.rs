@@ -61,6 +61,10 @@ pub struct SafetyArgs {
     /// full speed straight ahead).
     #[arg(long)]
     pub no_odometry: bool,
+    /// Check odometry against the localiser's pose (`pose`): a sustained disagreement in speed
+    /// (slipping wheels, a pushed robot, frozen odometry) is an input fault.
+    #[arg(long)]
+    pub pose: bool,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -212,6 +216,12 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
     } else {
         Some(Subscriber::declare(&ctx.session, &topics::odometry(&robot), &ctx.metrics).await?)
     };
+    let mut poses = if args.pose {
+        Some(Subscriber::declare(&ctx.session, &topics::pose(&robot), &ctx.metrics).await?)
+    } else {
+        None
+    };
+    let mut speed_check = lidarfleet_safety::consistency::SpeedCheck::default();
     let state_out =
         Publisher::declare(&ctx.session, &topics::safety_state(&robot), &ctx.metrics).await?;
     let hazards_out =
@@ -287,6 +297,13 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                 };
                 continue;
             }
+            received = async { poses.as_mut().expect("guarded").recv().await }, if poses.is_some() => {
+                let estimate = received?.message;
+                if estimate.status == lidarfleet_proto::localisation::LocaliserStatus::Tracking {
+                    speed_check.pose(started.elapsed().as_secs_f64(), estimate.pose);
+                }
+                continue;
+            }
             _ = ticker.tick() => {}
         }
         let now = now_ns();
@@ -313,6 +330,9 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                 )),
                 _ => None,
             });
+        }
+        if args.pose {
+            fault = fault.or(speed_check.check(started.elapsed().as_secs_f64(), v.linear_mps));
         }
         // The nearest in-path hazard: obstacles of every input, brought forward by the distance
         // driven since their cloud was taken, and the remembered terrain where it is now.
@@ -477,6 +497,22 @@ fn spawn_cloud_thread(
                     )
                 } else {
                     None
+                };
+                // Obstacles from a stair going up's first riser on are that stair.
+                let hazards = match (hazards, &stair) {
+                    (Ok(mut found), Some(g)) if g.going_up => {
+                        for h in &mut found {
+                            if h.kind == lidarfleet_proto::safety::HazardKind::Obstacle
+                                && h.bounding_box.center_m[0] >= g.first_edge_m - 0.1
+                                && h.bounding_box.center_m[1].abs()
+                                    <= config.corridor_half_width_m()
+                            {
+                                h.kind = lidarfleet_proto::safety::HazardKind::StairUp;
+                            }
+                        }
+                        Ok(found)
+                    }
+                    (other, _) => other,
                 };
                 let frame = Frame {
                     input,

@@ -12,6 +12,7 @@
 
 pub mod alerts;
 pub mod cluster;
+pub mod consistency;
 pub mod corridor;
 pub mod decision;
 pub mod hazards;
