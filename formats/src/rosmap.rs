@@ -372,6 +372,71 @@ impl MapYaml {
     }
 }
 
+/// Exact Euclidean distance transform (Felzenszwalb and Huttenlocher 2012), in cells: for every
+/// cell, the distance to the nearest `true` cell (`f64::INFINITY`-like large value if none).
+pub fn distance_field(occupied: &[bool], width: usize, height: usize) -> Vec<f64> {
+    const FAR: f64 = 1e12;
+    let mut squared: Vec<f64> = occupied
+        .iter()
+        .map(|o| if *o { 0.0 } else { FAR })
+        .collect();
+    let longest = width.max(height);
+    let mut line = vec![0.0; longest];
+    let mut out = vec![0.0; longest];
+    let mut hull = vec![0usize; longest];
+    let mut bounds = vec![0.0; longest + 1];
+    for i in 0..width {
+        for j in 0..height {
+            line[j] = squared[j * width + i];
+        }
+        squared_distance_1d(&line[..height], &mut out[..height], &mut hull, &mut bounds);
+        for j in 0..height {
+            squared[j * width + i] = out[j];
+        }
+    }
+    for j in 0..height {
+        line[..width].copy_from_slice(&squared[j * width..(j + 1) * width]);
+        squared_distance_1d(&line[..width], &mut out[..width], &mut hull, &mut bounds);
+        squared[j * width..(j + 1) * width].copy_from_slice(&out[..width]);
+    }
+    squared.into_iter().map(f64::sqrt).collect()
+}
+
+/// The lower envelope of parabolas rooted at `f`: `out[q] = min_p (q - p)^2 + f[p]`.
+fn squared_distance_1d(f: &[f64], out: &mut [f64], hull: &mut [usize], bounds: &mut [f64]) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    let mut k = 0usize;
+    hull[0] = 0;
+    bounds[0] = f64::NEG_INFINITY;
+    bounds[1] = f64::INFINITY;
+    let intersection = |q: usize, p: usize| {
+        ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64)
+    };
+    for q in 1..n {
+        let mut s = intersection(q, hull[k]);
+        while s <= bounds[k] {
+            k -= 1;
+            s = intersection(q, hull[k]);
+        }
+        k += 1;
+        hull[k] = q;
+        bounds[k] = s;
+        bounds[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for (q, value) in out.iter_mut().enumerate() {
+        while bounds[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = hull[k];
+        let d = q as f64 - p as f64;
+        *value = d * d + f[p];
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
