@@ -9,6 +9,7 @@ mod bench;
 mod convert;
 mod demo;
 mod experiment;
+mod localise_cli;
 mod mirror_design;
 mod node;
 mod nodes;
@@ -53,6 +54,12 @@ enum Command {
     /// Convert between file formats (VLP-16 raw or pcap to PCD per revolution, KITTI to PCD,
     /// CARMEN to CSV, ...).
     Convert(convert::ConvertArgs),
+    /// Maps: build a ROS map from a scan log with poses.
+    #[command(subcommand)]
+    Map(localise_cli::MapCommand),
+    /// Evaluations on real data (localisation on CARMEN logs).
+    #[command(subcommand)]
+    Eval(localise_cli::EvalCommand),
     /// Experiments in the simulator (the push-broom tilt sweep).
     #[command(subcommand)]
     Experiment(experiment::ExperimentCommand),
@@ -119,6 +126,10 @@ fn main() -> anyhow::Result<()> {
             Command::Convert(args) => convert::run(args),
             Command::MirrorDesign(args) => mirror_design::run(args),
             Command::Experiment(command) => experiment::run(command),
+            Command::Map(localise_cli::MapCommand::Build(args)) => localise_cli::map_build(args),
+            Command::Eval(localise_cli::EvalCommand::Localise(args)) => {
+                localise_cli::eval_localise(args)
+            }
             Command::Record(args) => {
                 node::serve("record", args.node.clone(), |ctx| {
                     recording::record(ctx, args)

@@ -10,3 +10,4 @@
 
 pub mod field;
 pub mod icp;
+pub mod mapping;

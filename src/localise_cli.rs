@@ -1,0 +1,267 @@
+//! `lidarfleet map build` and `lidarfleet eval localise`: reference maps from scan logs with
+//! poses, and the localiser measured on real laser data (CARMEN logs).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Args, Subcommand, ValueEnum};
+use lidarfleet_formats::carmen::{self, Record};
+use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::icp::{align, IcpParams};
+use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_proto::localisation::Pose2;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+#[derive(Debug, Subcommand)]
+pub enum MapCommand {
+    /// An occupancy grid (ROS map_server YAML + PGM) from a scan log with poses, by ray casting.
+    Build(MapBuildArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct MapBuildArgs {
+    /// A CARMEN log (FLASER or ROBOTLASER1 lines; their poses are used).
+    #[arg(long)]
+    pub log: PathBuf,
+    /// The map's YAML (the PGM is written beside it).
+    #[arg(long)]
+    pub output: PathBuf,
+    #[arg(long, default_value_t = 0.05)]
+    pub resolution_m: f64,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Localise every other scan of a log in a map made from the rest, from perturbed poses.
+    Localise(EvalLocaliseArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Split {
+    /// The map from the first `--map-fraction` of the scans, the rest localised.
+    Half,
+    /// Even scans make the map, odd scans are localised.
+    Interleave,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalLocaliseArgs {
+    #[arg(long)]
+    pub log: PathBuf,
+    #[arg(long, value_enum, default_value_t = Split::Half)]
+    pub split: Split,
+    #[arg(long, default_value_t = 0.5)]
+    pub map_fraction: f64,
+    #[arg(long, default_value_t = 0.2)]
+    pub noise_xy_m: f64,
+    #[arg(long, default_value_t = 5.0)]
+    pub noise_deg: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// No-return ranges in CARMEN logs are the sensor's maximum (81.83 m in the Intel lab log).
+const NO_RETURN_M: f64 = 80.0;
+
+fn read_scans(path: &Path) -> anyhow::Result<Vec<PosedScan>> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut scans = Vec::new();
+    let mut bad = 0;
+    for record in carmen::read(std::io::BufReader::new(file)) {
+        match record {
+            Ok(Record::Laser(l)) => scans.push(PosedScan {
+                pose: Pose2 {
+                    x_m: l.pose.x_m,
+                    y_m: l.pose.y_m,
+                    yaw_rad: l.pose.theta_rad,
+                },
+                beams: l
+                    .ranges_m
+                    .iter()
+                    .enumerate()
+                    .map(|(k, r)| (l.angle_min_rad + k as f64 * l.angle_increment_rad, *r))
+                    .filter(|(_, r)| *r < l.max_range_m.unwrap_or(NO_RETURN_M))
+                    .collect(),
+            }),
+            Ok(_) => {}
+            Err(e) => {
+                bad += 1;
+                tracing::warn!("{}: {e}", path.display());
+            }
+        }
+    }
+    if bad > 0 {
+        eprintln!("{}: {bad} malformed lines skipped", path.display());
+    }
+    anyhow::ensure!(!scans.is_empty(), "{} holds no laser scans", path.display());
+    Ok(scans)
+}
+
+pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.resolution_m > 0.001 && args.resolution_m.is_finite(),
+        "--resolution-m must be above 1 mm"
+    );
+    let scans = read_scans(&args.log)?;
+    let map = build(
+        &scans,
+        &MapParams {
+            resolution_m: args.resolution_m,
+            ..MapParams::default()
+        },
+    )
+    .context("no usable beams")?;
+    map.save(&args.output)?;
+    println!(
+        "{}: {} x {} cells at {} m from {} scans",
+        args.output.display(),
+        map.width,
+        map.height,
+        map.resolution_m,
+        scans.len()
+    );
+    Ok(())
+}
+
+/// ICP from the initial pose and from the initial pose turned by +-4 deg, keeping the
+/// alignment that fits the most points: a heading error of several degrees is what most often
+/// leaves a single ICP run in a wrong minimum.
+pub fn align_coarse_to_fine(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    initial: Pose2,
+) -> lidarfleet_localise::icp::Alignment {
+    let params = IcpParams::default();
+    [0.0f64, 4.0, -4.0]
+        .into_iter()
+        .map(|turn| {
+            let start = Pose2 {
+                yaw_rad: initial.yaw_rad + turn.to_radians(),
+                ..initial
+            };
+            align(field, points, start, &params)
+        })
+        .max_by(|a, b| a.score.total_cmp(&b.score))
+        .unwrap_or_else(|| align(field, points, initial, &params))
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
+pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.map_fraction > 0.0 && args.map_fraction < 1.0,
+        "--map-fraction must be in (0, 1)"
+    );
+    anyhow::ensure!(
+        args.noise_xy_m >= 0.0 && args.noise_deg >= 0.0,
+        "noise must not be negative"
+    );
+    let scans = read_scans(&args.log)?;
+    let (mapping, test): (Vec<PosedScan>, Vec<PosedScan>) = match args.split {
+        Split::Half => {
+            let cut = (scans.len() as f64 * args.map_fraction) as usize;
+            (scans[..cut].to_vec(), scans[cut..].to_vec())
+        }
+        Split::Interleave => {
+            let (even, odd): (Vec<_>, Vec<_>) = scans
+                .iter()
+                .cloned()
+                .enumerate()
+                .partition(|(i, _)| i % 2 == 0);
+            (
+                even.into_iter().map(|(_, s)| s).collect(),
+                odd.into_iter().map(|(_, s)| s).collect(),
+            )
+        }
+    };
+    let started = Instant::now();
+    let map =
+        build(&mapping, &MapParams::default()).context("no usable beams in the map's scans")?;
+    let field = DistanceField::new(&map, 1.0);
+    let build_s = started.elapsed().as_secs_f64();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
+    let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
+    let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
+        (Vec::new(), Vec::new(), Vec::new(), 0usize);
+    for scan in &test {
+        let truth = scan.pose;
+        let initial = Pose2 {
+            x_m: truth.x_m + xy.sample(&mut rng),
+            y_m: truth.y_m + xy.sample(&mut rng),
+            yaw_rad: truth.yaw_rad + yaw.sample(&mut rng),
+        };
+        let points: Vec<[f64; 2]> = scan
+            .beams
+            .iter()
+            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
+            .map(|(a, r)| [r * a.cos(), r * a.sin()])
+            .collect();
+        let t0 = Instant::now();
+        let result = align_coarse_to_fine(&field, &points, initial);
+        times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let e_m = (result.pose.x_m - truth.x_m).hypot(result.pose.y_m - truth.y_m);
+        let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
+        if e_m > 0.3 || e_deg > 5.0 {
+            failures += 1;
+        }
+        errors_m.push(e_m);
+        errors_deg.push(e_deg);
+    }
+    let sorted = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let (errors_m, errors_deg, times_ms) = (sorted(errors_m), sorted(errors_deg), sorted(times_ms));
+    let q = |v: &[f64], p: f64| lidarfleet_monitor::percentile(v, p);
+    let fail_rate = failures as f64 / test.len().max(1) as f64;
+    println!(
+        "map: {} scans, {} x {} cells, {:.1} s; localised: {} scans from N(0, {} m) x N(0, {} deg)",
+        mapping.len(),
+        map.width,
+        map.height,
+        build_s,
+        test.len(),
+        args.noise_xy_m,
+        args.noise_deg
+    );
+    println!("| | median | p95 |\n|---|---:|---:|");
+    println!(
+        "| position error (m) | {:.4} | {:.4} |",
+        q(&errors_m, 0.5),
+        q(&errors_m, 0.95)
+    );
+    println!(
+        "| heading error (deg) | {:.3} | {:.3} |",
+        q(&errors_deg, 0.5),
+        q(&errors_deg, 0.95)
+    );
+    println!(
+        "| time per scan (ms) | {:.3} | {:.3} |",
+        q(&times_ms, 0.5),
+        q(&times_ms, 0.95)
+    );
+    println!(
+        "failures (over 0.3 m or 5 deg): {failures} of {} ({:.2} %)",
+        test.len(),
+        fail_rate * 100.0
+    );
+    println!(
+        "{}",
+        serde_json::json!({
+            "scans": test.len(),
+            "median_m": q(&errors_m, 0.5),
+            "p95_m": q(&errors_m, 0.95),
+            "median_deg": q(&errors_deg, 0.5),
+            "fail_rate": fail_rate,
+            "ms_per_scan_median": q(&times_ms, 0.5),
+        })
+    );
+    Ok(())
+}
