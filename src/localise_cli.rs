@@ -62,6 +62,13 @@ pub struct EvalLocaliseArgs {
     pub seed: u64,
     #[arg(long)]
     pub json: bool,
+    /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
+    /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
+    #[arg(long)]
+    pub peer: bool,
+    /// The Python with open3d (default: the project's reference environment).
+    #[arg(long, env = "LIDARFLEET_PYTHON")]
+    pub python: Option<PathBuf>,
 }
 
 /// No-return ranges in CARMEN logs are the sensor's maximum (81.83 m in the Intel lab log).
@@ -190,6 +197,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
     let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
+    let mut problem_scans = Vec::new();
     for scan in &test {
         let truth = scan.pose;
         let initial = Pose2 {
@@ -203,6 +211,12 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             .filter(|(_, r)| *r > 0.05 && *r < 40.0)
             .map(|(a, r)| [r * a.cos(), r * a.sin()])
             .collect();
+        if args.peer {
+            problem_scans.push(serde_json::json!({
+                "points": points, "initial": [initial.x_m, initial.y_m, initial.yaw_rad],
+                "truth": [truth.x_m, truth.y_m, truth.yaw_rad],
+            }));
+        }
         let t0 = Instant::now();
         let result = align_coarse_to_fine(&field, &points, initial);
         times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -252,16 +266,64 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         test.len(),
         fail_rate * 100.0
     );
-    println!(
-        "{}",
-        serde_json::json!({
-            "scans": test.len(),
-            "median_m": q(&errors_m, 0.5),
-            "p95_m": q(&errors_m, 0.95),
-            "median_deg": q(&errors_deg, 0.5),
-            "fail_rate": fail_rate,
-            "ms_per_scan_median": q(&times_ms, 0.5),
-        })
-    );
+    let mut figures = serde_json::json!({
+        "scans": test.len(),
+        "median_m": q(&errors_m, 0.5),
+        "p95_m": q(&errors_m, 0.95),
+        "median_deg": q(&errors_deg, 0.5),
+        "fail_rate": fail_rate,
+        "ms_per_scan_median": q(&times_ms, 0.5),
+    });
+    if args.peer {
+        let map_points: Vec<[f64; 2]> = (0..map.height)
+            .flat_map(|j| (0..map.width).map(move |i| (i, j)))
+            .filter(|&(i, j)| map.get(i, j) == lidarfleet_formats::rosmap::Cell::Occupied)
+            .map(|(i, j)| {
+                let (x, y) = map.cell_centre(i, j);
+                [x, y]
+            })
+            .collect();
+        let file =
+            std::env::temp_dir().join(format!("lidarfleet-localise-{}.json", std::process::id()));
+        std::fs::write(
+            &file,
+            serde_json::json!({"map_points": map_points, "scans": problem_scans}).to_string(),
+        )?;
+        let python = args
+            .python
+            .clone()
+            .or_else(lidarfleet_formats::reference_python)
+            .context("no reference Python (run scripts/setup.sh)")?;
+        let script =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/reference/localise_peer.py");
+        let output = std::process::Command::new(&python)
+            .env("OMP_NUM_THREADS", "1")
+            .arg(&script)
+            .arg(&file)
+            .output()
+            .with_context(|| format!("running {}", python.display()))?;
+        let _ = std::fs::remove_file(&file);
+        anyhow::ensure!(
+            output.status.success(),
+            "Open3D's run failed (LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh installs it): {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let text = String::from_utf8_lossy(&output.stdout);
+        let peer: serde_json::Value =
+            serde_json::from_str(text.lines().last().unwrap_or("")).context("Open3D's figures")?;
+        let f = |k: &str| peer[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "| Open3D point-to-point ICP | median {:.4} m, p95 {:.4} m, {:.3} deg, failures {:.2} %, {:.3} ms per scan |",
+            f("open3d_median_m"),
+            f("open3d_p95_m"),
+            f("open3d_median_deg"),
+            f("open3d_fail_rate") * 100.0,
+            f("open3d_ms_per_scan_median")
+        );
+        if let (Some(ours), Some(theirs)) = (figures.as_object_mut(), peer.as_object()) {
+            ours.extend(theirs.clone());
+        }
+    }
+    println!("{figures}");
     Ok(())
 }
