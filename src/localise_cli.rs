@@ -81,6 +81,7 @@ fn read_scans(path: &Path) -> anyhow::Result<Vec<PosedScan>> {
     for record in carmen::read(std::io::BufReader::new(file)) {
         match record {
             Ok(Record::Laser(l)) => scans.push(PosedScan {
+                stamp_s: l.timestamp_s,
                 pose: Pose2 {
                     x_m: l.pose.x_m,
                     y_m: l.pose.y_m,
@@ -198,6 +199,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
     let mut problem_scans = Vec::new();
+    let mut estimates: Vec<(f64, Pose2)> = Vec::new();
     for scan in &test {
         let truth = scan.pose;
         let initial = Pose2 {
@@ -220,6 +222,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         let t0 = Instant::now();
         let result = align_coarse_to_fine(&field, &points, initial);
         times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        estimates.push((scan.stamp_s, result.pose));
         let e_m = (result.pose.x_m - truth.x_m).hypot(result.pose.y_m - truth.y_m);
         let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
         if e_m > 0.3 || e_deg > 5.0 {
@@ -274,6 +277,78 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "fail_rate": fail_rate,
         "ms_per_scan_median": q(&times_ms, 0.5),
     });
+    // Kuemmerle et al.'s relations, where a `.relations` file sits beside the log: the mean
+    // error of each relative pose between two localised scans.
+    let relations_path = args.log.with_extension("relations");
+    let relations_path = if relations_path.exists() {
+        Some(relations_path)
+    } else {
+        let sibling = args.log.with_file_name(format!(
+            "{}.relations",
+            args.log
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("")
+                .split('.')
+                .next()
+                .unwrap_or("")
+        ));
+        sibling.exists().then_some(sibling)
+    };
+    if let Some(path) = relations_path {
+        let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+        let find = |t: f64| {
+            estimates
+                .iter()
+                .find(|(s, _)| (s - t).abs() < 1e-4)
+                .map(|(_, p)| *p)
+        };
+        let (mut trans, mut rot) = (Vec::new(), Vec::new());
+        for (number, line) in text.lines().enumerate() {
+            let v: Vec<f64> = line
+                .split_whitespace()
+                .filter_map(|w| w.parse().ok())
+                .collect();
+            if v.len() != 8 {
+                if !line.trim().is_empty() {
+                    eprintln!(
+                        "{}:{}: not a relation (8 numbers), skipped",
+                        path.display(),
+                        number + 1
+                    );
+                }
+                continue;
+            }
+            let (Some(a), Some(b)) = (find(v[0]), find(v[1])) else {
+                continue;
+            };
+            // b in a's frame.
+            let (s, c) = a.yaw_rad.sin_cos();
+            let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
+            let (ex, ey, eyaw) = (
+                c * dx + s * dy,
+                -s * dx + c * dy,
+                wrap(b.yaw_rad - a.yaw_rad),
+            );
+            trans.push((ex - v[2]).hypot(ey - v[3]));
+            rot.push(wrap(eyaw - v[7]).abs().to_degrees());
+        }
+        if !trans.is_empty() {
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            println!(
+                "relations ({}): {} between localised scans, mean error {:.4} m, {:.3} deg",
+                path.display(),
+                trans.len(),
+                mean(&trans),
+                mean(&rot)
+            );
+            if let Some(object) = figures.as_object_mut() {
+                object.insert("relations".into(), trans.len().into());
+                object.insert("relation_trans_m".into(), mean(&trans).into());
+                object.insert("relation_rot_deg".into(), mean(&rot).into());
+            }
+        }
+    }
     if args.peer {
         let map_points: Vec<[f64; 2]> = (0..map.height)
             .flat_map(|j| (0..map.width).map(move |i| (i, j)))

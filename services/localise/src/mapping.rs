@@ -9,6 +9,8 @@ use lidarfleet_proto::localisation::Pose2;
 /// One scan: where the laser was, and its beams as (angle in the laser frame, range).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PosedScan {
+    /// When it was taken (seconds; the log's timestamp), to match relations by.
+    pub stamp_s: f64,
     pub pose: Pose2,
     pub beams: Vec<(f64, f64)>,
 }
@@ -127,6 +129,7 @@ mod tests {
     fn a_scan_of_a_wall_marks_the_wall_and_clears_the_way() {
         // A laser at the origin looking along +x at a wall 3 m away, 20 times.
         let scan = PosedScan {
+            stamp_s: 0.0,
             pose: Pose2 {
                 x_m: 0.0,
                 y_m: 0.0,
