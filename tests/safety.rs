@@ -15,6 +15,19 @@ use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_proto::{topics, RobotId};
 use lidarfleet_sim::world::{World, WorldConfig};
 
+/// Point `i` of a push-broom floor line 1.1 m ahead (labelled ground), `z` high.
+fn floor_point(i: u16, z: f32) -> lidarfleet_proto::shm::ShmPoint {
+    lidarfleet_proto::shm::ShmPoint {
+        x_m: 1.1,
+        y_m: -0.5 + f32::from(i) * 0.005,
+        z_m: z,
+        intensity: 50.0,
+        ring: 0,
+        label: lidarfleet_proto::sensors::PointLabel::Ground as u8,
+        reserved: 0,
+    }
+}
+
 /// The robot's footprint (0.6 x 0.45 m) at `pose`, sampled on a grid.
 fn footprint(pose: &Pose2) -> Vec<[f64; 2]> {
     let (s, c) = pose.yaw_rad.sin_cos();
@@ -255,7 +268,6 @@ async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume(
     use lidarfleet_bus::Publisher;
     use lidarfleet_proto::safety::SafetyDecision;
     use lidarfleet_proto::sensors::WheelOdometry;
-    use lidarfleet_proto::shm::ShmPoint;
     use lidarfleet_proto::{keys, Frame, Header};
 
     let _serial = common::serial();
@@ -324,15 +336,7 @@ async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume(
                     } else {
                         0.0
                     };
-                    let _ = cloud.push(ShmPoint {
-                        x_m: 1.1,
-                        y_m: -0.5 + i as f32 * 0.005,
-                        z_m: z,
-                        intensity: 50.0,
-                        ring: 0,
-                        label: lidarfleet_proto::sensors::PointLabel::Ground as u8,
-                        reserved: 0,
-                    });
+                    let _ = cloud.push(floor_point(i, z));
                 }
             })
             .unwrap();
@@ -414,7 +418,6 @@ async fn odometry_that_contradicts_the_localised_pose_stops_the_robot() {
     use lidarfleet_proto::localisation::{LocaliserStatus, PoseEstimate};
     use lidarfleet_proto::safety::SafetyDecision;
     use lidarfleet_proto::sensors::WheelOdometry;
-    use lidarfleet_proto::shm::ShmPoint;
     use lidarfleet_proto::{keys, Frame, Header};
 
     let _serial = common::serial();
@@ -460,15 +463,7 @@ async fn odometry_that_contradicts_the_localised_pose_stops_the_robot() {
                 Frame::Base,
                 |cloud| {
                     for i in 0..200 {
-                        let _ = cloud.push(ShmPoint {
-                            x_m: 1.1,
-                            y_m: -0.5 + i as f32 * 0.005,
-                            z_m: 0.0,
-                            intensity: 50.0,
-                            ring: 0,
-                            label: lidarfleet_proto::sensors::PointLabel::Ground as u8,
-                            reserved: 0,
-                        });
+                        let _ = cloud.push(floor_point(i, 0.0));
                     }
                 },
             )

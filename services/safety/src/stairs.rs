@@ -54,6 +54,30 @@ fn steps(sorted: &[f64]) -> Vec<f64> {
     sorted.windows(2).map(|w| (w[1] - w[0]).abs()).collect()
 }
 
+/// The profile (sorted by x) cut into runs of points less than 4 cm apart in x, each with
+/// whether it is vertical: several lasers' points at one x spanning more than 3 cm in height
+/// (a riser, or a wall facing the sensor).
+fn vertical_runs(profile: &[(f64, f64)]) -> impl Iterator<Item = (&[(f64, f64)], bool)> {
+    let mut start = 0;
+    std::iter::from_fn(move || {
+        if start >= profile.len() {
+            return None;
+        }
+        let mut end = start + 1;
+        while end < profile.len() && profile[end].0 - profile[end - 1].0 < 0.04 {
+            end += 1;
+        }
+        let run = &profile[start..end];
+        start = end;
+        let (lo, hi) = run
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.1), hi.max(p.1))
+            });
+        Some((run, run.len() >= 2 && hi - lo > 0.03))
+    })
+}
+
 /// Least-squares slope of `y` on `x`.
 fn slope(samples: &[(f64, f64)]) -> Option<f64> {
     let mx = mean(samples.iter().map(|s| s.0));
@@ -104,25 +128,11 @@ pub fn measure(points: &[Point], half_width_m: f64, max_ahead_m: f64) -> Option<
     let going_down = profile.iter().any(|p| p.1 < -0.05);
     let going_up = !going_down && profile.iter().any(|p| p.1 > 0.05);
     if going_up {
-        // Risers: runs of profile points within 4 cm in x spanning more than 3 cm in height.
-        let mut risers = Vec::new();
-        let mut start = 0;
-        while start < profile.len() {
-            let mut end = start + 1;
-            while end < profile.len() && profile[end].0 - profile[end - 1].0 < 0.04 {
-                end += 1;
-            }
-            let group = &profile[start..end];
-            let (lo, hi) = group
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                    (lo.min(p.1), hi.max(p.1))
-                });
-            if group.len() >= 2 && hi - lo > 0.03 {
-                risers.push(mean(group.iter().map(|p| p.0)));
-            }
-            start = end;
-        }
+        // Risers: profile points of several lasers at one x.
+        let risers: Vec<f64> = vertical_runs(&profile)
+            .filter(|(_, vertical)| *vertical)
+            .map(|(run, _)| mean(run.iter().map(|p| p.0)))
+            .collect();
         let depth = median(steps(&risers))?;
         let rise_per_m = slope(
             &profile
@@ -141,26 +151,11 @@ pub fn measure(points: &[Point], half_width_m: f64, max_ahead_m: f64) -> Option<
             levels_seen: risers.len(),
         })
     } else if going_down {
-        // Walls facing the sensor (the far side of a stairwell): profile points at one x across
-        // heights. They are not treads.
-        let mut treads: Vec<(f64, f64)> = Vec::new();
-        let mut start = 0;
-        while start < profile.len() {
-            let mut end = start + 1;
-            while end < profile.len() && profile[end].0 - profile[end - 1].0 < 0.04 {
-                end += 1;
-            }
-            let group = &profile[start..end];
-            let (lo, hi) = group
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                    (lo.min(p.1), hi.max(p.1))
-                });
-            if group.len() < 2 || hi - lo <= 0.03 {
-                treads.extend_from_slice(group);
-            }
-            start = end;
-        }
+        // Walls facing the sensor (the far side of a stairwell) are vertical runs: not treads.
+        let treads: Vec<(f64, f64)> = vertical_runs(&profile)
+            .filter(|(_, vertical)| !*vertical)
+            .flat_map(|(run, _)| run.iter().copied())
+            .collect();
         let levels = merge(
             treads.iter().map(|p| -p.1).filter(|d| *d > 0.05).collect(),
             0.04,
