@@ -41,6 +41,9 @@ enum Command {
     /// Go / slow / stop for one robot from its labelled clouds and odometry; stops on any
     /// missing or stale input.
     Safety(nodes::safety::SafetyArgs),
+    /// The robot's pose in a ROS map from its projected scans and odometry (tracking from an
+    /// initial pose).
+    Localise(nodes::localise::LocaliseArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
     /// Print every stream's rate, latency percentiles and losses once a second.
@@ -109,6 +112,12 @@ fn main() -> anyhow::Result<()> {
             Command::Safety(args) => {
                 node::serve("safety", args.node.clone(), |ctx| {
                     nodes::safety::run(ctx, args)
+                })
+                .await
+            }
+            Command::Localise(args) => {
+                node::serve("localise", args.node.clone(), |ctx| {
+                    nodes::localise::run(ctx, args)
                 })
                 .await
             }

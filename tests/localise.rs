@@ -82,3 +82,85 @@ fn a_map_built_from_the_log_reads_back_as_a_ros_map() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
+    use std::time::{Duration, Instant};
+
+    use common::{free_port, Process};
+    use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
+    use lidarfleet_proto::{topics, RobotId};
+
+    let _serial = common::serial();
+    let dir = std::env::temp_dir().join(format!("lidarfleet-office-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let map = dir.join("office.yaml");
+    assert!(lidarfleet()
+        .args(["sim", "--write-map"])
+        .arg(&map)
+        .status()
+        .unwrap()
+        .success());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", "l1");
+    let robot = RobotId::new("l1").unwrap();
+    let mut poses = Subscriber::declare(&session, &topics::pose(&robot), &metrics)
+        .await
+        .unwrap();
+    let mut truth = Subscriber::declare(&session, &topics::ground_truth(&robot), &metrics)
+        .await
+        .unwrap();
+    let node = |process: &str, extra: &[&str]| {
+        let mut command = lidarfleet();
+        command
+            .args([process, "--robot", "l1", "--connect", &endpoint])
+            .args(extra);
+        Process::start(&mut command)
+    };
+    let _sim = node("sim", &["--no-lidar3d", "--no-camera"]);
+    let _preprocess = node("preprocess", &[]);
+    let map_arg = map.to_string_lossy().to_string();
+    // The route starts at (3.0, 6.0) heading along +x.
+    let _localise = node(
+        "localise",
+        &["--map", &map_arg, "--initial-pose", "3.0,6.0,0"],
+    );
+    let mut truths: Vec<(u64, f64, f64)> = Vec::new();
+    let mut errors: Vec<f64> = Vec::new();
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(25) {
+        tokio::select! {
+            received = truth.recv() => {
+                let t = received.unwrap().message;
+                truths.push((t.header.stamp_ns, t.pose.x_m, t.pose.y_m));
+            }
+            received = poses.recv() => {
+                let p = received.unwrap().message;
+                if errors.is_empty() {
+                    println!("first pose after {:?}", started.elapsed());
+                }
+                if let Some(&(_, x, y)) = truths.iter().min_by_key(|(s, _, _)| s.abs_diff(p.header.stamp_ns)) {
+                    errors.push((p.pose.x_m - x).hypot(p.pose.y_m - y));
+                    if errors.len() % 50 == 0 {
+                        println!("t {:.1} s: truth ({x:.2}, {y:.2}) pose ({:.2}, {:.2}, {:.1} deg) quality {:.2} {:?}", started.elapsed().as_secs_f64(), p.pose.x_m, p.pose.y_m, p.pose.yaw_rad.to_degrees(), p.match_quality, p.status);
+                    }
+                }
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(errors.len() > 200, "{} poses", errors.len());
+    let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    let worst = errors.iter().copied().fold(0.0, f64::max);
+    println!(
+        "{} poses, RMSE {rmse:.3} m, worst {worst:.3} m",
+        errors.len()
+    );
+    // Measured: RMSE 0.12 m, worst 0.32 m, mostly along the corridor where its walls say nothing
+    // about the position along it (the goal is 5 cm; not met yet).
+    assert!(rmse < 0.2 && worst < 0.5, "RMSE {rmse} m, worst {worst} m");
+}

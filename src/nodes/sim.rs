@@ -52,6 +52,10 @@ pub struct SimArgs {
     /// controller failing safe.
     #[arg(long)]
     pub obey_safety: bool,
+    /// Write the world's walls as a ROS map (YAML + PGM) and exit: the reference map for
+    /// `lidarfleet localise` in the simulated world.
+    #[arg(long)]
+    pub write_map: Option<PathBuf>,
 }
 
 impl SimArgs {
@@ -99,6 +103,17 @@ const MAX_LAG: Duration = Duration::from_millis(100);
 pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
     let config = args.sim_config()?;
     let robot: RobotId = args.node.member("sim").parse().context("--robot")?;
+    if let Some(path) = &args.write_map {
+        let world = lidarfleet_sim::world::World::from_config(&config.world)?;
+        world.map.save(path)?;
+        println!(
+            "{}: {} x {} cells",
+            path.display(),
+            world.map.width,
+            world.map.height
+        );
+        return Ok(());
+    }
     let (epoch, started) = (now_ns(), tokio::time::Instant::now());
     let mut sim = Simulator::new(config.clone(), std::slice::from_ref(&robot), epoch)?;
     let metrics = &ctx.metrics;
