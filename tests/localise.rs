@@ -140,14 +140,8 @@ async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
             }
             received = poses.recv() => {
                 let p = received.unwrap().message;
-                if errors.is_empty() {
-                    println!("first pose after {:?}", started.elapsed());
-                }
                 if let Some(&(_, x, y)) = truths.iter().min_by_key(|(s, _, _)| s.abs_diff(p.header.stamp_ns)) {
                     errors.push((p.pose.x_m - x).hypot(p.pose.y_m - y));
-                    if errors.len() % 50 == 0 {
-                        println!("t {:.1} s: truth ({x:.2}, {y:.2}) pose ({:.2}, {:.2}, {:.1} deg) quality {:.2} {:?}", started.elapsed().as_secs_f64(), p.pose.x_m, p.pose.y_m, p.pose.yaw_rad.to_degrees(), p.match_quality, p.status);
-                    }
                 }
             }
         }
