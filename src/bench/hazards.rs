@@ -10,7 +10,6 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
 use lidarfleet_safety::corridor::Corridor;
 use lidarfleet_safety::hazards::{Detector, HazardParams};
 
@@ -36,24 +35,7 @@ pub struct HazardsBenchArgs {
 }
 
 pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
-    let path = match args.kitti {
-        Some(p) => p,
-        None => lidarfleet_formats::shared_data_dir()
-            .context("no shared data; pass --kitti")?
-            .join("kitti/000000.bin"),
-    };
-    let points = lidarfleet_formats::kitti::parse(
-        &std::fs::read(&path).with_context(|| path.display().to_string())?,
-    )?;
-    // As in `bench preprocess`: the Velodyne 1.73 m up, the car's own returns within 2.7 m.
-    let mut pipeline = Cloud3d::new(Cloud3dConfig {
-        z_m: 1.73,
-        body_radius_m: 2.7,
-        max_range_m: 80.0,
-        voxel_m: args.voxel_m,
-        min_neighbours: 0,
-        ..Cloud3dConfig::default()
-    })?;
+    let (path, points, mut pipeline) = super::kitti_frame(args.kitti, args.voxel_m)?;
     let mut detector = Detector::new(HazardParams {
         eps_m: args.eps_m,
         min_points: args.min_points,

@@ -45,6 +45,40 @@ pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
+/// A KITTI frame (`--kitti`, or the shared data's `kitti/000000.bin`) and the 3D pipeline both
+/// KITTI benches run on it: the Velodyne 1.73 m above the road, the car's own returns within
+/// 2.7 m (Patchwork++'s minimum range), an 80 m crop, `voxel_m` voxels, no outlier pass.
+fn kitti_frame(
+    kitti: Option<std::path::PathBuf>,
+    voxel_m: f64,
+) -> anyhow::Result<(
+    std::path::PathBuf,
+    Vec<lidarfleet_proto::sensors::Point>,
+    lidarfleet_preprocess::cloud3d::Cloud3d,
+)> {
+    use anyhow::Context;
+    let path = match kitti {
+        Some(p) => p,
+        None => lidarfleet_formats::shared_data_dir()
+            .context("no shared data; pass --kitti")?
+            .join("kitti/000000.bin"),
+    };
+    let points = lidarfleet_formats::kitti::parse(
+        &std::fs::read(&path).with_context(|| path.display().to_string())?,
+    )?;
+    let pipeline = lidarfleet_preprocess::cloud3d::Cloud3d::new(
+        lidarfleet_preprocess::cloud3d::Cloud3dConfig {
+            z_m: 1.73,
+            body_radius_m: 2.7,
+            max_range_m: 80.0,
+            voxel_m,
+            min_neighbours: 0,
+            ..Default::default()
+        },
+    )?;
+    Ok((path, points, pipeline))
+}
+
 /// Nearest-rank percentile of sorted values.
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     lidarfleet_monitor::percentile(sorted, q)

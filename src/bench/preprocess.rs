@@ -12,7 +12,6 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
 use lidarfleet_proto::sensors::PointLabel;
 
 #[derive(Debug, Args)]
@@ -32,27 +31,8 @@ pub struct PreprocessBenchArgs {
 }
 
 pub fn run(args: PreprocessBenchArgs) -> anyhow::Result<()> {
-    let path = match args.kitti {
-        Some(p) => p,
-        None => lidarfleet_formats::shared_data_dir()
-            .context("no shared data; pass --kitti")?
-            .join("kitti/000000.bin"),
-    };
-    let points = lidarfleet_formats::kitti::parse(
-        &std::fs::read(&path).with_context(|| path.display().to_string())?,
-    )?;
-    // KITTI: the Velodyne 1.73 m above the road; the car's own returns within 2.7 m (Patchwork++'s
-    // minimum range); 80 m crop.
     // The pipeline: crop + voxel grid + ground (no outlier pass).
-    let config = Cloud3dConfig {
-        z_m: 1.73,
-        body_radius_m: 2.7,
-        max_range_m: 80.0,
-        voxel_m: args.voxel_m,
-        min_neighbours: 0,
-        ..Cloud3dConfig::default()
-    };
-    let mut pipeline = Cloud3d::new(config)?;
+    let (path, points, mut pipeline) = super::kitti_frame(args.kitti, args.voxel_m)?;
     pipeline.process(points.iter().copied(), None);
     let mut times = Vec::with_capacity(args.runs);
     for _ in 0..args.runs {

@@ -65,6 +65,20 @@ fn mounted(designs: &[lidarfleet_preprocess::mirror::Design]) -> Vec<MirrorSurfa
         .collect()
 }
 
+/// The mirrors mounted exactly as designed, cut to their windows.
+fn exactly_as_designed(designs: &[lidarfleet_preprocess::mirror::Design]) -> Vec<MirrorSurface> {
+    designs
+        .iter()
+        .map(|d| MirrorSurface {
+            center_m: d.centre_m.into(),
+            normal: d.plane.normal.into(),
+            width_m: d.width_m,
+            height_m: d.height_m,
+            azimuth_deg: Some([d.config.azimuth_min_deg, d.config.azimuth_max_deg]),
+        })
+        .collect()
+}
+
 fn lidar(mirrors: Vec<MirrorSurface>) -> Lidar3dConfig {
     Lidar3dConfig {
         mount: Mount {
@@ -254,16 +268,7 @@ fn a_target_is_located_through_calibrated_mirrors_within_15_mm_and_9_mm() {
 fn the_floor_seen_through_the_mirrors_lies_flat_once_unfolded() {
     let designs = designs();
     // Mounted exactly as designed: unfolding with the design puts the floor at z = 0.
-    let exact: Vec<MirrorSurface> = designs
-        .iter()
-        .map(|d| MirrorSurface {
-            center_m: d.centre_m.into(),
-            normal: d.plane.normal.into(),
-            width_m: d.width_m,
-            height_m: d.height_m,
-            azimuth_deg: Some([d.config.azimuth_min_deg, d.config.azimuth_max_deg]),
-        })
-        .collect();
+    let exact = exactly_as_designed(&designs);
     let lidar = Lidar3dConfig {
         range_sigma_m: 0.0,
         ..lidar(exact)
@@ -298,16 +303,7 @@ fn the_3d_pipeline_puts_the_floor_seen_only_through_the_mirrors_on_the_ground() 
     use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
     use lidarfleet_proto::sensors::PointLabel;
     let designs = designs();
-    let exact: Vec<MirrorSurface> = designs
-        .iter()
-        .map(|d| MirrorSurface {
-            center_m: d.centre_m.into(),
-            normal: d.plane.normal.into(),
-            width_m: d.width_m,
-            height_m: d.height_m,
-            azimuth_deg: Some([d.config.azimuth_min_deg, d.config.azimuth_max_deg]),
-        })
-        .collect();
+    let exact = exactly_as_designed(&designs);
     let lidar = lidar(exact);
     let mut pipeline = Cloud3d::new(Cloud3dConfig {
         z_m: HEIGHT_M,
