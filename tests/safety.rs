@@ -15,6 +15,51 @@ use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_proto::{topics, RobotId};
 use lidarfleet_sim::world::{World, WorldConfig};
 
+/// What the bad-input tests play for a safety process: its robot's preprocess (labelled clouds
+/// in shared memory) and odometry, and a subscriber to its states.
+struct StandIn {
+    endpoint: String,
+    session: zenoh::Session,
+    metrics: Metrics,
+    robot: RobotId,
+    states: Subscriber<lidarfleet_proto::safety::SafetyState>,
+    node: iceoryx2::prelude::Node<lidarfleet_bus::shm::ShmService>,
+    clouds: lidarfleet_bus::shm::CloudPublisher,
+    odometry: lidarfleet_bus::Publisher<lidarfleet_proto::sensors::WheelOdometry>,
+}
+
+async fn stand_in(robot: &str, node_name: &str) -> StandIn {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
+        .await
+        .unwrap();
+    let metrics = Metrics::new("test", robot);
+    let robot = RobotId::new(robot).unwrap();
+    let states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+        .await
+        .unwrap();
+    let node = lidarfleet_bus::shm::open_node(node_name, &metrics).unwrap();
+    let clouds = lidarfleet_bus::shm::CloudPublisher::create(
+        &node,
+        &lidarfleet_proto::keys::labelled(&robot, "front"),
+    )
+    .unwrap();
+    let odometry =
+        lidarfleet_bus::Publisher::declare(&session, &topics::odometry(&robot), &metrics)
+            .await
+            .unwrap();
+    StandIn {
+        endpoint,
+        session,
+        metrics,
+        robot,
+        states,
+        node,
+        clouds,
+        odometry,
+    }
+}
+
 /// Point `i` of a push-broom floor line 1.1 m ahead (labelled ground), `z` high.
 fn floor_point(i: u16, z: f32) -> lidarfleet_proto::shm::ShmPoint {
     lidarfleet_proto::shm::ShmPoint {
@@ -264,28 +309,22 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::await_holding_lock)]
 async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume() {
-    use lidarfleet_bus::shm::{open_node, CloudPublisher};
-    use lidarfleet_bus::Publisher;
     use lidarfleet_proto::safety::SafetyDecision;
     use lidarfleet_proto::sensors::WheelOdometry;
-    use lidarfleet_proto::{keys, Frame, Header};
+    use lidarfleet_proto::{Frame, Header};
 
     let _serial = common::serial();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
-        .await
-        .unwrap();
-    let metrics = Metrics::new("test", "s8");
-    let robot = RobotId::new("s8").unwrap();
-    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
-        .await
-        .unwrap();
     // This test is the robot's preprocess (labelled clouds in shared memory) and its odometry.
-    let node = open_node("safety_bad_input_test", &metrics).unwrap();
-    let clouds = CloudPublisher::create(&node, &keys::labelled(&robot, "front")).unwrap();
-    let odometry = Publisher::declare(&session, &topics::odometry(&robot), &metrics)
-        .await
-        .unwrap();
+    let StandIn {
+        endpoint,
+        session: _session,
+        metrics: _,
+        robot: _,
+        mut states,
+        node: _node,
+        clouds,
+        odometry,
+    } = stand_in("s8", "safety_bad_input_test").await;
     tokio::spawn(async move {
         let mut seq = 0;
         loop {
@@ -413,28 +452,23 @@ async fn nan_and_empty_clouds_stop_the_robot_are_counted_and_good_clouds_resume(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::await_holding_lock)]
 async fn odometry_that_contradicts_the_localised_pose_stops_the_robot() {
-    use lidarfleet_bus::shm::{open_node, CloudPublisher};
     use lidarfleet_bus::Publisher;
     use lidarfleet_proto::localisation::{LocaliserStatus, PoseEstimate};
     use lidarfleet_proto::safety::SafetyDecision;
     use lidarfleet_proto::sensors::WheelOdometry;
-    use lidarfleet_proto::{keys, Frame, Header};
+    use lidarfleet_proto::{Frame, Header};
 
     let _serial = common::serial();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
-        .await
-        .unwrap();
-    let metrics = Metrics::new("test", "s9");
-    let robot = RobotId::new("s9").unwrap();
-    let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
-        .await
-        .unwrap();
-    let node = open_node("safety_pose_test", &metrics).unwrap();
-    let clouds = CloudPublisher::create(&node, &keys::labelled(&robot, "front")).unwrap();
-    let odometry = Publisher::declare(&session, &topics::odometry(&robot), &metrics)
-        .await
-        .unwrap();
+    let StandIn {
+        endpoint,
+        session,
+        metrics,
+        robot,
+        mut states,
+        node: _node,
+        clouds,
+        odometry,
+    } = stand_in("s9", "safety_pose_test").await;
     let poses = Publisher::declare(&session, &topics::pose(&robot), &metrics)
         .await
         .unwrap();
