@@ -8,7 +8,8 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::DistanceField;
-use lidarfleet_localise::icp::{align, IcpParams};
+use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::icp::align_multi_start;
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::Pose2;
 use rand::SeedableRng;
@@ -62,6 +63,17 @@ pub struct EvalLocaliseArgs {
     pub seed: u64,
     #[arg(long)]
     pub json: bool,
+    /// No initial pose: every scan is relocalised over the whole map (branch and bound).
+    #[arg(long)]
+    pub global: bool,
+    /// With `--global`: how many scans are relocalised together (the localised one and those
+    /// localised just before it, linked by the log's wheel odometry; 1: each scan alone).
+    #[arg(long, default_value_t = 5)]
+    pub window: usize,
+    /// With `--global`: a relocalisation at or above this confidence counts as claimed; the
+    /// figures say how many claimed poses were wrong.
+    #[arg(long, default_value_t = 0.5)]
+    pub confidence: f64,
     /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
     /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
     #[arg(long)]
@@ -74,27 +86,35 @@ pub struct EvalLocaliseArgs {
 /// No-return ranges in CARMEN logs are the sensor's maximum (81.83 m in the Intel lab log).
 const NO_RETURN_M: f64 = 80.0;
 
-fn read_scans(path: &Path) -> anyhow::Result<Vec<PosedScan>> {
+/// The log's laser scans with their reference poses, and the raw wheel odometry of each.
+fn read_scans(path: &Path) -> anyhow::Result<(Vec<PosedScan>, Vec<Pose2>)> {
     let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut scans = Vec::new();
+    let (mut scans, mut odometry) = (Vec::new(), Vec::new());
     let mut bad = 0;
     for record in carmen::read(std::io::BufReader::new(file)) {
         match record {
-            Ok(Record::Laser(l)) => scans.push(PosedScan {
-                stamp_s: l.timestamp_s,
-                pose: Pose2 {
-                    x_m: l.pose.x_m,
-                    y_m: l.pose.y_m,
-                    yaw_rad: l.pose.theta_rad,
-                },
-                beams: l
-                    .ranges_m
-                    .iter()
-                    .enumerate()
-                    .map(|(k, r)| (l.angle_min_rad + k as f64 * l.angle_increment_rad, *r))
-                    .filter(|(_, r)| *r < l.max_range_m.unwrap_or(NO_RETURN_M))
-                    .collect(),
-            }),
+            Ok(Record::Laser(l)) => {
+                odometry.push(Pose2 {
+                    x_m: l.odometry.x_m,
+                    y_m: l.odometry.y_m,
+                    yaw_rad: l.odometry.theta_rad,
+                });
+                scans.push(PosedScan {
+                    stamp_s: l.timestamp_s,
+                    pose: Pose2 {
+                        x_m: l.pose.x_m,
+                        y_m: l.pose.y_m,
+                        yaw_rad: l.pose.theta_rad,
+                    },
+                    beams: l
+                        .ranges_m
+                        .iter()
+                        .enumerate()
+                        .map(|(k, r)| (l.angle_min_rad + k as f64 * l.angle_increment_rad, *r))
+                        .filter(|(_, r)| *r < l.max_range_m.unwrap_or(NO_RETURN_M))
+                        .collect(),
+                });
+            }
             Ok(_) => {}
             Err(e) => {
                 bad += 1;
@@ -106,7 +126,7 @@ fn read_scans(path: &Path) -> anyhow::Result<Vec<PosedScan>> {
         eprintln!("{}: {bad} malformed lines skipped", path.display());
     }
     anyhow::ensure!(!scans.is_empty(), "{} holds no laser scans", path.display());
-    Ok(scans)
+    Ok((scans, odometry))
 }
 
 pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
@@ -114,7 +134,7 @@ pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
         args.resolution_m > 0.001 && args.resolution_m.is_finite(),
         "--resolution-m must be above 1 mm"
     );
-    let scans = read_scans(&args.log)?;
+    let (scans, _) = read_scans(&args.log)?;
     let map = build(
         &scans,
         &MapParams {
@@ -135,28 +155,6 @@ pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// ICP from the initial pose and from the initial pose turned by +-4 deg, keeping the
-/// alignment that fits the most points: a heading error of several degrees is what most often
-/// leaves a single ICP run in a wrong minimum.
-pub fn align_coarse_to_fine(
-    field: &DistanceField,
-    points: &[[f64; 2]],
-    initial: Pose2,
-) -> lidarfleet_localise::icp::Alignment {
-    let params = IcpParams::default();
-    [0.0f64, 4.0, -4.0]
-        .into_iter()
-        .map(|turn| {
-            let start = Pose2 {
-                yaw_rad: initial.yaw_rad + turn.to_radians(),
-                ..initial
-            };
-            align(field, points, start, &params)
-        })
-        .max_by(|a, b| a.score.total_cmp(&b.score))
-        .unwrap_or_else(|| align(field, points, initial, &params))
-}
-
 fn wrap(a: f64) -> f64 {
     (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
@@ -170,29 +168,37 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         args.noise_xy_m >= 0.0 && args.noise_deg >= 0.0,
         "noise must not be negative"
     );
-    let scans = read_scans(&args.log)?;
-    let (mapping, test): (Vec<PosedScan>, Vec<PosedScan>) = match args.split {
+    anyhow::ensure!(args.window >= 1, "--window must be at least 1");
+    let (scans, odometry) = read_scans(&args.log)?;
+    // Which scans make the map; the others are localised.
+    let in_map: Vec<bool> = match args.split {
         Split::Half => {
             let cut = (scans.len() as f64 * args.map_fraction) as usize;
-            (scans[..cut].to_vec(), scans[cut..].to_vec())
+            (0..scans.len()).map(|i| i < cut).collect()
         }
-        Split::Interleave => {
-            let (even, odd): (Vec<_>, Vec<_>) = scans
-                .iter()
-                .cloned()
-                .enumerate()
-                .partition(|(i, _)| i % 2 == 0);
-            (
-                even.into_iter().map(|(_, s)| s).collect(),
-                odd.into_iter().map(|(_, s)| s).collect(),
-            )
-        }
+        Split::Interleave => (0..scans.len()).map(|i| i % 2 == 0).collect(),
     };
+    let mapping: Vec<PosedScan> = scans
+        .iter()
+        .zip(&in_map)
+        .filter(|(_, m)| **m)
+        .map(|(s, _)| s.clone())
+        .collect();
+    let test: Vec<usize> = (0..scans.len()).filter(|&i| !in_map[i]).collect();
     let started = Instant::now();
     let map =
         build(&mapping, &MapParams::default()).context("no usable beams in the map's scans")?;
     let field = DistanceField::new(&map, 1.0);
+    let global = args
+        .global
+        .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
     let build_s = started.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        !(args.global && args.peer),
+        "--peer compares tracking from perturbed poses; it does not apply with --global"
+    );
+    let (mut claimed, mut confident_wrong, mut truth_not_first) = (0usize, 0usize, 0usize);
+    let mut window = ScanWindow::new(args.window);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
@@ -200,19 +206,22 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
     let mut problem_scans = Vec::new();
     let mut estimates: Vec<(f64, Pose2)> = Vec::new();
-    for scan in &test {
+    let robot_points = |scan: &PosedScan| -> Vec<[f64; 2]> {
+        scan.beams
+            .iter()
+            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
+            .map(|(a, r)| [r * a.cos(), r * a.sin()])
+            .collect()
+    };
+    for &index in &test {
+        let scan = &scans[index];
         let truth = scan.pose;
         let initial = Pose2 {
             x_m: truth.x_m + xy.sample(&mut rng),
             y_m: truth.y_m + xy.sample(&mut rng),
             yaw_rad: truth.yaw_rad + yaw.sample(&mut rng),
         };
-        let points: Vec<[f64; 2]> = scan
-            .beams
-            .iter()
-            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
-            .map(|(a, r)| [r * a.cos(), r * a.sin()])
-            .collect();
+        let points = robot_points(scan);
         if args.peer {
             problem_scans.push(serde_json::json!({
                 "points": points, "initial": [initial.x_m, initial.y_m, initial.yaw_rad],
@@ -220,13 +229,48 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             }));
         }
         let t0 = Instant::now();
-        let result = align_coarse_to_fine(&field, &points, initial);
+        let (result, confidence) = match &global {
+            Some(matcher) => {
+                // This scan and the localised ones just before it, linked by the log's odometry.
+                window.push(matcher, &field, odometry[index], points.clone());
+                let found = window.relocalise(matcher, &field);
+                let near = |a: &lidarfleet_localise::icp::Alignment| {
+                    (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 0.3
+                        && wrap(a.pose.yaw_rad - truth.yaw_rad).abs() < 5f64.to_radians()
+                };
+                if found.places.iter().skip(1).any(|p| near(&p.alignment)) {
+                    truth_not_first += 1;
+                }
+                match found.best() {
+                    Some(best) => (*best, found.confidence),
+                    // Nothing in the map fits: a failure, said as one.
+                    None => (
+                        lidarfleet_localise::icp::Alignment {
+                            pose: Pose2 {
+                                x_m: f64::INFINITY,
+                                y_m: f64::INFINITY,
+                                yaw_rad: 0.0,
+                            },
+                            score: 0.0,
+                            inliers: 0,
+                            iterations: 0,
+                            covariance: [f64::INFINITY; 9],
+                        },
+                        0.0,
+                    ),
+                }
+            }
+            None => (align_multi_start(&field, &points, initial), 1.0),
+        };
         times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         estimates.push((scan.stamp_s, result.pose));
         let e_m = (result.pose.x_m - truth.x_m).hypot(result.pose.y_m - truth.y_m);
         let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
-        if e_m > 0.3 || e_deg > 5.0 {
-            failures += 1;
+        let failed = e_m > 0.3 || e_deg > 5.0;
+        failures += usize::from(failed);
+        if confidence >= args.confidence {
+            claimed += 1;
+            confident_wrong += usize::from(failed);
         }
         errors_m.push(e_m);
         errors_deg.push(e_deg);
@@ -238,15 +282,18 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let (errors_m, errors_deg, times_ms) = (sorted(errors_m), sorted(errors_deg), sorted(times_ms));
     let q = |v: &[f64], p: f64| lidarfleet_monitor::percentile(v, p);
     let fail_rate = failures as f64 / test.len().max(1) as f64;
+    let start = if args.global {
+        "no initial pose (global relocalisation)".to_string()
+    } else {
+        format!("N(0, {} m) x N(0, {} deg)", args.noise_xy_m, args.noise_deg)
+    };
     println!(
-        "map: {} scans, {} x {} cells, {:.1} s; localised: {} scans from N(0, {} m) x N(0, {} deg)",
+        "map: {} scans, {} x {} cells, {:.1} s; localised: {} scans from {start}",
         mapping.len(),
         map.width,
         map.height,
         build_s,
         test.len(),
-        args.noise_xy_m,
-        args.noise_deg
     );
     println!("| | median | p95 |\n|---|---:|---:|");
     println!(
@@ -277,6 +324,19 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "fail_rate": fail_rate,
         "ms_per_scan_median": q(&times_ms, 0.5),
     });
+    if args.global {
+        let n = test.len().max(1) as f64;
+        println!(
+            "global: success {:.1} %; {claimed} claimed at confidence >= {}, {confident_wrong} of them wrong; {truth_not_first} found the true place but ranked another first",
+            (1.0 - fail_rate) * 100.0,
+            args.confidence
+        );
+        if let Some(object) = figures.as_object_mut() {
+            object.insert("success_rate".into(), (1.0 - fail_rate).into());
+            object.insert("claimed_rate".into(), (claimed as f64 / n).into());
+            object.insert("confident_wrong".into(), confident_wrong.into());
+        }
+    }
     // Kuemmerle et al.'s relations, where a `.relations` file sits beside the log: the mean
     // error of each relative pose between two localised scans.
     let relations_path = args.log.with_extension("relations");

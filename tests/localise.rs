@@ -83,16 +83,19 @@ fn a_map_built_from_the_log_reads_back_as_a_ros_map() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[allow(clippy::await_holding_lock)]
-async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
+/// Runs the simulated robot l1 through the office with preprocess and `localise <args>` for
+/// `seconds`; every published pose's status and its distance from the ground truth nearest in
+/// time.
+async fn office_run(
+    localise_args: &[&str],
+    seconds: u64,
+) -> Vec<(lidarfleet_proto::localisation::LocaliserStatus, f64)> {
     use std::time::{Duration, Instant};
 
     use common::{free_port, Process};
     use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
     use lidarfleet_proto::{topics, RobotId};
 
-    let _serial = common::serial();
     let dir = std::env::temp_dir().join(format!("lidarfleet-office-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let map = dir.join("office.yaml");
@@ -124,15 +127,13 @@ async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
     let _sim = node("sim", &["--no-lidar3d", "--no-camera"]);
     let _preprocess = node("preprocess", &[]);
     let map_arg = map.to_string_lossy().to_string();
-    // The route starts at (3.0, 6.0) heading along +x.
-    let _localise = node(
-        "localise",
-        &["--map", &map_arg, "--initial-pose", "3.0,6.0,0"],
-    );
+    let mut args = vec!["--map", map_arg.as_str()];
+    args.extend_from_slice(localise_args);
+    let _localise = node("localise", &args);
     let mut truths: Vec<(u64, f64, f64)> = Vec::new();
-    let mut errors: Vec<f64> = Vec::new();
+    let mut out = Vec::new();
     let started = Instant::now();
-    while started.elapsed() < Duration::from_secs(25) {
+    while started.elapsed() < Duration::from_secs(seconds) {
         tokio::select! {
             received = truth.recv() => {
                 let t = received.unwrap().message;
@@ -141,12 +142,22 @@ async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
             received = poses.recv() => {
                 let p = received.unwrap().message;
                 if let Some(&(_, x, y)) = truths.iter().min_by_key(|(s, _, _)| s.abs_diff(p.header.stamp_ns)) {
-                    errors.push((p.pose.x_m - x).hypot(p.pose.y_m - y));
+                    out.push((p.status, (p.pose.x_m - x).hypot(p.pose.y_m - y)));
                 }
             }
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
+    let _serial = common::serial();
+    // The route starts at (3.0, 6.0) heading along +x.
+    let run = office_run(&["--initial-pose", "3.0,6.0,0"], 25).await;
+    let errors: Vec<f64> = run.iter().map(|(_, e)| *e).collect();
     assert!(errors.len() > 200, "{} poses", errors.len());
     let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
     let worst = errors.iter().copied().fold(0.0, f64::max);
@@ -157,4 +168,40 @@ async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
     // Measured: RMSE 0.12 m, worst 0.32 m, mostly along the corridor where its walls say nothing
     // about the position along it (the goal is 5 cm; not met yet).
     assert!(rmse < 0.2 && worst < 0.5, "RMSE {rmse} m, worst {worst} m");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
+    let _serial = common::serial();
+    let run = office_run(&[], 30).await;
+    let first = run
+        .iter()
+        .position(|(s, _)| *s == LocaliserStatus::Tracking)
+        .unwrap_or_else(|| {
+            panic!(
+                "never relocalised: {:?}",
+                &run[run.len().saturating_sub(5)..]
+            )
+        });
+    assert!(
+        run[..first]
+            .iter()
+            .all(|(s, _)| *s == LocaliserStatus::Relocalising),
+        "before the first fix the status is Relocalising"
+    );
+    let after: Vec<f64> = run[first..].iter().map(|(_, e)| *e).collect();
+    let worst = after.iter().copied().fold(0.0, f64::max);
+    println!(
+        "relocalised after {first} scans; then {} poses, worst error {worst:.3} m",
+        after.len()
+    );
+    assert!(
+        after.len() > 100,
+        "{} poses after relocalising",
+        after.len()
+    );
+    assert!(worst < 0.5, "worst error after relocalising {worst} m");
 }

@@ -13,6 +13,44 @@ pub struct Pose2 {
     pub yaw_rad: f64,
 }
 
+impl Pose2 {
+    pub const IDENTITY: Self = Self {
+        x_m: 0.0,
+        y_m: 0.0,
+        yaw_rad: 0.0,
+    };
+
+    /// `other` (given in this pose's frame) in this pose's parent frame: `self * other`.
+    pub fn compose(&self, other: &Self) -> Self {
+        let (s, c) = self.yaw_rad.sin_cos();
+        Self {
+            x_m: self.x_m + c * other.x_m - s * other.y_m,
+            y_m: self.y_m + s * other.x_m + c * other.y_m,
+            yaw_rad: self.yaw_rad + other.yaw_rad,
+        }
+    }
+
+    pub fn inverse(&self) -> Self {
+        let (s, c) = self.yaw_rad.sin_cos();
+        Self {
+            x_m: -(c * self.x_m + s * self.y_m),
+            y_m: s * self.x_m - c * self.y_m,
+            yaw_rad: -self.yaw_rad,
+        }
+    }
+
+    /// `other` in this pose's frame: `self^-1 * other`.
+    pub fn between(&self, other: &Self) -> Self {
+        let (s, c) = self.yaw_rad.sin_cos();
+        let (dx, dy) = (other.x_m - self.x_m, other.y_m - self.y_m);
+        Self {
+            x_m: c * dx + s * dy,
+            y_m: -s * dx + c * dy,
+            yaw_rad: other.yaw_rad - self.yaw_rad,
+        }
+    }
+}
+
 /// What the localiser is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum LocaliserStatus {
@@ -24,6 +62,8 @@ pub enum LocaliserStatus {
     Relocalising,
     /// Matches have been poor for too long; the pose is not to be trusted.
     Lost,
+    /// The last scan had too few valid points to match: the pose is odometry's prediction.
+    Degraded,
 }
 
 /// The robot's pose in `frame` with its uncertainty.

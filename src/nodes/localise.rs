@@ -1,16 +1,23 @@
-//! `lidarfleet localise`: the robot's pose in a ROS map from its projected scans (issue 6, first
-//! version: tracking from a given initial pose; global relocalisation is still to come).
+//! `lidarfleet localise`: the robot's pose in a ROS map from its projected scans.
 //!
 //! Each projected scan (`lidar/<sensor>/projected`: the push-broom's obstacles on the floor
 //! plane, or a level LiDAR's returns) is matched to the map by point-to-line ICP on its distance
 //! field (`lidarfleet_localise`), from the pose predicted by wheel odometry since the last scan.
 //! A match is accepted when at least `--min-score` of the scan's points lie on the map's walls
 //! and it moves the pose no further from the prediction than `--max-jump-m` and
-//! `--max-turn-deg`; otherwise, and for scans with too few points, the prediction stands (the pose never jumps to
-//! one the score does not support) and `match_quality` says so; after `--lost-after` poor scans
-//! in a row the status is `Lost`. Published on `pose` at scan rate.
+//! `--max-turn-deg`; otherwise the prediction stands (the pose never jumps to one the score
+//! does not support) and `match_quality` says so. A scan with fewer than `--min-points` valid
+//! points is not matched: the status is `Degraded` and the pose is the prediction.
+//!
+//! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
+//! is `Relocalising`: the last `--relocalise-window` scans, linked by odometry, are searched for
+//! over the whole map (branch and bound, [`lidarfleet_localise::global`]); the first result
+//! with at least `--min-confidence` becomes the pose and tracking resumes. While relocalising,
+//! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
+//! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -18,6 +25,7 @@ use clap::Args;
 use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -48,29 +56,22 @@ pub struct LocaliseArgs {
     /// Scans with fewer points only predict.
     #[arg(long, default_value_t = 20)]
     pub min_points: usize,
-    /// Poor scans in a row before the status is `Lost`.
+    /// Poor scans in a row before the status is `Lost` (and relocalisation starts).
     #[arg(long, default_value_t = 40)]
     pub lost_after: u32,
+    /// Scans searched for together when relocalising.
+    #[arg(long, default_value_t = 4)]
+    pub relocalise_window: usize,
+    /// Least confidence of a relocalisation for tracking to resume from it.
+    #[arg(long, default_value_t = 0.6)]
+    pub min_confidence: f64,
 }
 
-fn compose(a: Pose2, b: Pose2) -> Pose2 {
-    let (s, c) = a.yaw_rad.sin_cos();
-    Pose2 {
-        x_m: a.x_m + c * b.x_m - s * b.y_m,
-        y_m: a.y_m + s * b.x_m + c * b.y_m,
-        yaw_rad: a.yaw_rad + b.yaw_rad,
-    }
-}
-
-/// `b` in `a`'s frame.
-fn between(a: Pose2, b: Pose2) -> Pose2 {
-    let (s, c) = a.yaw_rad.sin_cos();
-    let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
-    Pose2 {
-        x_m: c * dx + s * dy,
-        y_m: -s * dx + c * dy,
-        yaw_rad: b.yaw_rad - a.yaw_rad,
-    }
+/// What the localiser does with the next scan.
+#[derive(Debug, Clone, Copy)]
+enum Mode {
+    Tracking(Pose2),
+    Relocalising,
 }
 
 pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
@@ -82,19 +83,29 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     );
     let map = OccupancyMap::load(&args.map)
         .with_context(|| format!("loading the map {}", args.map.display()))?;
+    anyhow::ensure!(
+        args.min_confidence > 0.0 && args.min_confidence <= 1.0,
+        "--min-confidence must be in (0, 1], got {}",
+        args.min_confidence
+    );
+    anyhow::ensure!(
+        args.relocalise_window >= 1,
+        "--relocalise-window must be at least 1"
+    );
     let started = Instant::now();
-    let field = DistanceField::new(&map, 1.0);
+    let field = Arc::new(DistanceField::new(&map, 1.0));
+    let matcher = Arc::new(GlobalMatcher::new(&map, &field, GlobalParams::default()));
     tracing::info!(
-        "map {}: {} x {} cells at {} m, distance field in {:.0} ms",
+        "map {}: {} x {} cells at {} m, distance field and search pyramid in {:.0} ms",
         args.map.display(),
         map.width,
         map.height,
         map.resolution_m,
         started.elapsed().as_secs_f64() * 1e3
     );
-    let mut pose = match args.initial_pose.as_slice() {
-        [] => None,
-        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Some(Pose2 {
+    let mut mode = match args.initial_pose.as_slice() {
+        [] => Mode::Relocalising,
+        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Mode::Tracking(Pose2 {
             x_m: *x,
             y_m: *y,
             yaw_rad: yaw.to_radians(),
@@ -118,63 +129,111 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Scans whose match was not accepted (too few points or too low a score)",
         poor.clone(),
     );
+    let relocalised: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_relocalisations",
+        "Global relocalisations that resumed tracking",
+        relocalised.clone(),
+    );
+    let mut window = ScanWindow::new(args.relocalise_window);
     let (mut odom_now, mut odom_at_last_scan): (Option<Pose2>, Option<Pose2>) = (None, None);
     let (mut poor_in_a_row, mut seq) = (0u32, 0u64);
     loop {
-        tokio::select! {
+        let scan = tokio::select! {
             received = odometry.recv() => {
                 let o = received?.message;
                 odom_now = Some(Pose2 { x_m: o.x_m, y_m: o.y_m, yaw_rad: o.yaw_rad });
+                continue;
             }
-            received = scans.recv() => {
-                let scan = received?.message;
-                let Some(current) = pose else {
-                    // No initial pose and no global relocalisation yet: say so.
-                    seq += 1;
-                    out.put(&PoseEstimate {
-                        header: Header::new(robot.as_str(), "localise".to_string(), seq, scan.header.stamp_ns),
-                        frame: Frame::Map,
-                        pose: Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 },
-                        covariance: [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3],
-                        match_quality: 0.0,
-                        status: LocaliserStatus::Initialising,
-                    }).await?;
-                    continue;
-                };
-                // Predict by the odometry since the last scan.
-                let predicted = match (odom_at_last_scan, odom_now) {
-                    (Some(before), Some(now)) => compose(current, between(before, now)),
-                    _ => current,
-                };
-                odom_at_last_scan = odom_now;
-                let points: Vec<[f64; 2]> = scan
-                    .points
-                    .iter()
-                    .filter(|p| p.x_m.is_finite() && p.y_m.is_finite())
-                    .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
-                    .collect();
-                let t0 = Instant::now();
-                let (estimate, quality, covariance) = if points.len() >= args.min_points {
-                    let a = crate::localise_cli::align_coarse_to_fine(&field, &points, predicted);
+            received = scans.recv() => received?.message,
+        };
+        let points: Vec<[f64; 2]> = scan
+            .points
+            .iter()
+            .filter(|p| p.x_m.is_finite() && p.y_m.is_finite())
+            .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
+            .collect();
+        let odometry_step = match (odom_at_last_scan, odom_now) {
+            (Some(before), Some(now)) => before.between(&now),
+            _ => Pose2::IDENTITY,
+        };
+        odom_at_last_scan = odom_now;
+        let t0 = Instant::now();
+        let (estimate, quality, covariance, status) = match mode {
+            Mode::Relocalising => {
+                if points.len() < args.min_points {
+                    poor.inc();
+                    (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising)
+                } else {
+                    // Without odometry the scans cannot be linked: each is searched for alone.
+                    if odom_now.is_none() {
+                        window.clear();
+                    }
+                    let (m, f) = (matcher.clone(), field.clone());
+                    let at = odom_now.unwrap_or(Pose2::IDENTITY);
+                    let (back, found) = tokio::task::spawn_blocking(move || {
+                        window.push(&m, &f, at, points);
+                        let found = window.relocalise(&m, &f);
+                        (window, found)
+                    })
+                    .await?;
+                    window = back;
+                    ctx.metrics.observe_stage("relocalise", t0);
+                    match found.best() {
+                        Some(best) if found.confidence >= args.min_confidence => {
+                            relocalised.inc();
+                            window.clear();
+                            poor_in_a_row = 0;
+                            mode = Mode::Tracking(best.pose);
+                            tracing::info!(
+                                "relocalised at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}",
+                                best.pose.x_m,
+                                best.pose.y_m,
+                                best.pose.yaw_rad.to_degrees(),
+                                found.confidence
+                            );
+                            (
+                                best.pose,
+                                best.score,
+                                best.covariance,
+                                LocaliserStatus::Tracking,
+                            )
+                        }
+                        Some(best) => (
+                            best.pose,
+                            found.confidence,
+                            UNKNOWN,
+                            LocaliserStatus::Relocalising,
+                        ),
+                        None => (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising),
+                    }
+                }
+            }
+            Mode::Tracking(current) => {
+                let predicted = current.compose(&odometry_step);
+                let (estimate, quality, covariance, status) = if points.len() < args.min_points {
+                    (predicted, 0.0, PREDICTED, LocaliserStatus::Degraded)
+                } else {
+                    let f = field.clone();
+                    let a = tokio::task::spawn_blocking(move || {
+                        lidarfleet_localise::icp::align_multi_start(&f, &points, predicted)
+                    })
+                    .await?;
                     ctx.metrics.observe_stage("localise", t0);
                     // Tracking: a match that lands far from the prediction is a wrong minimum
                     // (an obstacle the map does not have, a corridor that looks alike along its
                     // length), not a correction odometry could need between two scans.
                     let jump = (a.pose.x_m - predicted.x_m).hypot(a.pose.y_m - predicted.y_m);
-                    let turn = (a.pose.yaw_rad - predicted.yaw_rad + std::f64::consts::PI)
-                        .rem_euclid(std::f64::consts::TAU)
-                        - std::f64::consts::PI;
+                    let turn = wrap(a.pose.yaw_rad - predicted.yaw_rad);
                     if a.score >= args.min_score
                         && jump <= args.max_jump_m
                         && turn.abs() <= args.max_turn_deg.to_radians()
                         && a.covariance.iter().all(|v| v.is_finite())
                     {
-                        (a.pose, a.score, a.covariance)
+                        (a.pose, a.score, a.covariance, LocaliserStatus::Tracking)
                     } else {
-                        (predicted, a.score, [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01])
+                        (predicted, a.score, PREDICTED, LocaliserStatus::Tracking)
                     }
-                } else {
-                    (predicted, 0.0, [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01])
                 };
                 if quality < args.min_score {
                     poor.inc();
@@ -182,20 +241,43 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 } else {
                     poor_in_a_row = 0;
                 }
-                pose = Some(estimate);
-                seq += 1;
-                out.put(&PoseEstimate {
-                    header: Header::new(robot.as_str(), "localise".to_string(), seq, scan.header.stamp_ns),
-                    frame: Frame::Map,
-                    pose: Pose2 {
-                        yaw_rad: (estimate.yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
-                        ..estimate
-                    },
-                    covariance,
-                    match_quality: quality.clamp(0.0, 1.0) as f32,
-                    status: if poor_in_a_row >= args.lost_after { LocaliserStatus::Lost } else { LocaliserStatus::Tracking },
-                }).await?;
+                if poor_in_a_row >= args.lost_after {
+                    tracing::warn!("{poor_in_a_row} poor scans in a row: lost, relocalising");
+                    mode = Mode::Relocalising;
+                    poor_in_a_row = 0;
+                    (estimate, quality, covariance, LocaliserStatus::Lost)
+                } else {
+                    mode = Mode::Tracking(estimate);
+                    (estimate, quality, covariance, status)
+                }
             }
-        }
+        };
+        seq += 1;
+        out.put(&PoseEstimate {
+            header: Header::new(
+                robot.as_str(),
+                "localise".to_string(),
+                seq,
+                scan.header.stamp_ns,
+            ),
+            frame: Frame::Map,
+            pose: Pose2 {
+                yaw_rad: wrap(estimate.yaw_rad),
+                ..estimate
+            },
+            covariance,
+            match_quality: quality.clamp(0.0, 1.0) as f32,
+            status,
+        })
+        .await?;
     }
+}
+
+/// The covariance published with a pose the localiser does not know.
+const UNKNOWN: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];
+/// The covariance published with odometry's prediction when no match was accepted.
+const PREDICTED: [f64; 9] = [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01];
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }

@@ -61,6 +61,15 @@ impl DistanceField {
         Some((d, [gx, gy]))
     }
 
+    /// The distance at cell (column, row)'s centre.
+    pub fn at_cell(&self, column: usize, row: usize) -> f64 {
+        f64::from(self.distance_m[row * self.width + column])
+    }
+
+    pub fn resolution_m(&self) -> f64 {
+        self.resolution_m
+    }
+
     pub fn cap_m(&self) -> f64 {
         f64::from(self.cap_m)
     }

@@ -136,8 +136,26 @@ pub fn align(
     }
 }
 
+/// ICP from `initial` and from `initial` turned by +-4 deg, keeping the alignment that fits
+/// the most points: a heading error of several degrees is what most often leaves a single ICP
+/// run in a wrong minimum.
+pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Pose2) -> Alignment {
+    let params = IcpParams::default();
+    [0.0f64, 4.0, -4.0]
+        .into_iter()
+        .map(|turn| {
+            let start = Pose2 {
+                yaw_rad: initial.yaw_rad + turn.to_radians(),
+                ..initial
+            };
+            align(field, points, start, &params)
+        })
+        .max_by(|a, b| a.score.total_cmp(&b.score))
+        .unwrap_or_else(|| align(field, points, initial, &params))
+}
+
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
     use rand::{Rng, SeedableRng};
 
@@ -160,7 +178,7 @@ mod tests {
     }
 
     /// A 360-beam scan from `pose` by marching rays through the map, with range noise.
-    fn scan(map: &OccupancyMap, pose: Pose2, sigma: f64, seed: u64) -> Vec<[f64; 2]> {
+    pub(crate) fn scan(map: &OccupancyMap, pose: Pose2, sigma: f64, seed: u64) -> Vec<[f64; 2]> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut out = Vec::new();
         for k in 0..360 {

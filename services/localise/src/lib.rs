@@ -1,4 +1,5 @@
-//! lidarfleet localisation core (issue 6, in progress): matching a scan to a ROS map.
+//! lidarfleet localisation core: matching a scan to a ROS map, near a predicted pose or
+//! anywhere in it.
 //!
 //! - [`field::DistanceField`]: everything the matcher needs from the map, computed once: the
 //!   distance from every cell to the nearest occupied cell, read with bilinear interpolation,
@@ -8,6 +9,14 @@
 //!   correspondences are searched; Gauss-Newton over (x, y, yaw) with a Huber kernel, points
 //!   further than `max_distance_m` from any wall trimmed as outliers.
 
+//! - [`global::GlobalMatcher`]: the pose with no prior, by branch-and-bound correlative
+//!   matching over a max-pooled pyramid of the map, refined by ICP, with a confidence that
+//!   falls where another place fits the scan nearly as well.
+//! - [`landmark::find_corner`]: map-free odometry from where two walls meet the floor.
+//! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
+
 pub mod field;
+pub mod global;
 pub mod icp;
+pub mod landmark;
 pub mod mapping;

@@ -1,0 +1,753 @@
+//! Global relocalisation: the robot's pose over the whole map with no prior, by branch-and-bound
+//! correlative matching (Hess et al., "Real-time loop closure in 2D LIDAR SLAM", 2016), then
+//! refined by ICP, with a confidence that is low wherever the map has another place the scan
+//! fits nearly as well.
+//!
+//! The map becomes a match grid: each cell scores `exp(-d^2 / 2 sigma^2)` for its distance `d`
+//! to the nearest wall, pooled (max) to the search resolution. Level `h` of the pyramid holds,
+//! at every cell, the best level-0 value over the `2^h x 2^h` window that starts there, so the
+//! sum over a scan's points at level `h` bounds every translation in that window from above.
+//! For each heading, windows are scored coarsest first and split best-first; a window is
+//! dropped as soon as its bound cannot beat the candidates already found. Only windows holding
+//! a free cell are searched: the robot stands in free space.
+//!
+//! Instead of the single best pose the search keeps the best few that are *distinct* (further
+//! apart than `distinct_m` or `distinct_deg`); each is refined by ICP and ranked by the scan's
+//! likelihood there, counting both how near each point lies to a wall and whether its beam
+//! would have had to pass through one. The confidence is the best place's share of the
+//! (tempered) likelihood among them: a long corridor, or a room that looks the same turned
+//! round, yields several nearly equal places and so a low confidence.
+
+use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
+use lidarfleet_proto::localisation::Pose2;
+
+use crate::field::DistanceField;
+use crate::icp::{align, align_multi_start, Alignment, IcpParams};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct GlobalParams {
+    /// Cell size of the search grid (map cells are pooled up to it).
+    pub resolution_m: f64,
+    /// Width of the match kernel.
+    pub sigma_m: f64,
+    /// Heading step of the search.
+    pub angular_step_deg: f64,
+    /// Pyramid levels: the coarsest window is `2^(levels - 1)` search cells wide.
+    pub levels: usize,
+    /// Scan points used by the search (evenly thinned); ICP uses them all.
+    pub max_points: usize,
+    pub max_range_m: f64,
+    /// Candidates closer than both of these are the same place.
+    pub distinct_m: f64,
+    pub distinct_deg: f64,
+    /// Distinct places kept for refinement.
+    pub candidates: usize,
+    /// Least mean match value (0..1) a candidate must reach to be kept.
+    pub min_match: f64,
+    /// Scan points are not independent (a wall is seen by many beams, the map misses what
+    /// moved): their joint log-likelihood is multiplied by this before places are compared.
+    pub tempering: f64,
+}
+
+impl Default for GlobalParams {
+    fn default() -> Self {
+        Self {
+            resolution_m: 0.1,
+            sigma_m: 0.1,
+            angular_step_deg: 1.0,
+            levels: 7,
+            max_points: 160,
+            max_range_m: 20.0,
+            distinct_m: 1.0,
+            distinct_deg: 30.0,
+            candidates: 6,
+            min_match: 0.2,
+            tempering: 0.1,
+        }
+    }
+}
+
+/// What a relocalisation found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Relocalisation {
+    /// The distinct places found, refined by ICP, most likely first.
+    pub places: Vec<Place>,
+    /// In [0, 1]: the best place's posterior among the places found, times its ICP score.
+    pub confidence: f64,
+    /// Windows and leaves scored by the search: its cost.
+    pub evaluated: usize,
+}
+
+/// One place the scan fits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Place {
+    /// The refined pose, its ICP score (inlier fraction) and covariance.
+    pub alignment: Alignment,
+    /// Of the scan at that pose ([`log_likelihood`]).
+    pub log_likelihood: f64,
+    /// Among the places found, from the tempered likelihoods.
+    pub posterior: f64,
+}
+
+impl Relocalisation {
+    /// The most likely place; `None` if nothing reached `min_match`.
+    pub fn best(&self) -> Option<&Alignment> {
+        self.places.first().map(|p| &p.alignment)
+    }
+
+    /// The most likely place other than the best.
+    pub fn runner_up(&self) -> Option<&Alignment> {
+        self.places.get(1).map(|p| &p.alignment)
+    }
+}
+
+/// The match-grid pyramid of one map, built once.
+#[derive(Debug, Clone)]
+pub struct GlobalMatcher {
+    params: GlobalParams,
+    width: i32,
+    height: i32,
+    /// Windows may start up to `pad` cells before the map's low edges.
+    pad: i32,
+    origin: [f64; 2],
+    /// Per level, `(width + pad) x (height + pad)` match values, 0..255.
+    levels: Vec<Vec<u8>>,
+    /// Per level, whether the window holds a free cell.
+    free: Vec<Vec<bool>>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    heading: usize,
+    i: i32,
+    j: i32,
+    score: u32,
+}
+
+impl GlobalMatcher {
+    /// # Panics
+    /// If `params` asks for no levels or a non-positive resolution.
+    pub fn new(map: &OccupancyMap, field: &DistanceField, params: GlobalParams) -> Self {
+        assert!(
+            params.levels >= 1 && params.levels <= 12,
+            "levels in 1..=12"
+        );
+        assert!(params.resolution_m > 0.0 && params.sigma_m > 0.0);
+        let pool = (params.resolution_m / map.resolution_m).round().max(1.0) as usize;
+        let resolution = pool as f64 * map.resolution_m;
+        let (width, height) = (map.width.div_ceil(pool), map.height.div_ceil(pool));
+        let pad = (1i32 << (params.levels - 1)) - 1;
+        let (stride, rows) = (width + pad as usize, height + pad as usize);
+        let mut match0 = vec![0u8; stride * rows];
+        let mut free0 = vec![false; stride * rows];
+        let inverse = -0.5 / (params.sigma_m * params.sigma_m);
+        for row in 0..map.height {
+            for column in 0..map.width {
+                let d = field.at_cell(column, row);
+                let value = (255.0 * (d * d * inverse).exp()).round() as u8;
+                let k = (row / pool + pad as usize) * stride + column / pool + pad as usize;
+                match0[k] = match0[k].max(value);
+                free0[k] |= map.get(column, row) == Cell::Free;
+            }
+        }
+        let mut levels = vec![match0];
+        let mut free = vec![free0];
+        for h in 1..params.levels {
+            let half = 1usize << (h - 1);
+            let (below, below_free) = (&levels[h - 1], &free[h - 1]);
+            let mut level = vec![0u8; stride * rows];
+            let mut level_free = vec![false; stride * rows];
+            for y in 0..rows {
+                for x in 0..stride {
+                    let mut best = 0u8;
+                    let mut any = false;
+                    for (dx, dy) in [(0, 0), (half, 0), (0, half), (half, half)] {
+                        if x + dx < stride && y + dy < rows {
+                            let k = (y + dy) * stride + x + dx;
+                            best = best.max(below[k]);
+                            any |= below_free[k];
+                        }
+                    }
+                    level[y * stride + x] = best;
+                    level_free[y * stride + x] = any;
+                }
+            }
+            levels.push(level);
+            free.push(level_free);
+        }
+        Self {
+            params: GlobalParams {
+                resolution_m: resolution,
+                ..params
+            },
+            width: width as i32,
+            height: height as i32,
+            pad,
+            origin: [map.origin_x_m, map.origin_y_m],
+            levels,
+            free,
+        }
+    }
+
+    pub fn params(&self) -> &GlobalParams {
+        &self.params
+    }
+
+    fn index(&self, i: i32, j: i32) -> Option<usize> {
+        (i >= -self.pad && i < self.width && j >= -self.pad && j < self.height).then(|| {
+            (j + self.pad) as usize * (self.width + self.pad) as usize + (i + self.pad) as usize
+        })
+    }
+
+    fn score(&self, level: usize, offsets: &[(i32, i32)], i: i32, j: i32) -> u32 {
+        let grid = &self.levels[level];
+        offsets
+            .iter()
+            .filter_map(|&(di, dj)| self.index(i + di, j + dj))
+            .map(|k| u32::from(grid[k]))
+            .sum()
+    }
+
+    fn is_free(&self, level: usize, i: i32, j: i32) -> bool {
+        self.index(i, j).is_some_and(|k| self.free[level][k])
+    }
+
+    fn pose_of(&self, c: &Candidate, headings: usize) -> Pose2 {
+        let r = self.params.resolution_m;
+        Pose2 {
+            x_m: self.origin[0] + (f64::from(c.i) + 0.5) * r,
+            y_m: self.origin[1] + (f64::from(c.j) + 0.5) * r,
+            yaw_rad: wrap(c.heading as f64 * std::f64::consts::TAU / headings as f64),
+        }
+    }
+
+    /// Searches the whole map for `points` (the scan in the robot frame).
+    pub fn relocalise(&self, field: &DistanceField, points: &[[f64; 2]]) -> Relocalisation {
+        let p = &self.params;
+        let usable: Vec<[f64; 2]> = points
+            .iter()
+            .filter(|q| q[0].is_finite() && q[1].is_finite() && q[0].hypot(q[1]) <= p.max_range_m)
+            .copied()
+            .collect();
+        let stride = usable.len().div_ceil(p.max_points.max(1)).max(1);
+        let thinned: Vec<[f64; 2]> = usable.iter().step_by(stride).copied().collect();
+        let headings = (360.0 / p.angular_step_deg).round().max(1.0) as usize;
+        let offsets: Vec<Vec<(i32, i32)>> = (0..headings)
+            .map(|h| {
+                let (s, c) = (h as f64 * std::f64::consts::TAU / headings as f64).sin_cos();
+                thinned
+                    .iter()
+                    .map(|q| {
+                        (
+                            ((c * q[0] - s * q[1]) / p.resolution_m).round() as i32,
+                            ((s * q[0] + c * q[1]) / p.resolution_m).round() as i32,
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        let top = self.levels.len() - 1;
+        let step = 1i32 << top;
+        let mut roots = Vec::new();
+        for (heading, offsets) in offsets.iter().enumerate() {
+            for j in (0..self.height).step_by(step as usize) {
+                for i in (0..self.width).step_by(step as usize) {
+                    if self.is_free(top, i, j) {
+                        roots.push(Candidate {
+                            heading,
+                            i,
+                            j,
+                            score: self.score(top, offsets, i, j),
+                        });
+                    }
+                }
+            }
+        }
+        let mut search = Search {
+            matcher: self,
+            offsets: &offsets,
+            headings,
+            floor: (p.min_match * 255.0 * thinned.len() as f64) as u32,
+            kept: Vec::new(),
+            evaluated: roots.len(),
+        };
+        roots.sort_unstable_by_key(|c| std::cmp::Reverse(c.score));
+        search.branch(top, &roots);
+        let evaluated = search.evaluated;
+        let kept: Vec<Pose2> = search
+            .kept
+            .iter()
+            .map(|c| self.pose_of(c, headings))
+            .collect();
+        self.refine(field, points, &kept, evaluated)
+    }
+
+    /// ICP from each kept candidate; the distinct places it reaches, most likely first.
+    fn refine(
+        &self,
+        field: &DistanceField,
+        points: &[[f64; 2]],
+        kept: &[Pose2],
+        evaluated: usize,
+    ) -> Relocalisation {
+        let icp = IcpParams::default();
+        let mut refined: Vec<(Alignment, f64)> = kept
+            .iter()
+            .map(|start| {
+                let a = align(field, points, *start, &icp);
+                (a, log_likelihood(field, points, a.pose))
+            })
+            .collect();
+        refined.sort_by(|a, b| b.1.total_cmp(&a.1));
+        // One entry per place: ICP may bring two candidates to the same pose.
+        let mut places: Vec<(Alignment, f64)> = Vec::new();
+        for (a, l) in refined {
+            if places.iter().all(|(p, _)| self.distinct(&p.pose, &a.pose)) {
+                places.push((a, l));
+            }
+        }
+        rank(places, self.params.tempering, evaluated)
+    }
+
+    fn distinct(&self, a: &Pose2, b: &Pose2) -> bool {
+        (a.x_m - b.x_m).hypot(a.y_m - b.y_m) > self.params.distinct_m
+            || wrap(a.yaw_rad - b.yaw_rad).abs() > self.params.distinct_deg.to_radians()
+    }
+}
+
+/// The last few scans and the places each fits, for relocalising from several scans at once:
+/// one scan of a room or corridor often fits several places, a few metres of driving rarely do.
+/// Scans are not joined into one (odometry between them errs by degrees); instead every place
+/// found for any of them is carried to the latest scan by odometry, refined there by ICP, and
+/// scored by walking it back through the window, refining at each scan, summing the scans'
+/// tempered log-likelihoods.
+#[derive(Debug, Clone)]
+pub struct ScanWindow {
+    capacity: usize,
+    scans: std::collections::VecDeque<WindowScan>,
+}
+
+#[derive(Debug, Clone)]
+struct WindowScan {
+    odometry: Pose2,
+    points: Vec<[f64; 2]>,
+    places: Vec<Pose2>,
+}
+
+impl ScanWindow {
+    /// Holds up to `capacity` scans (at least 1).
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity: capacity.max(1),
+            scans: std::collections::VecDeque::new(),
+        }
+    }
+
+    /// Adds a scan taken at `odometry` (any consistent odometry frame), searching the map for
+    /// it.
+    pub fn push(
+        &mut self,
+        matcher: &GlobalMatcher,
+        field: &DistanceField,
+        odometry: Pose2,
+        points: Vec<[f64; 2]>,
+    ) {
+        let found = matcher.relocalise(field, &points);
+        if self.scans.len() == self.capacity {
+            self.scans.pop_front();
+        }
+        self.scans.push_back(WindowScan {
+            odometry,
+            points,
+            places: found.places.iter().map(|p| p.alignment.pose).collect(),
+        });
+    }
+
+    pub fn clear(&mut self) {
+        self.scans.clear();
+    }
+
+    pub fn len(&self) -> usize {
+        self.scans.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scans.is_empty()
+    }
+
+    /// The latest scan's places over the whole window; each place's `log_likelihood` is the
+    /// window's sum.
+    pub fn relocalise(&self, matcher: &GlobalMatcher, field: &DistanceField) -> Relocalisation {
+        let Some(latest) = self.scans.back() else {
+            return Relocalisation {
+                places: Vec::new(),
+                confidence: 0.0,
+                evaluated: 0,
+            };
+        };
+        let tempering = matcher.params.tempering;
+        let mut refined: Vec<(Alignment, f64)> = Vec::new();
+        for scan in &self.scans {
+            let carried = scan.odometry.between(&latest.odometry);
+            for place in &scan.places {
+                let a = align_multi_start(field, &latest.points, place.compose(&carried));
+                if refined
+                    .iter()
+                    .all(|(r, _)| matcher.distinct(&r.pose, &a.pose))
+                {
+                    let own = log_likelihood(field, &latest.points, a.pose);
+                    refined.push((a, own));
+                }
+            }
+        }
+        let places = refined
+            .into_iter()
+            .map(|(a, own)| {
+                let mut total = own;
+                let mut pose = a.pose;
+                for pair in (0..self.scans.len() - 1).rev() {
+                    let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
+                    let back = later.odometry.between(&earlier.odometry);
+                    let b = align_multi_start(field, &earlier.points, pose.compose(&back));
+                    total += log_likelihood(field, &earlier.points, b.pose);
+                    pose = b.pose;
+                }
+                (a, total)
+            })
+            .collect();
+        rank(places, tempering, 0)
+    }
+}
+
+/// Places ranked by log-likelihood, with posteriors from the tempered likelihoods and the
+/// confidence they give.
+fn rank(mut places: Vec<(Alignment, f64)>, tempering: f64, evaluated: usize) -> Relocalisation {
+    places.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let top = places.first().map_or(0.0, |(_, l)| *l);
+    let weights: Vec<f64> = places
+        .iter()
+        .map(|(_, l)| (tempering * (l - top)).exp())
+        .collect();
+    let total: f64 = weights.iter().sum();
+    let places: Vec<Place> = places
+        .into_iter()
+        .zip(weights)
+        .map(|((alignment, log_likelihood), w)| Place {
+            alignment,
+            log_likelihood,
+            posterior: w / total,
+        })
+        .collect();
+    let confidence = places
+        .first()
+        .map_or(0.0, |p| p.posterior * p.alignment.score);
+    Relocalisation {
+        places,
+        confidence,
+        evaluated,
+    }
+}
+
+/// The state of one branch-and-bound search.
+struct Search<'a> {
+    matcher: &'a GlobalMatcher,
+    offsets: &'a [Vec<(i32, i32)>],
+    headings: usize,
+    /// Scores at or under this cannot be kept.
+    floor: u32,
+    /// The best distinct leaves so far, best first.
+    kept: Vec<Candidate>,
+    evaluated: usize,
+}
+
+impl Search<'_> {
+    /// What a window must beat: the worst kept leaf once the list is full.
+    fn bar(&self) -> u32 {
+        if self.kept.len() >= self.matcher.params.candidates {
+            self.kept.last().map_or(self.floor, |c| c.score)
+        } else {
+            self.floor
+        }
+    }
+
+    fn branch(&mut self, level: usize, candidates: &[Candidate]) {
+        for c in candidates {
+            if c.score <= self.bar() {
+                break; // sorted: nothing after this can do better
+            }
+            if level == 0 {
+                self.keep(*c);
+                continue;
+            }
+            let half = 1i32 << (level - 1);
+            let m = self.matcher;
+            let mut children: Vec<Candidate> = [(0, 0), (half, 0), (0, half), (half, half)]
+                .into_iter()
+                .map(|(di, dj)| (c.i + di, c.j + dj))
+                .filter(|&(i, j)| i < m.width && j < m.height && m.is_free(level - 1, i, j))
+                .map(|(i, j)| Candidate {
+                    heading: c.heading,
+                    i,
+                    j,
+                    score: m.score(level - 1, &self.offsets[c.heading], i, j),
+                })
+                .collect();
+            self.evaluated += children.len();
+            children.sort_unstable_by_key(|c| std::cmp::Reverse(c.score));
+            self.branch(level - 1, &children);
+        }
+    }
+
+    /// Adds a leaf: it replaces the kept candidates of the same place if it beats them all, and
+    /// is dropped if one of them beats it.
+    fn keep(&mut self, leaf: Candidate) {
+        let m = self.matcher;
+        let pose = m.pose_of(&leaf, self.headings);
+        let same: Vec<usize> = (0..self.kept.len())
+            .filter(|&k| !m.distinct(&m.pose_of(&self.kept[k], self.headings), &pose))
+            .collect();
+        if same.iter().any(|&k| self.kept[k].score >= leaf.score) {
+            return;
+        }
+        for k in same.into_iter().rev() {
+            self.kept.remove(k);
+        }
+        let at = self.kept.partition_point(|c| c.score >= leaf.score);
+        self.kept.insert(at, leaf);
+        self.kept.truncate(m.params.candidates);
+    }
+}
+
+/// The scan's log-likelihood at `pose`: each point's distance to the nearest wall under a
+/// mixture of a 5 cm Gaussian (a hit) and a uniform outlier over the field's range, and each
+/// beam that would have had to pass through a wall before its return counted as an outlier.
+pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -> f64 {
+    const SIGMA_M: f64 = 0.05;
+    const HIT: f64 = 0.9;
+    let peak = HIT / (SIGMA_M * (std::f64::consts::TAU).sqrt());
+    let outlier = (1.0 - HIT) / field.cap_m();
+    let (s, c) = pose.yaw_rad.sin_cos();
+    let step = 0.5 * field.resolution_m();
+    let mut total = 0.0;
+    for p in points {
+        let (x, y) = (
+            pose.x_m + c * p[0] - s * p[1],
+            pose.y_m + s * p[0] + c * p[1],
+        );
+        let d = field.sample(x, y).map_or(field.cap_m(), |(d, _)| d);
+        let fits = peak * (-0.5 * (d / SIGMA_M).powi(2)).exp() + outlier;
+        // Free space: the beam crossed everything before its last 3 cells (half-cell steps).
+        let range = p[0].hypot(p[1]);
+        let (ux, uy) = ((x - pose.x_m) / range, (y - pose.y_m) / range);
+        let mut t = step;
+        let mut blocked = false;
+        while t < range - 6.0 * step && !blocked {
+            blocked = field
+                .sample(pose.x_m + ux * t, pose.y_m + uy * t)
+                .is_some_and(|(d, _)| d < 0.25 * step);
+            t += step;
+        }
+        total += if blocked { outlier.ln() } else { fits.ln() };
+    }
+    total
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
+#[cfg(test)]
+mod tests {
+    use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
+
+    use super::*;
+    use crate::icp::tests::scan;
+
+    fn map_with(width_m: f64, height_m: f64, walls: &[(f64, f64, f64, f64)]) -> OccupancyMap {
+        let r = 0.05;
+        let mut map = OccupancyMap::new_free(
+            (width_m / r).round() as usize,
+            (height_m / r).round() as usize,
+            r,
+            0.0,
+            0.0,
+        );
+        for &(x0, y0, x1, y1) in walls {
+            map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
+        }
+        map
+    }
+
+    fn boundary(w: f64, h: f64) -> Vec<(f64, f64, f64, f64)> {
+        vec![
+            (0.0, 0.0, w, 0.1),
+            (0.0, h - 0.1, w, h),
+            (0.0, 0.0, 0.1, h),
+            (w - 0.1, 0.0, w, h),
+        ]
+    }
+
+    /// An office: rooms off a corridor, a pillar, doors at different places.
+    fn office() -> OccupancyMap {
+        let mut walls = boundary(24.0, 16.0);
+        walls.extend([
+            (0.0, 7.0, 5.0, 7.1),
+            (6.2, 7.0, 14.0, 7.1),
+            (15.0, 7.0, 24.0, 7.1),
+            (0.0, 9.0, 9.0, 9.1),
+            (10.5, 9.0, 24.0, 9.1),
+            (8.0, 0.0, 8.1, 7.0),
+            (16.0, 0.0, 16.1, 4.0),
+            (16.0, 5.2, 16.1, 7.0),
+            (12.0, 9.0, 12.1, 16.0),
+            (3.0, 2.5, 3.6, 3.1),
+            (19.0, 12.0, 21.0, 12.4),
+            (5.0, 12.0, 5.1, 14.5),
+        ]);
+        map_with(24.0, 16.0, &walls)
+    }
+
+    fn relocalise(map: &OccupancyMap, truth: Pose2) -> (Relocalisation, f64, f64) {
+        let field = DistanceField::new(map, 1.0);
+        let matcher = GlobalMatcher::new(map, &field, GlobalParams::default());
+        let points = scan(map, truth, 0.01, 7);
+        let found = matcher.relocalise(&field, &points);
+        let best = found.best().expect("a place").pose;
+        let e_m = (best.x_m - truth.x_m).hypot(best.y_m - truth.y_m);
+        let e_deg = wrap(best.yaw_rad - truth.yaw_rad).abs().to_degrees();
+        (found, e_m, e_deg)
+    }
+
+    #[test]
+    fn a_scan_is_found_anywhere_in_an_office_with_confidence() {
+        let map = office();
+        for truth in [
+            (2.0, 4.0, 30.0),
+            (14.0, 12.0, -170.0),
+            (20.0, 3.0, 95.0),
+            (7.0, 13.0, -60.0),
+            (18.0, 14.0, 0.0),
+        ] {
+            let truth = Pose2 {
+                x_m: truth.0,
+                y_m: truth.1,
+                yaw_rad: f64::to_radians(truth.2),
+            };
+            let (found, e_m, e_deg) = relocalise(&map, truth);
+            assert!(e_m < 0.05 && e_deg < 0.5, "{truth:?}: {found:?}");
+            assert!(found.confidence > 0.7, "{truth:?}: {found:?}");
+        }
+    }
+
+    #[test]
+    fn a_window_of_scans_places_the_robot_where_one_scan_cannot() {
+        // A 60 m corridor with a doorway near one end; the robot drives 16 m from the doorway
+        // and is then somewhere in its featureless middle.
+        let mut walls = boundary(60.0, 2.4);
+        walls.retain(|w| w.1 > 0.0); // the lower wall is drawn in two parts around the door
+        walls.extend([
+            (0.0, 0.0, 4.5, 0.1),
+            (5.5, 0.0, 60.0, 0.1),
+            (4.5, -2.0, 4.6, 0.0),
+        ]);
+        let map = map_with(60.0, 2.4, &walls);
+        let map = {
+            // Room below the doorway: grow the map downwards by 2 m.
+            let mut grown = OccupancyMap::new_free(map.width, map.height + 40, 0.05, 0.0, -2.0);
+            for row in 0..map.height {
+                for column in 0..map.width {
+                    grown.set(column, row + 40, map.get(column, row));
+                }
+            }
+            grown.fill_rect(0.0, -2.0, 60.0, -1.9, Cell::Occupied);
+            grown.fill_rect(0.0, -2.0, 0.1, 0.0, Cell::Occupied);
+            grown.fill_rect(4.5, -2.0, 4.6, 0.0, Cell::Occupied);
+            grown.fill_rect(5.5, -2.0, 60.0, 0.0, Cell::Occupied);
+            grown
+        };
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let mut window = ScanWindow::new(9);
+        let mut odometry = Pose2::IDENTITY;
+        let mut last = None;
+        for step in 0u32..9 {
+            let truth = Pose2 {
+                x_m: 4.0 + 2.0 * f64::from(step),
+                y_m: 1.2,
+                yaw_rad: 0.05,
+            };
+            if let Some(previous) = last {
+                // Odometry that errs by 3 cm and 1 deg per 2 m.
+                let step_true: Pose2 = Pose2::between(&previous, &truth);
+                let step_measured = Pose2 {
+                    x_m: step_true.x_m + 0.03,
+                    yaw_rad: step_true.yaw_rad + 1f64.to_radians(),
+                    ..step_true
+                };
+                odometry = odometry.compose(&step_measured);
+            }
+            last = Some(truth);
+            window.push(
+                &matcher,
+                &field,
+                odometry,
+                scan(&map, truth, 0.01, u64::from(step)),
+            );
+        }
+        let truth = last.unwrap();
+        let alone = matcher.relocalise(&field, &scan(&map, truth, 0.01, 8));
+        assert!(alone.confidence < 0.55, "one scan: {alone:?}");
+        let found = window.relocalise(&matcher, &field);
+        let best = found.best().unwrap().pose;
+        // Along the corridor the position is only as good as the odometry since the doorway
+        // (3 cm per 2 m here); across it, as good as the scan.
+        assert!((best.x_m - truth.x_m).abs() < 0.3, "{found:?}");
+        assert!((best.y_m - truth.y_m).abs() < 0.02, "{found:?}");
+        assert!(found.confidence > 0.7, "{found:?}");
+    }
+
+    #[test]
+    fn a_long_featureless_corridor_gives_low_confidence() {
+        // 40 x 2.4 m: every place along it looks the same to a 12 m scan.
+        let map = map_with(40.0, 2.4, &boundary(40.0, 2.4));
+        let truth = Pose2 {
+            x_m: 20.0,
+            y_m: 1.2,
+            yaw_rad: 0.3,
+        };
+        let (found, _, _) = relocalise(&map, truth);
+        assert!(found.runner_up().is_some(), "{found:?}");
+        assert!(found.confidence < 0.55, "{found:?}");
+    }
+
+    #[test]
+    fn a_room_that_looks_the_same_turned_round_gives_low_confidence() {
+        // Two pillars placed point-symmetrically: the pose and its half-turn fit equally well.
+        let mut walls = boundary(10.0, 6.0);
+        walls.extend([(2.0, 1.5, 2.6, 2.1), (7.4, 3.9, 8.0, 4.5)]);
+        let map = map_with(10.0, 6.0, &walls);
+        let truth = Pose2 {
+            x_m: 3.5,
+            y_m: 3.5,
+            yaw_rad: 0.2,
+        };
+        let (found, _, _) = relocalise(&map, truth);
+        assert!(found.confidence < 0.55, "{found:?}");
+    }
+
+    #[test]
+    fn a_scan_of_somewhere_else_is_not_placed_with_confidence() {
+        let map = office();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        // A round room of radius 3 m: nothing in the office looks like it.
+        let points: Vec<[f64; 2]> = (0..360)
+            .map(|k| {
+                let a = f64::from(k).to_radians();
+                [3.0 * a.cos(), 3.0 * a.sin()]
+            })
+            .collect();
+        let found = matcher.relocalise(&field, &points);
+        assert!(found.confidence < 0.4, "{found:?}");
+    }
+}
