@@ -37,6 +37,26 @@ pub struct MapBuildArgs {
 pub enum EvalCommand {
     /// Localise every other scan of a log in a map made from the rest, from perturbed poses.
     Localise(EvalLocaliseArgs),
+    /// Track the simulated default robot (push-broom LiDAR, wheel odometry) along its route in
+    /// the map its world is made of, against ground truth.
+    LocaliseSim(EvalSimArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalSimArgs {
+    /// A world file (TOML; `worlds/willow.toml`); the built-in office otherwise.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// A ROS map whose occupied cells are the world's walls (replaces the world file's `map`).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// How far the robot drives.
+    #[arg(long, default_value_t = 100.0)]
+    pub distance_m: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -460,5 +480,145 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         }
     }
     println!("{figures}");
+    Ok(())
+}
+
+/// The simulated drive: every push-broom scan projected as preprocess does, tracked from the
+/// true start pose with odometry's prediction, and compared with the true pose at its stamp.
+pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
+    use lidarfleet_localise::tracking::{Tracker, TrackerParams};
+    use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
+    use lidarfleet_sim::{Event, SimConfig, Simulator};
+
+    anyhow::ensure!(
+        args.distance_m > 0.0 && args.distance_m.is_finite(),
+        "--distance-m must be positive"
+    );
+    let mut config = SimConfig {
+        seed: args.seed,
+        lidar3d: None,
+        camera: None,
+        truth_hz: 200.0,
+        ..SimConfig::default()
+    };
+    if let Some(path) = &args.world {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        config.world = lidarfleet_sim::world::WorldConfig::from_toml(&text)
+            .with_context(|| path.display().to_string())?;
+    }
+    if let Some(map) = &args.map {
+        config.world.map = Some(map.clone());
+    }
+    let robot: lidarfleet_proto::RobotId = "e1".parse()?;
+    let mut sim = Simulator::new(config, &[robot], 0)?;
+    let map = sim.world().map.clone();
+    let field = DistanceField::new(&map, 1.0);
+    let mut pushbroom = PushBroom::new(PushBroomConfig::default())?;
+    let mut tracker = Tracker::new(TrackerParams::default(), sim.true_pose(0));
+    let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
+    let mut truths: Vec<(u64, Pose2)> = Vec::new();
+    let mut estimates: Vec<(u64, Pose2, bool)> = Vec::new();
+    let mut times_ms = Vec::new();
+    let (mut travelled, mut last_truth) = (0.0, sim.true_pose(0));
+    let step_ns = 25_000_000;
+    // A robot that stops making progress (blocked) ends the run rather than hanging it.
+    let limit_ns = ((args.distance_m / 0.2 + 60.0) * 1e9) as u64;
+    while travelled < args.distance_m && sim.time_ns() < limit_ns {
+        let until = sim.time_ns() + step_ns;
+        for event in sim.advance(until) {
+            match event {
+                Event::Odometry(o) => {
+                    odom_now = Some(Pose2 {
+                        x_m: o.x_m,
+                        y_m: o.y_m,
+                        yaw_rad: o.yaw_rad,
+                    });
+                }
+                Event::Truth(t) => {
+                    travelled += (t.pose.x_m - last_truth.x_m).hypot(t.pose.y_m - last_truth.y_m);
+                    last_truth = t.pose;
+                    truths.push((t.header.stamp_ns, t.pose));
+                }
+                Event::Scan(scan) => {
+                    let points: Vec<[f64; 2]> = pushbroom
+                        .process(&scan)
+                        .projected
+                        .iter()
+                        .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
+                        .collect();
+                    let step = match (odom_at_scan, odom_now) {
+                        (Some(before), Some(now)) => before.between(&now),
+                        _ => Pose2::IDENTITY,
+                    };
+                    odom_at_scan = odom_now;
+                    let t0 = Instant::now();
+                    let track = tracker.update(&field, &points, step);
+                    times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    estimates.push((scan.header.stamp_ns, track.pose, track.accepted));
+                }
+                _ => {}
+            }
+        }
+    }
+    anyhow::ensure!(
+        travelled >= 0.9 * args.distance_m,
+        "the robot drove only {travelled:.1} m of {} m (blocked on its route?)",
+        args.distance_m
+    );
+    let (mut errors_m, mut errors_deg) = (Vec::new(), Vec::new());
+    for (stamp, pose, _) in &estimates {
+        let k = truths.partition_point(|(s, _)| s < stamp);
+        let Some((_, truth)) = [k.checked_sub(1), Some(k)]
+            .into_iter()
+            .flatten()
+            .filter_map(|i| truths.get(i))
+            .min_by_key(|(s, _)| s.abs_diff(*stamp))
+        else {
+            continue;
+        };
+        errors_m.push((pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m));
+        errors_deg.push(wrap(pose.yaw_rad - truth.yaw_rad).abs().to_degrees());
+    }
+    let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let accepted = estimates.iter().filter(|(_, _, a)| *a).count();
+    let worst = errors_m.iter().copied().fold(0.0, f64::max);
+    times_ms.sort_by(f64::total_cmp);
+    let q = |v: &[f64], p: f64| lidarfleet_monitor::percentile(v, p);
+    println!(
+        "{}: {travelled:.1} m driven, {} push-broom scans, {:.1} % of matches accepted",
+        if args.map.is_some() || args.world.is_some() {
+            "world from file"
+        } else {
+            "built-in office"
+        },
+        estimates.len(),
+        100.0 * accepted as f64 / estimates.len().max(1) as f64
+    );
+    println!("| | RMSE | worst |\n|---|---:|---:|");
+    println!("| position (m) | {:.4} | {worst:.4} |", rms(&errors_m));
+    println!(
+        "| heading (deg) | {:.3} | {:.3} |",
+        rms(&errors_deg),
+        errors_deg.iter().copied().fold(0.0, f64::max)
+    );
+    println!(
+        "tracking time per scan: median {:.3} ms, p95 {:.3} ms",
+        q(&times_ms, 0.5),
+        q(&times_ms, 0.95)
+    );
+    let figures = serde_json::json!({
+        "distance_m": travelled,
+        "scans": estimates.len(),
+        "rmse_m": rms(&errors_m),
+        "worst_m": worst,
+        "rmse_deg": rms(&errors_deg),
+        "diverged": worst > 0.3,
+        "accepted_rate": accepted as f64 / estimates.len().max(1) as f64,
+        "ms_per_scan_median": q(&times_ms, 0.5),
+    });
+    if args.json {
+        println!("{figures}");
+    }
     Ok(())
 }

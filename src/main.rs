@@ -139,6 +139,9 @@ fn main() -> anyhow::Result<()> {
             Command::Eval(localise_cli::EvalCommand::Localise(args)) => {
                 localise_cli::eval_localise(args)
             }
+            Command::Eval(localise_cli::EvalCommand::LocaliseSim(args)) => {
+                localise_cli::eval_localise_sim(args)
+            }
             Command::Record(args) => {
                 node::serve("record", args.node.clone(), |ctx| {
                     recording::record(ctx, args)

@@ -176,7 +176,7 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
     use lidarfleet_proto::localisation::LocaliserStatus;
 
     let _serial = common::serial();
-    let run = office_run(&[], 30).await;
+    let run = office_run(&[], 40).await;
     let first = run
         .iter()
         .position(|(s, _)| *s == LocaliserStatus::Tracking)
@@ -204,4 +204,47 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
         after.len()
     );
     assert!(worst < 0.5, "worst error after relocalising {worst} m");
+}
+
+/// `eval localise-sim`'s JSON figures for a drive of `distance` metres.
+fn simulated_drive(extra: &[&str], distance: &str) -> serde_json::Value {
+    let output = lidarfleet()
+        .args(["eval", "localise-sim", "--json", "--distance-m", distance])
+        .args(extra)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    println!("{text}");
+    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+}
+
+#[test]
+fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
+    let Some(data) = shared_data_dir() else {
+        return;
+    };
+    let map = data.join("maps/willow-full-0.05.yaml");
+    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
+    let figures = simulated_drive(&["--world", world, "--map", map.to_str().unwrap()], "100");
+    let rmse = figures["rmse_m"].as_f64().unwrap();
+    // Measured: RMSE 5.4 cm over 100 m, 98.8 % of matches accepted; the worst moment 0.65 m
+    // (the goal is RMSE 5 cm and no divergence).
+    assert!(figures["distance_m"].as_f64().unwrap() >= 99.0);
+    assert!(rmse < 0.1, "RMSE {rmse} m");
+    assert!(figures["accepted_rate"].as_f64().unwrap() > 0.9);
+}
+
+#[test]
+fn the_default_robot_is_tracked_along_the_built_in_office_route() {
+    let figures = simulated_drive(&[], "40");
+    let rmse = figures["rmse_m"].as_f64().unwrap();
+    // Measured: RMSE 0.17 m over 40 m, 92.7 % accepted; the error along the corridor grows
+    // between doorways and the robot drives through the box the safety demo stops it for.
+    assert!(rmse < 0.3, "RMSE {rmse} m");
+    assert!(figures["accepted_rate"].as_f64().unwrap() > 0.8);
 }

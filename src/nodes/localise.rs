@@ -10,9 +10,10 @@
 //! points is not matched: the status is `Degraded` and the pose is the prediction.
 //!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
-//! is `Relocalising`: the last `--relocalise-window` scans, linked by odometry, are searched for
+//! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
+//! apart and linked by odometry, are searched for
 //! over the whole map (branch and bound, [`lidarfleet_localise::global`]); the first result
-//! with at least `--min-confidence` becomes the pose and tracking resumes. While relocalising,
+//! from a full window with at least `--min-confidence` becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
 
@@ -26,6 +27,7 @@ use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::DistanceField;
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::tracking::{Tracker, TrackerParams};
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -60,17 +62,20 @@ pub struct LocaliseArgs {
     #[arg(long, default_value_t = 40)]
     pub lost_after: u32,
     /// Scans searched for together when relocalising.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 6)]
     pub relocalise_window: usize,
+    /// Driving between two scans of the relocalisation window (or a 15 deg turn).
+    #[arg(long, default_value_t = 1.0)]
+    pub relocalise_spacing_m: f64,
     /// Least confidence of a relocalisation for tracking to resume from it.
     #[arg(long, default_value_t = 0.6)]
     pub min_confidence: f64,
 }
 
 /// What the localiser does with the next scan.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 enum Mode {
-    Tracking(Pose2),
+    Tracking(Tracker),
     Relocalising,
 }
 
@@ -103,13 +108,24 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         map.resolution_m,
         started.elapsed().as_secs_f64() * 1e3
     );
+    let tracker_params = TrackerParams {
+        min_score: args.min_score,
+        max_jump_m: args.max_jump_m,
+        max_turn_deg: args.max_turn_deg,
+        min_points: args.min_points,
+        lost_after: args.lost_after,
+        ..TrackerParams::default()
+    };
     let mut mode = match args.initial_pose.as_slice() {
         [] => Mode::Relocalising,
-        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Mode::Tracking(Pose2 {
-            x_m: *x,
-            y_m: *y,
-            yaw_rad: yaw.to_radians(),
-        }),
+        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Mode::Tracking(Tracker::new(
+            tracker_params.clone(),
+            Pose2 {
+                x_m: *x,
+                y_m: *y,
+                yaw_rad: yaw.to_radians(),
+            },
+        )),
         other => {
             anyhow::bail!("--initial-pose wants x,y,yaw_deg (three finite numbers), got {other:?}")
         }
@@ -136,8 +152,10 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         relocalised.clone(),
     );
     let mut window = ScanWindow::new(args.relocalise_window);
+    // The last search's best pose and confidence, republished until the robot has moved.
+    let mut last_search = (Pose2::IDENTITY, 0.0);
     let (mut odom_now, mut odom_at_last_scan): (Option<Pose2>, Option<Pose2>) = (None, None);
-    let (mut poor_in_a_row, mut seq) = (0u32, 0u64);
+    let mut seq = 0u64;
     loop {
         let scan = tokio::select! {
             received = odometry.recv() => {
@@ -159,7 +177,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         };
         odom_at_last_scan = odom_now;
         let t0 = Instant::now();
-        let (estimate, quality, covariance, status) = match mode {
+        let (estimate, quality, covariance, status) = match mode.clone() {
             Mode::Relocalising => {
                 if points.len() < args.min_points {
                     poor.inc();
@@ -169,8 +187,33 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     if odom_now.is_none() {
                         window.clear();
                     }
-                    let (m, f) = (matcher.clone(), field.clone());
                     let at = odom_now.unwrap_or(Pose2::IDENTITY);
+                    // The window's scans are spaced by driving: scans from one spot add nothing.
+                    let moved = window.last_odometry().is_none_or(|last| {
+                        let d = last.between(&at);
+                        d.x_m.hypot(d.y_m) >= args.relocalise_spacing_m
+                            || wrap(d.yaw_rad).abs() >= 15f64.to_radians()
+                    });
+                    if !moved {
+                        let (pose, confidence) = last_search;
+                        seq += 1;
+                        out.put(&PoseEstimate {
+                            header: Header::new(
+                                robot.as_str(),
+                                "localise".to_string(),
+                                seq,
+                                scan.header.stamp_ns,
+                            ),
+                            frame: Frame::Map,
+                            pose,
+                            covariance: UNKNOWN,
+                            match_quality: confidence as f32,
+                            status: LocaliserStatus::Relocalising,
+                        })
+                        .await?;
+                        continue;
+                    }
+                    let (m, f) = (matcher.clone(), field.clone());
                     let (back, found) = tokio::task::spawn_blocking(move || {
                         window.push(&m, &f, at, points);
                         let found = window.relocalise(&m, &f);
@@ -180,11 +223,14 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     window = back;
                     ctx.metrics.observe_stage("relocalise", t0);
                     match found.best() {
-                        Some(best) if found.confidence >= args.min_confidence => {
+                        // A fix needs the whole window: one scan of a corridor fits too many places.
+                        Some(best)
+                            if found.confidence >= args.min_confidence
+                                && window.len() >= args.relocalise_window =>
+                        {
                             relocalised.inc();
                             window.clear();
-                            poor_in_a_row = 0;
-                            mode = Mode::Tracking(best.pose);
+                            mode = Mode::Tracking(Tracker::new(tracker_params.clone(), best.pose));
                             tracing::info!(
                                 "relocalised at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}",
                                 best.pose.x_m,
@@ -199,57 +245,40 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                                 LocaliserStatus::Tracking,
                             )
                         }
-                        Some(best) => (
-                            best.pose,
-                            found.confidence,
-                            UNKNOWN,
-                            LocaliserStatus::Relocalising,
-                        ),
+                        Some(best) => {
+                            last_search = (best.pose, found.confidence);
+                            (
+                                best.pose,
+                                found.confidence,
+                                UNKNOWN,
+                                LocaliserStatus::Relocalising,
+                            )
+                        }
                         None => (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising),
                     }
                 }
             }
-            Mode::Tracking(current) => {
-                let predicted = current.compose(&odometry_step);
-                let (estimate, quality, covariance, status) = if points.len() < args.min_points {
-                    (predicted, 0.0, PREDICTED, LocaliserStatus::Degraded)
-                } else {
-                    let f = field.clone();
-                    let a = tokio::task::spawn_blocking(move || {
-                        lidarfleet_localise::icp::align_multi_start(&f, &points, predicted)
-                    })
-                    .await?;
-                    ctx.metrics.observe_stage("localise", t0);
-                    // Tracking: a match that lands far from the prediction is a wrong minimum
-                    // (an obstacle the map does not have, a corridor that looks alike along its
-                    // length), not a correction odometry could need between two scans.
-                    let jump = (a.pose.x_m - predicted.x_m).hypot(a.pose.y_m - predicted.y_m);
-                    let turn = wrap(a.pose.yaw_rad - predicted.yaw_rad);
-                    if a.score >= args.min_score
-                        && jump <= args.max_jump_m
-                        && turn.abs() <= args.max_turn_deg.to_radians()
-                        && a.covariance.iter().all(|v| v.is_finite())
-                    {
-                        (a.pose, a.score, a.covariance, LocaliserStatus::Tracking)
-                    } else {
-                        (predicted, a.score, PREDICTED, LocaliserStatus::Tracking)
-                    }
-                };
-                if quality < args.min_score {
+            Mode::Tracking(mut tracker) => {
+                let f = field.clone();
+                let (track, tracker) = tokio::task::spawn_blocking(move || {
+                    let track = tracker.update(&f, &points, odometry_step);
+                    (track, tracker)
+                })
+                .await?;
+                ctx.metrics.observe_stage("localise", t0);
+                if !track.accepted {
                     poor.inc();
-                    poor_in_a_row += 1;
-                } else {
-                    poor_in_a_row = 0;
                 }
-                if poor_in_a_row >= args.lost_after {
-                    tracing::warn!("{poor_in_a_row} poor scans in a row: lost, relocalising");
-                    mode = Mode::Relocalising;
-                    poor_in_a_row = 0;
-                    (estimate, quality, covariance, LocaliserStatus::Lost)
+                mode = if track.status == LocaliserStatus::Lost {
+                    tracing::warn!(
+                        "{} poor scans in a row: lost, relocalising",
+                        args.lost_after
+                    );
+                    Mode::Relocalising
                 } else {
-                    mode = Mode::Tracking(estimate);
-                    (estimate, quality, covariance, status)
-                }
+                    Mode::Tracking(tracker)
+                };
+                (track.pose, track.score, track.covariance, track.status)
             }
         };
         seq += 1;
@@ -275,9 +304,6 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
 
 /// The covariance published with a pose the localiser does not know.
 const UNKNOWN: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];
-/// The covariance published with odometry's prediction when no match was accepted.
-const PREDICTED: [f64; 9] = [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01];
-
 fn wrap(a: f64) -> f64 {
     (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }

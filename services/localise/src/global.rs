@@ -367,6 +367,11 @@ impl ScanWindow {
         self.scans.clear();
     }
 
+    /// Where odometry was at the latest scan.
+    pub fn last_odometry(&self) -> Option<Pose2> {
+        self.scans.back().map(|s| s.odometry)
+    }
+
     pub fn len(&self) -> usize {
         self.scans.len()
     }

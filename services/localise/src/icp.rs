@@ -40,6 +40,16 @@ pub struct Alignment {
     pub covariance: [f64; 9],
 }
 
+/// A pose the alignment is pulled towards, with standard deviations (x and y in metres, yaw in
+/// radians): odometry's prediction. Where the scan constrains the pose (hundreds of points on
+/// walls) the prior hardly matters; where it does not (along a corridor, whose two walls say
+/// nothing about the position along it), the prior holds the pose instead of leaving it free.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prior {
+    pub pose: Pose2,
+    pub sigma: [f64; 3],
+}
+
 /// Aligns `points` (the scan in the robot frame) to the map from `initial`.
 pub fn align(
     field: &DistanceField,
@@ -47,6 +57,24 @@ pub fn align(
     initial: Pose2,
     params: &IcpParams,
 ) -> Alignment {
+    align_with_prior(field, points, initial, params, None)
+}
+
+/// [`align`], pulled towards `prior` if given: each prior axis weighs as much as a scan point
+/// whose residual is `huber_m` would at that axis's sigma.
+pub fn align_with_prior(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    initial: Pose2,
+    params: &IcpParams,
+    prior: Option<&Prior>,
+) -> Alignment {
+    let prior_weight = prior.map(|p| {
+        (
+            p.pose,
+            Vector3::from_fn(|i, _| (params.huber_m / p.sigma[i].max(1e-9)).powi(2)),
+        )
+    });
     let mut pose = initial;
     let mut iterations = 0;
     let mut normal = Matrix3::zeros();
@@ -84,7 +112,17 @@ pub fn align(
             sum_squares += d * d;
             used += 1;
         }
-        if used < 3 {
+        if let Some((at, weight)) = &prior_weight {
+            let error = Vector3::new(
+                pose.x_m - at.x_m,
+                pose.y_m - at.y_m,
+                wrap(pose.yaw_rad - at.yaw_rad),
+            );
+            for i in 0..3 {
+                h[(i, i)] += weight[i];
+                g[i] += weight[i] * error[i];
+            }
+        } else if used < 3 {
             break;
         }
         let Some(step) = (h + Matrix3::identity() * 1e-9).lu().solve(&(-g)) else {
@@ -100,20 +138,9 @@ pub fn align(
             break;
         }
     }
-    let (s, c) = pose.yaw_rad.sin_cos();
-    let inliers = points
-        .iter()
-        .filter(|p| {
-            field
-                .sample(
-                    pose.x_m + c * p[0] - s * p[1],
-                    pose.y_m + s * p[0] + c * p[1],
-                )
-                .is_some_and(|(d, _)| d <= params.inlier_m)
-        })
-        .count();
-    let variance = if used > 3 {
-        sum_squares / (used - 3) as f64
+    let inliers = inliers(field, points, pose, params.inlier_m);
+    let variance = if used > 3 || prior.is_some() {
+        sum_squares / used.saturating_sub(3).max(1) as f64
     } else {
         f64::INFINITY
     };
@@ -136,10 +163,36 @@ pub fn align(
     }
 }
 
+/// How many of `points` lie within `inlier_m` of a wall at `pose`.
+pub fn inliers(field: &DistanceField, points: &[[f64; 2]], pose: Pose2, inlier_m: f64) -> usize {
+    let (s, c) = pose.yaw_rad.sin_cos();
+    points
+        .iter()
+        .filter(|p| {
+            field
+                .sample(
+                    pose.x_m + c * p[0] - s * p[1],
+                    pose.y_m + s * p[0] + c * p[1],
+                )
+                .is_some_and(|(d, _)| d <= inlier_m)
+        })
+        .count()
+}
+
 /// ICP from `initial` and from `initial` turned by +-4 deg, keeping the alignment that fits
 /// the most points: a heading error of several degrees is what most often leaves a single ICP
 /// run in a wrong minimum.
 pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Pose2) -> Alignment {
+    align_multi_start_with_prior(field, points, initial, None)
+}
+
+/// [`align_multi_start`] pulled towards `prior`.
+pub fn align_multi_start_with_prior(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    initial: Pose2,
+    prior: Option<&Prior>,
+) -> Alignment {
     let params = IcpParams::default();
     [0.0f64, 4.0, -4.0]
         .into_iter()
@@ -148,10 +201,14 @@ pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Po
                 yaw_rad: initial.yaw_rad + turn.to_radians(),
                 ..initial
             };
-            align(field, points, start, &params)
+            align_with_prior(field, points, start, &params, prior)
         })
         .max_by(|a, b| a.score.total_cmp(&b.score))
-        .unwrap_or_else(|| align(field, points, initial, &params))
+        .unwrap_or_else(|| align_with_prior(field, points, initial, &params, prior))
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 #[cfg(test)]
@@ -162,7 +219,7 @@ pub(crate) mod tests {
     use super::*;
 
     /// A 10 x 8 m room with an inner wall and a pillar: no symmetry to slide along.
-    fn room() -> OccupancyMap {
+    pub(crate) fn room() -> OccupancyMap {
         let mut map = OccupancyMap::new_free(200, 160, 0.05, 0.0, 0.0);
         for (x0, y0, x1, y1) in [
             (0.0, 0.0, 10.0, 0.1),
@@ -226,6 +283,47 @@ pub(crate) mod tests {
         );
         assert!(a.score > 0.9, "{a:?}");
         assert!(a.covariance[0] > 0.0 && a.covariance[0] < 1e-3);
+    }
+
+    #[test]
+    fn a_prior_holds_only_the_directions_the_scan_leaves_open() {
+        // A corridor 1.6 m wide and 40 m long: its walls fix y and yaw, not x.
+        let mut map = OccupancyMap::new_free(800, 40, 0.05, 0.0, 0.0);
+        map.fill_rect(0.0, 0.0, 40.0, 0.1, Cell::Occupied);
+        map.fill_rect(0.0, 1.9, 40.0, 2.0, Cell::Occupied);
+        let field = DistanceField::new(&map, 1.0);
+        let truth = Pose2 {
+            x_m: 20.0,
+            y_m: 1.0,
+            yaw_rad: 0.02,
+        };
+        let points = scan(&map, truth, 0.005, 3);
+        let predicted = Pose2 {
+            x_m: 20.3,
+            y_m: 1.1,
+            yaw_rad: 0.02 + 3f64.to_radians(),
+        };
+        let prior = Prior {
+            pose: predicted,
+            sigma: [0.1, 0.1, 2f64.to_radians()],
+        };
+        let a = align_with_prior(
+            &field,
+            &points,
+            predicted,
+            &IcpParams::default(),
+            Some(&prior),
+        );
+        assert!((a.pose.y_m - truth.y_m).abs() < 0.01, "{a:?}");
+        assert!(
+            (a.pose.yaw_rad - truth.yaw_rad).abs() < 0.3f64.to_radians(),
+            "{a:?}"
+        );
+        assert!(
+            (a.pose.x_m - predicted.x_m).abs() < 0.01,
+            "x stays predicted: {a:?}"
+        );
+        assert!(a.covariance.iter().all(|v| v.is_finite()));
     }
 
     #[test]

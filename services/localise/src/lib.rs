@@ -13,6 +13,8 @@
 //!   matching over a max-pooled pyramid of the map, refined by ICP, with a confidence that
 //!   falls where another place fits the scan nearly as well.
 //! - [`landmark::find_corner`]: map-free odometry from where two walls meet the floor.
+//! - [`tracking::Tracker`]: each scan matched near odometry's prediction, accepted only
+//!   where the match supports it; `Degraded` and `Lost` when it cannot.
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
 
 pub mod field;
@@ -20,3 +22,4 @@ pub mod global;
 pub mod icp;
 pub mod landmark;
 pub mod mapping;
+pub mod tracking;

@@ -1,0 +1,223 @@
+//! Tracking: each scan matched near the pose odometry predicts, and accepted only where the
+//! match supports it.
+
+use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
+
+use crate::field::DistanceField;
+use crate::icp::{align_with_prior, inliers, IcpParams, Prior};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackerParams {
+    /// Fraction of a scan's points that must lie on walls for a match to be accepted.
+    pub min_score: f64,
+    /// How far a match may move the pose from the prediction, between two scans: further is a
+    /// wrong minimum (an obstacle the map lacks, a corridor alike along its length), not a
+    /// correction odometry could need.
+    pub max_jump_m: f64,
+    pub max_turn_deg: f64,
+    /// Scans with fewer points are not matched (status `Degraded`).
+    pub min_points: usize,
+    /// Poor scans in a row before the status is `Lost`.
+    pub lost_after: u32,
+    /// How far odometry's prediction may be off at a scan (x, y in metres, yaw in radians):
+    /// the match is pulled towards the prediction with these, so directions the scan leaves
+    /// open (along a corridor) keep the prediction instead of drifting.
+    pub prediction_sigma: [f64; 3],
+    /// The matcher's settings; points further than `max_distance_m` from the map's walls at
+    /// the prediction are clutter (people, furniture), not walls.
+    pub icp: IcpParams,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        Self {
+            min_score: 0.5,
+            max_jump_m: 0.3,
+            max_turn_deg: 10.0,
+            min_points: 20,
+            lost_after: 40,
+            prediction_sigma: [0.5, 0.5, 10f64.to_radians()],
+            icp: IcpParams {
+                max_distance_m: 0.2,
+                ..IcpParams::default()
+            },
+        }
+    }
+}
+
+/// The outcome of one scan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    pub pose: Pose2,
+    /// The match's score (0 when the scan was not matched).
+    pub score: f64,
+    /// Row-major (x, y, yaw).
+    pub covariance: [f64; 9],
+    pub status: LocaliserStatus,
+    /// Whether the match was accepted (otherwise the pose is the prediction).
+    pub accepted: bool,
+}
+
+/// The covariance given to odometry's prediction when no match was accepted.
+pub const PREDICTED_COVARIANCE: [f64; 9] = [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01];
+
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    params: TrackerParams,
+    pose: Pose2,
+    poor_in_a_row: u32,
+}
+
+impl Tracker {
+    pub fn new(params: TrackerParams, pose: Pose2) -> Self {
+        Self {
+            params,
+            pose,
+            poor_in_a_row: 0,
+        }
+    }
+
+    pub fn pose(&self) -> Pose2 {
+        self.pose
+    }
+
+    /// Moves the pose by `odometry_step` (the motion since the last scan, in the robot frame)
+    /// and matches `points` (the scan in the robot frame) from there.
+    pub fn update(
+        &mut self,
+        field: &DistanceField,
+        points: &[[f64; 2]],
+        odometry_step: Pose2,
+    ) -> Track {
+        let p = &self.params;
+        let predicted = self.pose.compose(&odometry_step);
+        let mut track = Track {
+            pose: predicted,
+            score: 0.0,
+            covariance: PREDICTED_COVARIANCE,
+            status: LocaliserStatus::Degraded,
+            accepted: false,
+        };
+        if points.len() >= p.min_points {
+            let prior = Prior {
+                pose: predicted,
+                sigma: p.prediction_sigma,
+            };
+            // From odometry's prediction at scan rate one start suffices; extra starts turned a
+            // few degrees only let clutter the map lacks (boxes by the walls) pick a wrong one.
+            let a = align_with_prior(field, points, predicted, &p.icp, Some(&prior));
+            // ICP minimises a robust cost, not the inlier count: clutter the map lacks can pull
+            // it to a pose that fits fewer points than the prediction did. Such a match is
+            // refused.
+            let at_prediction = inliers(field, points, predicted, p.icp.inlier_m);
+            let jump = (a.pose.x_m - predicted.x_m).hypot(a.pose.y_m - predicted.y_m);
+            let turn = wrap(a.pose.yaw_rad - predicted.yaw_rad);
+            track.score = a.score;
+            track.status = LocaliserStatus::Tracking;
+            if a.score >= p.min_score
+                && a.inliers + points.len() / 50 >= at_prediction
+                && jump <= p.max_jump_m
+                && turn.abs() <= p.max_turn_deg.to_radians()
+                && a.covariance.iter().all(|v| v.is_finite())
+            {
+                track.pose = a.pose;
+                track.covariance = a.covariance;
+                track.accepted = true;
+            }
+        }
+        if track.accepted {
+            self.poor_in_a_row = 0;
+        } else {
+            self.poor_in_a_row += 1;
+            if self.poor_in_a_row >= p.lost_after {
+                track.status = LocaliserStatus::Lost;
+            }
+        }
+        track.pose.yaw_rad = wrap(track.pose.yaw_rad);
+        self.pose = track.pose;
+        track
+    }
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::icp::tests::{room, scan};
+
+    #[test]
+    fn a_scan_with_too_few_points_predicts_and_says_degraded() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let start = Pose2 {
+            x_m: 2.0,
+            y_m: 3.0,
+            yaw_rad: 0.0,
+        };
+        let mut tracker = Tracker::new(TrackerParams::default(), start);
+        let step = Pose2 {
+            x_m: 0.1,
+            ..Pose2::IDENTITY
+        };
+        let track = tracker.update(&field, &[[1.0, 0.0]; 5], step);
+        assert_eq!(track.status, LocaliserStatus::Degraded);
+        assert!(!track.accepted);
+        assert!((track.pose.x_m - 2.1).abs() < 1e-9);
+        // A full scan from the true pose afterwards is matched again.
+        let truth = Pose2 {
+            x_m: 2.12,
+            y_m: 3.02,
+            yaw_rad: 0.01,
+        };
+        let track = tracker.update(&field, &scan(&map, truth, 0.01, 2), Pose2::IDENTITY);
+        assert!(track.accepted && track.status == LocaliserStatus::Tracking);
+        assert!((track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m) < 0.02);
+    }
+
+    #[test]
+    fn a_match_far_from_the_prediction_is_refused_and_enough_of_them_is_lost() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let params = TrackerParams {
+            lost_after: 3,
+            ..TrackerParams::default()
+        };
+        // The tracker believes (2, 3); the scans come from (2.6, 3): 0.6 m away, beyond the
+        // 0.3 m a match may move the pose.
+        let mut tracker = Tracker::new(
+            params,
+            Pose2 {
+                x_m: 2.0,
+                y_m: 3.0,
+                yaw_rad: 0.0,
+            },
+        );
+        let truth = Pose2 {
+            x_m: 2.6,
+            y_m: 3.0,
+            yaw_rad: 0.0,
+        };
+        let statuses: Vec<_> = (0..3)
+            .map(|k| {
+                tracker
+                    .update(&field, &scan(&map, truth, 0.01, k), Pose2::IDENTITY)
+                    .status
+            })
+            .collect();
+        assert_eq!(
+            statuses,
+            [
+                LocaliserStatus::Tracking,
+                LocaliserStatus::Tracking,
+                LocaliserStatus::Lost
+            ]
+        );
+        assert!(
+            (tracker.pose().x_m - 2.0).abs() < 1e-9,
+            "the pose never jumped"
+        );
+    }
+}
