@@ -1,40 +1,121 @@
 # lidarfleet across hosts: a base station (router + monitor) and two robots, each robot on its own
 # network, joined to the base only through the router, so that one robot's link can be cut.
 # Build the image first: bash deploy/build-image.sh ; then: docker-compose up (or docker compose up)
+#
+# A robot is a group of containers sharing one network namespace and one IPC namespace (those of
+# its simulator container), with one /tmp volume: as processes on one robot computer do, they
+# hand clouds over in iceoryx2 shared memory and talk Zenoh over loopback, each also connected to
+# the router for what leaves the robot. Ports inside a robot (loopback Zenoh 745x, metrics 910x)
+# are distinct because its processes share one network namespace.
 version: "3.8"
 
-x-robot: &robot
+x-image: &image
   image: lidarfleet:latest
   restart: unless-stopped
-  depends_on: [router]
 
 services:
   router:
-    image: lidarfleet:latest
-    restart: unless-stopped
+    <<: *image
     command: ["router", "--listen", "tcp/0.0.0.0:7447", "--metrics-addr", "0.0.0.0:9100"]
     networks: [base, robot1, robot2]
 
   monitor:
-    image: lidarfleet:latest
-    restart: unless-stopped
+    <<: *image
     depends_on: [router]
     command: ["monitor", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
     networks: [base]
 
+  # Robot r1: the simulator owns the robot's network and IPC namespaces.
   r1-sim:
-    <<: *robot
-    command: ["sim", "--robot", "r1", "--fleet-index", "0", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
+    <<: *image
+    depends_on: [router]
+    environment:
+      LIDARFLEET_ROBOT: r1
+      LIDARFLEET_CONNECT: "tcp/router:7447"
+    command: ["sim", "--fleet-index", "0", "--obey-safety", "--listen", "tcp/127.0.0.1:7451", "--metrics-addr", "0.0.0.0:9101"]
     networks: [robot1]
+    ipc: shareable
     shm_size: "256m"
+    volumes: ["r1-tmp:/tmp"]
 
+  r1-preprocess:
+    <<: *image
+    depends_on: [r1-sim]
+    environment: &r1
+      LIDARFLEET_ROBOT: r1
+      # The robot's simulator over loopback, and the router for what leaves the robot.
+      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tcp/router:7447"
+    command: ["preprocess", "--cloud-sensor", "top", "--listen", "tcp/127.0.0.1:7452", "--metrics-addr", "0.0.0.0:9102"]
+    network_mode: "service:r1-sim"
+    ipc: "service:r1-sim"
+    volumes: ["r1-tmp:/tmp"]
+
+  r1-safety:
+    <<: *image
+    depends_on: [r1-sim]
+    environment: *r1
+    command: ["safety", "--listen", "tcp/127.0.0.1:7453", "--metrics-addr", "0.0.0.0:9103"]
+    network_mode: "service:r1-sim"
+    ipc: "service:r1-sim"
+    volumes: ["r1-tmp:/tmp"]
+
+  r1-localise:
+    <<: *image
+    depends_on: [r1-sim]
+    environment: *r1
+    command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
+    network_mode: "service:r1-sim"
+    ipc: "service:r1-sim"
+    volumes: ["r1-tmp:/tmp"]
+
+  # Robot r2: the same group.
   r2-sim:
-    <<: *robot
-    command: ["sim", "--robot", "r2", "--fleet-index", "1", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
+    <<: *image
+    depends_on: [router]
+    environment:
+      LIDARFLEET_ROBOT: r2
+      LIDARFLEET_CONNECT: "tcp/router:7447"
+    command: ["sim", "--fleet-index", "1", "--obey-safety", "--listen", "tcp/127.0.0.1:7451", "--metrics-addr", "0.0.0.0:9101"]
     networks: [robot2]
+    ipc: shareable
     shm_size: "256m"
+    volumes: ["r2-tmp:/tmp"]
+
+  r2-preprocess:
+    <<: *image
+    depends_on: [r2-sim]
+    environment: &r2
+      LIDARFLEET_ROBOT: r2
+      # The robot's simulator over loopback, and the router for what leaves the robot.
+      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tcp/router:7447"
+    command: ["preprocess", "--cloud-sensor", "top", "--listen", "tcp/127.0.0.1:7452", "--metrics-addr", "0.0.0.0:9102"]
+    network_mode: "service:r2-sim"
+    ipc: "service:r2-sim"
+    volumes: ["r2-tmp:/tmp"]
+
+  r2-safety:
+    <<: *image
+    depends_on: [r2-sim]
+    environment: *r2
+    command: ["safety", "--listen", "tcp/127.0.0.1:7453", "--metrics-addr", "0.0.0.0:9103"]
+    network_mode: "service:r2-sim"
+    ipc: "service:r2-sim"
+    volumes: ["r2-tmp:/tmp"]
+
+  r2-localise:
+    <<: *image
+    depends_on: [r2-sim]
+    environment: *r2
+    command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
+    network_mode: "service:r2-sim"
+    ipc: "service:r2-sim"
+    volumes: ["r2-tmp:/tmp"]
 
 networks:
   base:
   robot1:
   robot2:
+
+volumes:
+  r1-tmp:
+  r2-tmp:

@@ -17,6 +17,9 @@ strip --strip-debug -o "$build/rootfs/bin/lidarfleet" "$binary"
 for library in $(ldd "$binary" | awk '$2 == "=>" && $3 ~ /^\// { print $3 } $1 ~ /^\// { print $1 }' | sort -u); do
   cp --parents -L "$library" "$build/rootfs/"
 done
+# The built-in world's walls as a ROS map, for the robots' localisers (/maps/office.yaml).
+mkdir -p "$build/rootfs/maps"
+"$binary" sim --write-map "$build/rootfs/maps/office.yaml" > /dev/null
 cp deploy/Dockerfile "$build/Dockerfile"
 docker build --quiet -t lidarfleet:latest "$build"
 echo "built lidarfleet:latest ($(du -sh "$build/rootfs" | cut -f1) root file system)"

@@ -55,6 +55,10 @@ pub struct EvalSimArgs {
     pub distance_m: f64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Also relocalise one scan from scratch (no pose, one scan) every this many metres, and
+    /// report how often and how fast the whole map search finds the true pose (0: never).
+    #[arg(long, default_value_t = 0.0)]
+    pub relocalise_every_m: f64,
     #[arg(long)]
     pub json: bool,
 }
@@ -88,7 +92,7 @@ pub struct EvalLocaliseArgs {
     pub global: bool,
     /// With `--global`: how many scans are relocalised together (the localised one and those
     /// localised just before it, linked by the log's wheel odometry; 1: each scan alone).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 4)]
     pub window: usize,
     /// With `--global`: a relocalisation at or above this confidence counts as claimed; the
     /// figures say how many claimed poses were wrong.
@@ -516,6 +520,13 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let field = DistanceField::new(&map, 1.0);
     let mut pushbroom = PushBroom::new(PushBroomConfig::default())?;
     let mut tracker = Tracker::new(TrackerParams::default(), sim.true_pose(0));
+    let started = Instant::now();
+    let matcher = (args.relocalise_every_m > 0.0)
+        .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
+    let pyramid_ms = started.elapsed().as_secs_f64() * 1e3;
+    // (milliseconds, found the true pose, confidence) per relocalisation.
+    let mut relocalisations: Vec<(f64, bool, f64)> = Vec::new();
+    let mut next_relocalisation_m = 0.0;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
     let mut estimates: Vec<(u64, Pose2, bool)> = Vec::new();
@@ -552,6 +563,21 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         _ => Pose2::IDENTITY,
                     };
                     odom_at_scan = odom_now;
+                    if let Some(matcher) = matcher
+                        .as_ref()
+                        .filter(|_| travelled >= next_relocalisation_m)
+                    {
+                        next_relocalisation_m += args.relocalise_every_m;
+                        let t0 = Instant::now();
+                        let found = matcher.relocalise(&field, &points);
+                        let ms = t0.elapsed().as_secs_f64() * 1e3;
+                        let truth = sim.true_pose(0);
+                        let right = found.best().is_some_and(|b| {
+                            (b.pose.x_m - truth.x_m).hypot(b.pose.y_m - truth.y_m) < 0.3
+                                && wrap(b.pose.yaw_rad - truth.yaw_rad).abs() < 5f64.to_radians()
+                        });
+                        relocalisations.push((ms, right, found.confidence));
+                    }
                     let t0 = Instant::now();
                     let track = tracker.update(&field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -607,7 +633,7 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         q(&times_ms, 0.5),
         q(&times_ms, 0.95)
     );
-    let figures = serde_json::json!({
+    let mut figures = serde_json::json!({
         "distance_m": travelled,
         "scans": estimates.len(),
         "rmse_m": rms(&errors_m),
@@ -617,6 +643,27 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         "accepted_rate": accepted as f64 / estimates.len().max(1) as f64,
         "ms_per_scan_median": q(&times_ms, 0.5),
     });
+    if !relocalisations.is_empty() {
+        let n = relocalisations.len();
+        let found = relocalisations.iter().filter(|r| r.1).count();
+        let confident_wrong = relocalisations.iter().filter(|r| !r.1 && r.2 >= 0.6).count();
+        let mut ms: Vec<f64> = relocalisations.iter().map(|r| r.0).collect();
+        ms.sort_by(f64::total_cmp);
+        println!(
+            "relocalisation from one scan, every {} m: {found} of {n} found the true pose, \
+             {confident_wrong} wrong at confidence >= 0.6; median {:.0} ms, worst {:.0} ms \
+             (search pyramid built in {pyramid_ms:.0} ms)",
+            args.relocalise_every_m,
+            q(&ms, 0.5),
+            ms.last().copied().unwrap_or(0.0)
+        );
+        if let Some(object) = figures.as_object_mut() {
+            object.insert("relocalisations".into(), n.into());
+            object.insert("relocalised_rate".into(), (found as f64 / n as f64).into());
+            object.insert("relocalise_confident_wrong".into(), confident_wrong.into());
+            object.insert("ms_per_relocalisation_median".into(), q(&ms, 0.5).into());
+        }
+    }
     if args.json {
         println!("{figures}");
     }

@@ -56,7 +56,7 @@ impl Default for GlobalParams {
             sigma_m: 0.1,
             angular_step_deg: 1.0,
             levels: 7,
-            max_points: 160,
+            max_points: 100,
             max_range_m: 20.0,
             distinct_m: 1.0,
             distinct_deg: 30.0,
@@ -526,6 +526,7 @@ impl Search<'_> {
 /// The scan's log-likelihood at `pose`: each point's distance to the nearest wall under a
 /// mixture of a 5 cm Gaussian (a hit) and a uniform outlier over the field's range, and each
 /// beam that would have had to pass through a wall before its return counted as an outlier.
+/// Scans of more than 300 points are evenly thinned to about 300, the sum scaled back up.
 pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -> f64 {
     const SIGMA_M: f64 = 0.05;
     const HIT: f64 = 0.9;
@@ -533,8 +534,11 @@ pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -
     let outlier = (1.0 - HIT) / field.cap_m();
     let (s, c) = pose.yaw_rad.sin_cos();
     let step = 0.5 * field.resolution_m();
+    // Every point counts, but at most about 300 are cast (the free-space check walks each beam):
+    // the rest are represented by the ones cast.
+    let stride = points.len().div_ceil(300).max(1);
     let mut total = 0.0;
-    for p in points {
+    for p in points.iter().step_by(stride) {
         let (x, y) = (
             pose.x_m + c * p[0] - s * p[1],
             pose.y_m + s * p[0] + c * p[1],
@@ -554,7 +558,7 @@ pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -
         }
         total += if blocked { outlier.ln() } else { fits.ln() };
     }
-    total
+    total * stride as f64
 }
 
 fn wrap(a: f64) -> f64 {

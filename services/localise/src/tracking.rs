@@ -17,7 +17,8 @@ pub struct TrackerParams {
     pub max_turn_deg: f64,
     /// Scans with fewer points are not matched (status `Degraded`).
     pub min_points: usize,
-    /// Poor scans in a row before the status is `Lost`.
+    /// Scans in a row that support neither the match nor the prediction (fewer than
+    /// `min_score` of their points on walls at either) before the status is `Lost`.
     pub lost_after: u32,
     /// How far odometry's prediction may be off at a scan (x, y in metres, yaw in radians):
     /// the match is pulled towards the prediction with these, so directions the scan leaves
@@ -98,6 +99,8 @@ impl Tracker {
             status: LocaliserStatus::Degraded,
             accepted: false,
         };
+        // Whether this scan supports the pose (matched, or fitting the prediction as it is).
+        let mut supported = false;
         if points.len() >= p.min_points {
             let prior = Prior {
                 pose: predicted,
@@ -124,8 +127,15 @@ impl Tracker {
                 track.covariance = a.covariance;
                 track.accepted = true;
             }
+            supported = track.accepted
+                || at_prediction as f64 >= p.min_score * points.len() as f64;
+            if !track.accepted {
+                track.score = at_prediction as f64 / points.len() as f64;
+            }
         }
-        if track.accepted {
+        // Lost is many scans in a row that fit neither the match nor the prediction: a refused
+        // match whose prediction the scan agrees with is no sign of being lost.
+        if supported {
             self.poor_in_a_row = 0;
         } else {
             self.poor_in_a_row += 1;
@@ -185,8 +195,8 @@ mod tests {
             lost_after: 3,
             ..TrackerParams::default()
         };
-        // The tracker believes (2, 3); the scans come from (2.6, 3): 0.6 m away, beyond the
-        // 0.3 m a match may move the pose.
+        // The tracker believes (2, 3, 0); the scans come from (2.6, 3.4, 9 deg): 0.7 m away,
+        // beyond the 0.3 m a match may move the pose, and few points fit the belief.
         let mut tracker = Tracker::new(
             params,
             Pose2 {
@@ -197,8 +207,8 @@ mod tests {
         );
         let truth = Pose2 {
             x_m: 2.6,
-            y_m: 3.0,
-            yaw_rad: 0.0,
+            y_m: 3.4,
+            yaw_rad: 9f64.to_radians(),
         };
         let statuses: Vec<_> = (0..3)
             .map(|k| {
