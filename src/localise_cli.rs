@@ -487,6 +487,18 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Distance from `p` to the segment from `a` to `b`.
+fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let length2 = dx * dx + dy * dy;
+    let t = if length2 > 0.0 {
+        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / length2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
+}
+
 /// The simulated drive: every push-broom scan projected as preprocess does, tracked from the
 /// true start pose with odometry's prediction, and compared with the true pose at its stamp.
 pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
@@ -513,6 +525,21 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     }
     if let Some(map) = &args.map {
         config.world.map = Some(map.clone());
+    }
+    // Nothing stops the robot here (no safety), so boxes standing on its route (the built-in
+    // office puts one there for the safety demo) would be driven through: they are left out.
+    let route = config.world.routes[0].waypoints_m.clone();
+    let removed = config.world.boxes.len();
+    config.world.boxes.retain(|b| {
+        let reach = 0.5 * b.size_m[0].hypot(b.size_m[1]) + 0.4;
+        !route
+            .iter()
+            .zip(route.iter().cycle().skip(1))
+            .any(|(a, c)| segment_distance(b.center_m, *a, *c) < reach)
+    });
+    let removed = removed - config.world.boxes.len();
+    if removed > 0 {
+        println!("{removed} box(es) on the route left out (this evaluation has no safety stop)");
     }
     let robot: lidarfleet_proto::RobotId = "e1".parse()?;
     let mut sim = Simulator::new(config, &[robot], 0)?;
@@ -593,6 +620,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         args.distance_m
     );
     let (mut errors_m, mut errors_deg) = (Vec::new(), Vec::new());
+    // Where the worst moment was: (error, stamp, true pose).
+    let mut worst_at: Option<(f64, u64, Pose2)> = None;
     for (stamp, pose, _) in &estimates {
         let k = truths.partition_point(|(s, _)| s < stamp);
         let Some((_, truth)) = [k.checked_sub(1), Some(k)]
@@ -603,7 +632,11 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         else {
             continue;
         };
-        errors_m.push((pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m));
+        let error = (pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m);
+        if worst_at.is_none_or(|(e, _, _)| error > e) {
+            worst_at = Some((error, *stamp, *truth));
+        }
+        errors_m.push(error);
         errors_deg.push(wrap(pose.yaw_rad - truth.yaw_rad).abs().to_degrees());
     }
     let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
@@ -628,6 +661,15 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         rms(&errors_deg),
         errors_deg.iter().copied().fold(0.0, f64::max)
     );
+    if let Some((error, stamp, at)) = worst_at {
+        println!(
+            "worst: {error:.3} m at {:.2} s, robot at ({:.2}, {:.2}, {:.0} deg)",
+            stamp as f64 * 1e-9,
+            at.x_m,
+            at.y_m,
+            at.yaw_rad.to_degrees()
+        );
+    }
     println!(
         "tracking time per scan: median {:.3} ms, p95 {:.3} ms",
         q(&times_ms, 0.5),
@@ -646,7 +688,10 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     if !relocalisations.is_empty() {
         let n = relocalisations.len();
         let found = relocalisations.iter().filter(|r| r.1).count();
-        let confident_wrong = relocalisations.iter().filter(|r| !r.1 && r.2 >= 0.6).count();
+        let confident_wrong = relocalisations
+            .iter()
+            .filter(|r| !r.1 && r.2 >= 0.6)
+            .count();
         let mut ms: Vec<f64> = relocalisations.iter().map(|r| r.0).collect();
         ms.sort_by(f64::total_cmp);
         println!(

@@ -247,21 +247,35 @@ fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
     };
     let map = data.join("maps/willow-full-0.05.yaml");
     let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
-    let figures = simulated_drive(&["--world", world, "--map", map.to_str().unwrap()], "100");
-    let rmse = figures["rmse_m"].as_f64().unwrap();
-    // Measured: RMSE 5.4 cm over 100 m, 98.8 % of matches accepted; the worst moment 0.65 m
-    // (the goal is RMSE 5 cm and no divergence).
-    assert!(figures["distance_m"].as_f64().unwrap() >= 99.0);
-    assert!(rmse < 0.1, "RMSE {rmse} m");
-    assert!(figures["accepted_rate"].as_f64().unwrap() > 0.9);
+    let figures = simulated_drive(
+        &[
+            "--world",
+            world,
+            "--map",
+            map.to_str().unwrap(),
+            "--relocalise-every-m",
+            "10",
+        ],
+        "100",
+    );
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    // Measured: RMSE 1.0 cm, worst 4.1 cm over 100 m; one scan relocalised with no pose every
+    // 10 m, 11 of 11 found, none confidently wrong (the goals: RMSE 5 cm, no
+    // divergence, 1 s per relocalisation; the time is a benchmark, not asserted here).
+    assert!(f("distance_m") >= 99.0);
+    assert!(f("rmse_m") <= 0.05, "RMSE {} m", f("rmse_m"));
+    assert!(f("worst_m") < 0.15, "worst {} m", f("worst_m"));
+    assert!(f("relocalised_rate") >= 0.8, "{figures}");
+    assert_eq!(figures["relocalise_confident_wrong"], 0, "{figures}");
 }
 
 #[test]
-fn the_default_robot_is_tracked_along_the_built_in_office_route() {
-    let figures = simulated_drive(&[], "40");
-    let rmse = figures["rmse_m"].as_f64().unwrap();
-    // Measured: RMSE 0.17 m over 40 m, 92.7 % accepted; the error along the corridor grows
-    // between doorways and the robot drives through the box the safety demo stops it for.
-    assert!(rmse < 0.3, "RMSE {rmse} m");
-    assert!(figures["accepted_rate"].as_f64().unwrap() > 0.8);
+fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
+    let figures = simulated_drive(&[], "100");
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    // Measured: RMSE 6.4 cm, worst 27 cm, 99.4 % accepted: the error along the corridor grows
+    // between doorways and is corrected at each (the goal is 5 cm).
+    assert!(f("rmse_m") < 0.1, "RMSE {} m", f("rmse_m"));
+    assert!(f("worst_m") < 0.35, "worst {} m", f("worst_m"));
+    assert!(f("accepted_rate") > 0.9);
 }

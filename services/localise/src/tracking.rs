@@ -127,8 +127,7 @@ impl Tracker {
                 track.covariance = a.covariance;
                 track.accepted = true;
             }
-            supported = track.accepted
-                || at_prediction as f64 >= p.min_score * points.len() as f64;
+            supported = track.accepted || at_prediction as f64 >= p.min_score * points.len() as f64;
             if !track.accepted {
                 track.score = at_prediction as f64 / points.len() as f64;
             }
