@@ -25,6 +25,15 @@ services:
     command: ["monitor", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
     networks: [base]
 
+  # Prometheus scrapes every process (deploy/prometheus.yml); it joins the robots' networks to
+  # reach them, and answers on the host's loopback only.
+  prometheus:
+    image: lidarfleet-prometheus:latest
+    restart: unless-stopped
+    depends_on: [router]
+    networks: [base, robot1, robot2]
+    ports: ["127.0.0.1:9090:9090"]
+
   # Robot r1: the simulator owns the robot's network and IPC namespaces.
   r1-sim:
     <<: *image

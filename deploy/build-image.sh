@@ -23,3 +23,24 @@ mkdir -p "$build/rootfs/maps"
 cp deploy/Dockerfile "$build/Dockerfile"
 docker build --quiet -t lidarfleet:latest "$build"
 echo "built lidarfleet:latest ($(du -sh "$build/rootfs" | cut -f1) root file system)"
+
+# Prometheus (`lidarfleet-prometheus:latest`): the binary from Debian's `prometheus` package
+# (downloaded once into the cache, not installed), the libraries it links, the scrape config.
+cache="$HOME/.cache/lidarfleet/debs"
+mkdir -p "$cache"
+if ! ls "$cache"/prometheus_*.deb > /dev/null 2>&1; then
+  (cd "$cache" && apt-get download prometheus > /dev/null)
+fi
+prometheus="$build/prometheus"
+mkdir -p "$prometheus/rootfs/bin" "$prometheus/rootfs/etc/prometheus" "$prometheus/rootfs/prometheus" "$prometheus/rootfs/tmp"
+chmod 1777 "$prometheus/rootfs/tmp" "$prometheus/rootfs/prometheus"
+dpkg-deb -x "$(ls "$cache"/prometheus_*.deb | head -1)" "$prometheus/deb"
+cp "$prometheus/deb/usr/bin/prometheus" "$prometheus/rootfs/bin/prometheus"
+for library in $(ldd "$prometheus/rootfs/bin/prometheus" | awk '$2 == "=>" && $3 ~ /^\// { print $3 } $1 ~ /^\// { print $1 }' | sort -u); do
+  cp --parents -L "$library" "$prometheus/rootfs/"
+done
+cp deploy/prometheus.yml "$prometheus/rootfs/etc/prometheus/prometheus.yml"
+cp deploy/Dockerfile.prometheus "$prometheus/Dockerfile"
+rm -rf "$prometheus/deb"
+docker build --quiet -t lidarfleet-prometheus:latest "$prometheus"
+echo "built lidarfleet-prometheus:latest ($(du -sh "$prometheus/rootfs" | cut -f1) root file system)"
