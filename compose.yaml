@@ -18,6 +18,8 @@ services:
     <<: *image
     command: ["router", "--listen", "tcp/0.0.0.0:7447", "--metrics-addr", "0.0.0.0:9100"]
     networks: [base, robot1, robot2]
+    # The host's loopback reaches the fleet too (operators' tools, the Compose test).
+    ports: ["127.0.0.1:7447:7447"]
 
   monitor:
     <<: *image

@@ -1,5 +1,6 @@
 //! The Compose deployment end to end (issue 7): two robots and a base station from
-//! `compose.yaml`, checked through Prometheus's HTTP API. Needs a Docker engine and the images
+//! `compose.yaml`, checked through Prometheus's HTTP API and, for a crash, through the router
+//! (published on the host's loopback). Needs a Docker engine and the images
 //! (`bash deploy/build-image.sh`); `.ci/run` builds them and sets `LIDARFLEET_COMPOSE=1` where
 //! an engine answers. Without it the test says why and passes.
 
@@ -24,7 +25,12 @@ fn compose() -> Option<Command> {
 /// A Prometheus instant query's result: (labels, value) pairs.
 fn query(expression: &str) -> Vec<(serde_json::Value, f64)> {
     let output = Command::new("curl")
-        .args(["-s", "--max-time", "5", "http://127.0.0.1:9090/api/v1/query"])
+        .args([
+            "-s",
+            "--max-time",
+            "5",
+            "http://127.0.0.1:9090/api/v1/query",
+        ])
         .args(["--data-urlencode", &format!("query={expression}")])
         .output();
     let Ok(output) = output else {
@@ -47,6 +53,133 @@ fn query(expression: &str) -> Vec<(serde_json::Value, f64)> {
         .unwrap_or_default()
 }
 
+/// The host PID of a Compose service's process (its container's PID 1).
+fn host_pid(service: &str) -> u32 {
+    let id = compose()
+        .unwrap()
+        .args(["ps", "-q", service])
+        .output()
+        .unwrap();
+    let id = String::from_utf8_lossy(&id.stdout).trim().to_string();
+    let pid = Command::new("docker")
+        .args(["inspect", "-f", "{{.State.Pid}}", &id])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&pid.stdout).trim().parse().unwrap()
+}
+
+/// How many times Docker has restarted a Compose service's container.
+fn restarts(service: &str) -> u32 {
+    let id = compose()
+        .unwrap()
+        .args(["ps", "-q", service])
+        .output()
+        .unwrap();
+    let id = String::from_utf8_lossy(&id.stdout).trim().to_string();
+    let count = Command::new("docker")
+        .args(["inspect", "-f", "{{.RestartCount}}", &id])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&count.stdout)
+        .trim()
+        .parse()
+        .unwrap_or(0)
+}
+
+/// Crash: `kill -9` r1's preprocess (its process, as a crash would, not through Docker, whose
+/// own kill counts as a deliberate stop). r1's safety must stop within its stale-input limit,
+/// Docker must restart the container by its restart policy, and safety must return to driving
+/// (no stale shared memory in the way).
+fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
+    use lidarfleet_bus::{open_session, Metrics, Mode, Subscriber, TransportOptions};
+    use lidarfleet_proto::safety::SafetyDecision;
+    use lidarfleet_proto::{topics, RobotId};
+
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        // A client of the router, as an operator's tool on the base station would be.
+        let session = open_session(&TransportOptions {
+            mode: Mode::Client,
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            ..TransportOptions::default()
+        })
+        .await
+        .unwrap();
+        let metrics = Metrics::new("test", "compose");
+        let robot = RobotId::new("r1").unwrap();
+        let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
+            .await
+            .unwrap();
+        // The robot is driving: a state that is not a stop.
+        let started = Instant::now();
+        loop {
+            let state: lidarfleet_proto::safety::SafetyState = next_state(&mut states).await;
+            if state.decision != SafetyDecision::Stop {
+                break;
+            }
+            assert!(
+                started.elapsed() < Duration::from_secs(120),
+                "r1 never drove: {}",
+                state.reason
+            );
+        }
+        let before = restarts("r1-preprocess");
+        let pid = host_pid("r1-preprocess");
+        assert!(Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success());
+        let killed = Instant::now();
+        let stopped = loop {
+            let state: lidarfleet_proto::safety::SafetyState = next_state(&mut states).await;
+            if state.decision == SafetyDecision::Stop && state.reason.contains("stale") {
+                break killed.elapsed();
+            }
+            assert!(killed.elapsed() < Duration::from_secs(5), "r1 did not stop");
+        };
+        println!(
+            "r1's safety stopped {:.0} ms after its preprocess was killed",
+            stopped.as_secs_f64() * 1e3
+        );
+        // Stale limit 100 ms for scans, 200 ms for clouds, plus one 20 ms tick and the trip
+        // through the router to this test.
+        assert!(
+            stopped < Duration::from_millis(600),
+            "stopped after {stopped:?}"
+        );
+        let resumed = loop {
+            let state: lidarfleet_proto::safety::SafetyState = next_state(&mut states).await;
+            if state.decision != SafetyDecision::Stop {
+                break killed.elapsed();
+            }
+            assert!(
+                killed.elapsed() < Duration::from_secs(60),
+                "r1 still stopped 60 s after the crash: {}",
+                state.reason
+            );
+        };
+        println!(
+            "r1 drove again {:.1} s after the crash",
+            resumed.as_secs_f64()
+        );
+        assert!(
+            restarts("r1-preprocess") > before,
+            "Docker did not restart r1-preprocess"
+        );
+    });
+}
+
+async fn next_state(
+    states: &mut lidarfleet_bus::Subscriber<lidarfleet_proto::safety::SafetyState>,
+) -> lidarfleet_proto::safety::SafetyState {
+    tokio::time::timeout(Duration::from_secs(10), states.recv())
+        .await
+        .expect("no safety state for 10 s")
+        .unwrap()
+        .message
+}
+
 /// Stops the deployment however the test ends.
 struct Down;
 
@@ -59,7 +192,7 @@ impl Drop for Down {
 }
 
 #[test]
-fn both_robots_run_on_their_own_and_prometheus_scrapes_every_process() {
+fn both_robots_run_on_their_own_prometheus_scrapes_every_process_and_a_crash_recovers() {
     if std::env::var("LIDARFLEET_COMPOSE").as_deref() != Ok("1") {
         println!("skipped: LIDARFLEET_COMPOSE=1 is not set (.ci/run sets it where Docker runs)");
         return;
@@ -114,4 +247,5 @@ fn both_robots_run_on_their_own_and_prometheus_scrapes_every_process() {
             "the base did not receive {robot}'s safety state: {received:?}"
         );
     }
+    a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
 }
