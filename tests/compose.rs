@@ -3,6 +3,7 @@
 //! (published on the host's loopback). Needs a Docker engine and the images
 //! (`bash deploy/build-image.sh`); `.ci/run` builds them and sets `LIDARFLEET_COMPOSE=1` where
 //! an engine answers. Without it the test says why and passes.
+#![allow(clippy::unwrap_used)]
 
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -53,37 +54,20 @@ fn query(expression: &str) -> Vec<(serde_json::Value, f64)> {
         .unwrap_or_default()
 }
 
-/// The host PID of a Compose service's process (its container's PID 1).
-fn host_pid(service: &str) -> u32 {
-    let id = compose()
-        .unwrap()
+/// A field of a Compose service's container, by `docker inspect` format (`{{.State.Pid}}`: the
+/// host PID of its process; `{{.RestartCount}}`: how often Docker restarted it).
+fn inspect(service: &str, format: &str) -> String {
+    let mut ps = compose().expect("compose runs");
+    let id = ps
         .args(["ps", "-q", service])
         .output()
-        .unwrap();
+        .expect("compose ps runs");
     let id = String::from_utf8_lossy(&id.stdout).trim().to_string();
-    let pid = Command::new("docker")
-        .args(["inspect", "-f", "{{.State.Pid}}", &id])
+    let field = Command::new("docker")
+        .args(["inspect", "-f", format, &id])
         .output()
-        .unwrap();
-    String::from_utf8_lossy(&pid.stdout).trim().parse().unwrap()
-}
-
-/// How many times Docker has restarted a Compose service's container.
-fn restarts(service: &str) -> u32 {
-    let id = compose()
-        .unwrap()
-        .args(["ps", "-q", service])
-        .output()
-        .unwrap();
-    let id = String::from_utf8_lossy(&id.stdout).trim().to_string();
-    let count = Command::new("docker")
-        .args(["inspect", "-f", "{{.RestartCount}}", &id])
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&count.stdout)
-        .trim()
-        .parse()
-        .unwrap_or(0)
+        .expect("docker inspect runs");
+    String::from_utf8_lossy(&field.stdout).trim().to_string()
 }
 
 /// Crash: `kill -9` r1's preprocess (its process, as a crash would, not through Docker, whose
@@ -123,10 +107,15 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
                 state.reason
             );
         }
-        let before = restarts("r1-preprocess");
-        let pid = host_pid("r1-preprocess");
+        let restarts = || -> u32 {
+            inspect("r1-preprocess", "{{.RestartCount}}")
+                .parse()
+                .unwrap_or(0)
+        };
+        let before = restarts();
+        let pid = inspect("r1-preprocess", "{{.State.Pid}}");
         assert!(Command::new("kill")
-            .args(["-9", &pid.to_string()])
+            .args(["-9", &pid])
             .status()
             .unwrap()
             .success());
@@ -163,10 +152,7 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
             "r1 drove again {:.1} s after the crash",
             resumed.as_secs_f64()
         );
-        assert!(
-            restarts("r1-preprocess") > before,
-            "Docker did not restart r1-preprocess"
-        );
+        assert!(restarts() > before, "Docker did not restart r1-preprocess");
     });
 }
 
