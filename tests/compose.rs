@@ -1,6 +1,6 @@
 //! The Compose deployment end to end (issue 7): two robots and a base station from
-//! `compose.yaml`, checked through Prometheus's HTTP API and, for a crash, through the router
-//! (published on the host's loopback). Needs a Docker engine and the images
+//! `compose.yaml`, checked through Prometheus's HTTP API and, for a crash and a router restart,
+//! through the router (published on the host's loopback). Needs a Docker engine and the images
 //! (`bash deploy/build-image.sh`); `.ci/run` builds them and sets `LIDARFLEET_COMPOSE=1` where
 //! an engine answers. Without it the test says why and passes.
 #![allow(clippy::unwrap_used)]
@@ -178,7 +178,7 @@ impl Drop for Down {
 }
 
 #[test]
-fn both_robots_run_on_their_own_prometheus_scrapes_every_process_and_a_crash_recovers() {
+fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
     if std::env::var("LIDARFLEET_COMPOSE").as_deref() != Ok("1") {
         println!("skipped: LIDARFLEET_COMPOSE=1 is not set (.ci/run sets it where Docker runs)");
         return;
@@ -234,4 +234,50 @@ fn both_robots_run_on_their_own_prometheus_scrapes_every_process_and_a_crash_rec
         );
     }
     a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
+    every_process_reconnects_after_the_router_restarts();
+}
+
+/// Router restart: both robots' safety states reach a client of the router again within 10 s
+/// of the router being back, with nothing restarted by hand.
+fn every_process_reconnects_after_the_router_restarts() {
+    use lidarfleet_bus::{open_session, Metrics, Mode, Subscriber, TransportOptions};
+    use lidarfleet_proto::safety::SafetyState;
+
+    let mut restart = compose().unwrap();
+    assert!(restart
+        .args(["restart", "router"])
+        .status()
+        .unwrap()
+        .success());
+    let back = Instant::now();
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let session = open_session(&TransportOptions {
+            mode: Mode::Client,
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            ..TransportOptions::default()
+        })
+        .await
+        .unwrap();
+        let metrics = Metrics::new("test", "compose");
+        let mut states: Subscriber<SafetyState> =
+            Subscriber::declare_key(&session, "fleet/*/safety/state", &metrics)
+                .await
+                .unwrap();
+        let mut seen = std::collections::HashSet::new();
+        while seen.len() < 2 {
+            let remaining = Duration::from_secs(10).saturating_sub(back.elapsed());
+            let received = tokio::time::timeout(remaining, states.recv())
+                .await
+                .unwrap_or_else(|_| {
+                    panic!("10 s after the router restarted only {seen:?} came back")
+                })
+                .unwrap();
+            seen.insert(received.message.header.robot.clone());
+        }
+        println!(
+            "both robots' safety states through the restarted router after {:.1} s",
+            back.elapsed().as_secs_f64()
+        );
+    });
 }
