@@ -75,20 +75,13 @@ fn inspect(service: &str, format: &str) -> String {
 /// Docker must restart the container by its restart policy, and safety must return to driving
 /// (no stale shared memory in the way).
 fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
-    use lidarfleet_bus::{open_session, Metrics, Mode, Subscriber, TransportOptions};
+    use lidarfleet_bus::{Metrics, Subscriber};
     use lidarfleet_proto::safety::SafetyDecision;
     use lidarfleet_proto::{topics, RobotId};
 
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
-        // A client of the router, as an operator's tool on the base station would be.
-        let session = open_session(&TransportOptions {
-            mode: Mode::Client,
-            connect: vec!["tcp/127.0.0.1:7447".into()],
-            ..TransportOptions::default()
-        })
-        .await
-        .unwrap();
+        let session = router_client().await;
         let metrics = Metrics::new("test", "compose");
         let robot = RobotId::new("r1").unwrap();
         let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
@@ -154,6 +147,19 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
         );
         assert!(restarts() > before, "Docker did not restart r1-preprocess");
     });
+}
+
+/// A client of the router on the host's loopback, as an operator's tool on the base would be.
+async fn router_client() -> zenoh::Session {
+    use lidarfleet_bus::{open_session, Mode, TransportOptions};
+
+    open_session(&TransportOptions {
+        mode: Mode::Client,
+        connect: vec!["tcp/127.0.0.1:7447".into()],
+        ..TransportOptions::default()
+    })
+    .await
+    .unwrap()
 }
 
 async fn next_state(
@@ -240,7 +246,7 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
 /// Router restart: both robots' safety states reach a client of the router again within 10 s
 /// of the router being back, with nothing restarted by hand.
 fn every_process_reconnects_after_the_router_restarts() {
-    use lidarfleet_bus::{open_session, Metrics, Mode, Subscriber, TransportOptions};
+    use lidarfleet_bus::{Metrics, Subscriber};
     use lidarfleet_proto::safety::SafetyState;
 
     let mut restart = compose().unwrap();
@@ -252,13 +258,7 @@ fn every_process_reconnects_after_the_router_restarts() {
     let back = Instant::now();
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
-        let session = open_session(&TransportOptions {
-            mode: Mode::Client,
-            connect: vec!["tcp/127.0.0.1:7447".into()],
-            ..TransportOptions::default()
-        })
-        .await
-        .unwrap();
+        let session = router_client().await;
         let metrics = Metrics::new("test", "compose");
         let mut states: Subscriber<SafetyState> =
             Subscriber::declare_key(&session, "fleet/*/safety/state", &metrics)

@@ -179,40 +179,25 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         let t0 = Instant::now();
         let (estimate, quality, covariance, status) = match mode.clone() {
             Mode::Relocalising => {
+                // Without odometry the scans cannot be linked: each is searched for alone.
+                if odom_now.is_none() {
+                    window.clear();
+                }
+                let at = odom_now.unwrap_or(Pose2::IDENTITY);
+                // The window's scans are spaced by driving: scans from one spot add nothing.
+                let moved = window.last_odometry().is_none_or(|last| {
+                    let d = last.between(&at);
+                    d.x_m.hypot(d.y_m) >= args.relocalise_spacing_m
+                        || wrap(d.yaw_rad).abs() >= 15f64.to_radians()
+                });
                 if points.len() < args.min_points {
                     poor.inc();
                     (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising)
+                } else if !moved {
+                    // Until the robot has moved, the last search's guess stands.
+                    let (pose, confidence) = last_search;
+                    (pose, confidence, UNKNOWN, LocaliserStatus::Relocalising)
                 } else {
-                    // Without odometry the scans cannot be linked: each is searched for alone.
-                    if odom_now.is_none() {
-                        window.clear();
-                    }
-                    let at = odom_now.unwrap_or(Pose2::IDENTITY);
-                    // The window's scans are spaced by driving: scans from one spot add nothing.
-                    let moved = window.last_odometry().is_none_or(|last| {
-                        let d = last.between(&at);
-                        d.x_m.hypot(d.y_m) >= args.relocalise_spacing_m
-                            || wrap(d.yaw_rad).abs() >= 15f64.to_radians()
-                    });
-                    if !moved {
-                        let (pose, confidence) = last_search;
-                        seq += 1;
-                        out.put(&PoseEstimate {
-                            header: Header::new(
-                                robot.as_str(),
-                                "localise".to_string(),
-                                seq,
-                                scan.header.stamp_ns,
-                            ),
-                            frame: Frame::Map,
-                            pose,
-                            covariance: UNKNOWN,
-                            match_quality: confidence as f32,
-                            status: LocaliserStatus::Relocalising,
-                        })
-                        .await?;
-                        continue;
-                    }
                     let (m, f) = (matcher.clone(), field.clone());
                     let (back, found) = tokio::task::spawn_blocking(move || {
                         window.push(&m, &f, at, points);
