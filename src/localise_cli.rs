@@ -11,6 +11,7 @@ use lidarfleet_localise::field::DistanceField;
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::icp::align_multi_start;
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -177,10 +178,6 @@ pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
         scans.len()
     );
     Ok(())
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {

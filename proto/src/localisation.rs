@@ -13,6 +13,11 @@ pub struct Pose2 {
     pub yaw_rad: f64,
 }
 
+/// An angle brought into [-pi, pi).
+pub fn wrap_angle(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
 impl Pose2 {
     pub const IDENTITY: Self = Self {
         x_m: 0.0,

@@ -28,6 +28,7 @@ use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::DistanceField;
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::tracking::{Tracker, TrackerParams};
+use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -289,6 +290,3 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
 
 /// The covariance published with a pose the localiser does not know.
 const UNKNOWN: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-}

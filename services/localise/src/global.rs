@@ -19,6 +19,7 @@
 //! round, yields several nearly equal places and so a low confidence.
 
 use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
+use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 
 use crate::field::DistanceField;
@@ -559,10 +560,6 @@ pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -
         total += if blocked { outlier.ln() } else { fits.ln() };
     }
     total * stride as f64
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 #[cfg(test)]

@@ -1,5 +1,6 @@
 //! Point-to-line ICP on a distance field.
 
+use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 use nalgebra::{Matrix3, Vector3};
 
@@ -205,10 +206,6 @@ pub fn align_multi_start_with_prior(
         })
         .max_by(|a, b| a.score.total_cmp(&b.score))
         .unwrap_or_else(|| align_with_prior(field, points, initial, &params, prior))
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 #[cfg(test)]

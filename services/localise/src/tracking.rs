@@ -1,6 +1,7 @@
 //! Tracking: each scan matched near the pose odometry predicts, and accepted only where the
 //! match supports it.
 
+use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
 use crate::field::DistanceField;
@@ -146,10 +147,6 @@ impl Tracker {
         self.pose = track.pose;
         track
     }
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 #[cfg(test)]
