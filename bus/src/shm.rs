@@ -20,7 +20,7 @@ use std::time::Duration;
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher as ShmPublisher;
+use iceoryx2::port::publisher::{Publisher as ShmPublisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -47,20 +47,49 @@ pub fn open_node(name: &str, metrics: &Metrics) -> Result<Node<ShmService>, BusE
     let node_name = NodeName::new(name).map_err(|e| BusError::shm("node name", e))?;
     NodeBuilder::new()
         .name(&node_name)
+        .config(&node_config())
         // tokio owns SIGINT and SIGTERM.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ShmService>()
         .map_err(|e| BusError::shm("create node", e))
 }
 
+/// iceoryx2's settings for lidarfleet's nodes: dead nodes are removed by [`open_node`] alone,
+/// not by iceoryx2 whenever any node is created or dropped. iceoryx2 0.10's own clean-up panics
+/// when the node it took for dead is one that another process is creating at that instant
+/// (upstream issue 1880), which took down whichever process happened to start beside another.
+fn node_config() -> Config {
+    let mut config = Config::global_config().clone();
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config
+}
+
 /// Removes the resources of every dead iceoryx2 node; returns how many nodes were cleaned.
+///
+/// A node another process is creating can look dead for an instant, and iceoryx2 then panics
+/// in the clean-up instead of returning an error: that panic is caught here, and the node,
+/// alive after all, is left alone.
 pub fn cleanup_dead_nodes() -> u64 {
     let mut cleaned = 0;
     let _ = Node::<ShmService>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
-            match view.try_remove_stale_resources() {
-                Ok(_) => cleaned += 1,
-                Err(e) => tracing::warn!("could not remove stale shared-memory resources: {e:?}"),
+            let id = format!("{:?}", view.id());
+            let removal = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                view.try_remove_stale_resources()
+            }));
+            match removal {
+                Ok(Ok(())) => cleaned += 1,
+                Ok(Err(e)) => {
+                    tracing::warn!(
+                        node = id,
+                        "could not remove stale shared-memory resources: {e:?}"
+                    )
+                }
+                Err(_) => tracing::warn!(
+                    node = id,
+                    "a node that looked dead was starting; left alone"
+                ),
             }
         }
         CallbackProgression::Continue
@@ -110,6 +139,31 @@ fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort
         .map_err(|e| BusError::shm("open cloud service", e))
 }
 
+/// How long a restarted producer waits for its dead predecessor's publisher port to go.
+const STALE_PUBLISHER_WAIT: Duration = Duration::from_secs(5);
+
+/// The service's one publisher. A producer restarted after a crash can find its predecessor's
+/// port still registered while another process on the host is part way through removing the
+/// dead node's resources (iceoryx2 lets one cleaner at a time do it, and the others give up):
+/// it removes what it can itself and tries again until the port is gone.
+fn create_publisher(
+    service: &CloudPort,
+) -> Result<ShmPublisher<ShmService, ShmCloud, ()>, BusError> {
+    let started = std::time::Instant::now();
+    loop {
+        match service.publisher_builder().max_loaned_samples(2).create() {
+            Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
+                if started.elapsed() < STALE_PUBLISHER_WAIT =>
+            {
+                tracing::debug!("the cloud service still has a publisher; removing dead nodes");
+                cleanup_dead_nodes();
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            result => return result.map_err(|e| BusError::shm("create publisher", e)),
+        }
+    }
+}
+
 /// Writes clouds into shared memory for subscribers on this host.
 #[derive(Debug)]
 pub struct CloudPublisher {
@@ -121,11 +175,8 @@ impl CloudPublisher {
     /// A publisher for the cloud on Zenoh key `key` (the service is named after it).
     pub fn create(node: &Node<ShmService>, key: &str) -> Result<Self, BusError> {
         let (data, event) = service_names(key)?;
-        let publisher = open_service(node, &data)?
-            .publisher_builder()
-            .max_loaned_samples(2)
-            .create()
-            .map_err(|e| BusError::shm("create publisher", e))?;
+        let service = open_service(node, &data)?;
+        let publisher = create_publisher(&service)?;
         let notifier = node
             .service_builder(&event)
             .event()
