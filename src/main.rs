@@ -6,6 +6,7 @@
 //! bus, and does nothing else. `main` only sets up logging and calls the subcommand.
 
 mod bench;
+mod certs;
 mod convert;
 mod demo;
 mod experiment;
@@ -50,6 +51,9 @@ enum Command {
     Monitor(nodes::monitor::MonitorArgs),
     /// A Zenoh router (the base station's), built on the same zenoh as every process.
     Router(nodes::router::RouterArgs),
+    /// Make the fleet's certificates: an authority, and one identity each for the router, every
+    /// robot and every base-station service (mutual TLS, access control by name).
+    Certs(certs::CertsArgs),
     /// Record every stream under `fleet/**` to an MCAP file (opens in Foxglove).
     Record(recording::RecordArgs),
     /// Play an MCAP recording back onto the bus.
@@ -133,6 +137,7 @@ fn main() -> anyhow::Result<()> {
             Command::Router(args) => nodes::router::run(args).await,
             Command::Bench(command) => bench::run(command).await,
             Command::Convert(args) => convert::run(args),
+            Command::Certs(args) => certs::run(args),
             Command::MirrorDesign(args) => mirror_design::run(args),
             Command::Experiment(command) => experiment::run(command),
             Command::Map(localise_cli::MapCommand::Build(args)) => localise_cli::map_build(args),

@@ -13,6 +13,7 @@
 //!   [`metrics::serve`] the `/metrics` endpoint.
 //! - [`lifecycle`] has the shutdown signal (SIGINT, SIGTERM) and the liveliness token.
 
+pub mod access;
 pub mod clock;
 pub mod lifecycle;
 pub mod metrics;

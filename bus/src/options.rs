@@ -58,6 +58,11 @@ pub struct TransportOptions {
     /// Discover peers by UDP multicast on the LAN (off by default: nothing leaves the host).
     #[arg(long = "multicast", env = "LIDARFLEET_MULTICAST")]
     pub multicast: bool,
+    /// A folder holding this process's identity, as `lidarfleet certs` writes it: `ca.pem` (the
+    /// fleet's authority), `cert.pem` and `key.pem`. Every `tls/` link, listening or connecting,
+    /// then uses it, and both ends must prove who they are (mutual TLS).
+    #[arg(long = "tls-dir", env = "LIDARFLEET_TLS_DIR")]
+    pub tls_dir: Option<PathBuf>,
 }
 
 impl Default for TransportOptions {
@@ -68,6 +73,7 @@ impl Default for TransportOptions {
             connect: Vec::new(),
             config_file: None,
             multicast: false,
+            tls_dir: None,
         }
     }
 }
@@ -127,6 +133,22 @@ impl TransportOptions {
                 json_list(&self.connect),
             )?;
         }
+        if self.config_file.is_none() {
+            // A robot whose link comes back (a cut cable, a router restart) reconnects within a
+            // second, rather than Zenoh's default back-off of up to 4 s.
+            set(
+                &mut config,
+                "connect",
+                "connect/retry/period_init_ms",
+                "250".into(),
+            )?;
+            set(
+                &mut config,
+                "connect",
+                "connect/retry/period_max_ms",
+                "1000".into(),
+            )?;
+        }
         if self.config_file.is_none() || self.multicast {
             set(
                 &mut config,
@@ -135,8 +157,52 @@ impl TransportOptions {
                 self.multicast.to_string(),
             )?;
         }
+        if let Some(dir) = &self.tls_dir {
+            for (key, file) in tls_files(dir)? {
+                set(
+                    &mut config,
+                    "tls-dir",
+                    key,
+                    format!("{:?}", file.display().to_string()),
+                )?;
+            }
+            set(
+                &mut config,
+                "tls-dir",
+                "transport/link/tls/enable_mtls",
+                "true".into(),
+            )?;
+        }
         Ok(config)
     }
+}
+
+/// Zenoh's TLS settings and the files in `dir` that fill them; a missing file is named.
+fn tls_files(dir: &std::path::Path) -> Result<Vec<(&'static str, PathBuf)>, BusError> {
+    let wanted = [
+        ("transport/link/tls/root_ca_certificate", "ca.pem"),
+        ("transport/link/tls/listen_certificate", "cert.pem"),
+        ("transport/link/tls/listen_private_key", "key.pem"),
+        ("transport/link/tls/connect_certificate", "cert.pem"),
+        ("transport/link/tls/connect_private_key", "key.pem"),
+    ];
+    wanted
+        .into_iter()
+        .map(|(key, name)| {
+            let file = dir.join(name);
+            if file.is_file() {
+                Ok((key, file))
+            } else {
+                Err(BusError::Config {
+                    option: "tls-dir",
+                    reason: format!(
+                        "{} is missing (make the fleet's certificates with `lidarfleet certs`)",
+                        file.display()
+                    ),
+                })
+            }
+        })
+        .collect()
 }
 
 fn json_list(items: &[String]) -> String {
@@ -173,6 +239,30 @@ mod tests {
         };
         let error = options.to_config().unwrap_err().to_string();
         assert!(error.contains("/nonexistent/z.json5"), "{error}");
+    }
+
+    #[test]
+    fn a_tls_dir_without_its_key_is_named() {
+        let dir = std::env::temp_dir().join(format!("lidarfleet-tls-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("ca.pem"), "x").unwrap();
+        std::fs::write(dir.join("cert.pem"), "x").unwrap();
+        let options = TransportOptions {
+            tls_dir: Some(dir.clone()),
+            ..Default::default()
+        };
+        let error = options.to_config().unwrap_err().to_string();
+        assert!(
+            error.contains("tls-dir") && error.contains("key.pem"),
+            "{error}"
+        );
+        std::fs::write(dir.join("key.pem"), "x").unwrap();
+        let text = format!("{}", options.to_config().unwrap());
+        assert!(
+            text.contains("cert.pem") && text.contains("enable_mtls"),
+            "{text}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

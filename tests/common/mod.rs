@@ -109,3 +109,26 @@ pub fn serial() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// Waits for a sample on `subscriber`, up to `within`.
+pub async fn received(
+    subscriber: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    within: Duration,
+) -> Option<String> {
+    let sample = tokio::time::timeout(within, subscriber.recv_async())
+        .await
+        .ok()?
+        .ok()?;
+    Some(sample.key_expr().to_string())
+}
+
+/// Puts `key` once every 100 ms for `duration`: Zenoh drops puts until it knows a subscriber.
+pub async fn keep_putting(session: &zenoh::Session, key: &str, duration: Duration) {
+    let end = tokio::time::Instant::now() + duration;
+    while tokio::time::Instant::now() < end {
+        let _ = session.put(key, "probe").await;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}

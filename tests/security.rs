@@ -1,0 +1,193 @@
+//! The fleet's security on one host: a router started as the base station's is (`lidarfleet
+//! router` over mutual TLS, access control by certificate name), certificates from `lidarfleet
+//! certs`, and clients holding different identities, or none.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::{free_port, keep_putting, lidarfleet, received, wait_for, Process};
+use lidarfleet_bus::{Mode, TransportOptions};
+
+/// Certificates for r1, r2 and the base station, and a router enforcing the fleet's rules.
+struct Fleet {
+    certs: PathBuf,
+    endpoint: String,
+    _router: Process,
+}
+
+impl Fleet {
+    /// With `acl` false, the router checks certificates but lets everyone use every key.
+    fn start(name: &str, acl: bool) -> Self {
+        let certs = std::env::temp_dir().join(format!("lidarfleet-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&certs);
+        make_certs(&certs, &["--robots", "r1,r2"]);
+        let port = free_port();
+        let mut router = lidarfleet();
+        router.args([
+            "router",
+            "--listen",
+            &format!("tls/127.0.0.1:{port}"),
+            "--tls-dir",
+            certs.join("router").to_str().unwrap(),
+        ]);
+        if acl {
+            router.args(["--acl-robots", "r1,r2", "--acl-base", "base"]);
+        }
+        let router = Process::start(&mut router);
+        wait_for("the router", Duration::from_secs(30), || {
+            std::net::TcpStream::connect(("127.0.0.1", port)).ok()
+        });
+        Self {
+            certs,
+            // The name the router's certificate carries, as a robot's endpoint names it.
+            endpoint: format!("tls/localhost:{port}"),
+            _router: router,
+        }
+    }
+
+    fn client(&self, identity: Option<&str>) -> TransportOptions {
+        TransportOptions {
+            mode: Mode::Client,
+            connect: vec![self.endpoint.clone()],
+            tls_dir: identity.map(|name| self.certs.join(name)),
+            ..Default::default()
+        }
+    }
+
+    async fn open(&self, identity: &str) -> zenoh::Session {
+        lidarfleet_bus::open_session(&self.client(Some(identity)))
+            .await
+            .unwrap()
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.certs);
+    }
+}
+
+fn make_certs(out: &Path, extra: &[&str]) {
+    let status = lidarfleet()
+        .args(["certs", "--out", out.to_str().unwrap()])
+        .args(extra)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "lidarfleet certs failed");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_without_the_fleets_certificate_cannot_connect() {
+    let fleet = Fleet::start("no-cert", true);
+    // TLS that trusts the router, but offers no certificate of its own.
+    let mut config = fleet.client(None).to_config().unwrap();
+    let ca = fleet.certs.join("base/ca.pem");
+    config
+        .insert_json5(
+            "transport/link/tls/root_ca_certificate",
+            &format!("{:?}", ca.display().to_string()),
+        )
+        .unwrap();
+    let refused = zenoh::open(config).await;
+    assert!(refused.is_err(), "a client without a certificate connected");
+
+    // Plain TCP to the TLS port.
+    let mut plain = fleet.client(None);
+    plain.connect = vec![fleet.endpoint.replace("tls/", "tcp/")];
+    assert!(lidarfleet_bus::open_session(&plain).await.is_err());
+
+    // A certificate that another authority signed.
+    let stranger = fleet.certs.join("stranger");
+    make_certs(&stranger, &["--robots", "r1"]);
+    let mut forged = fleet.client(None);
+    forged.tls_dir = Some(stranger.join("r1"));
+    assert!(
+        lidarfleet_bus::open_session(&forged).await.is_err(),
+        "a certificate of another authority was accepted"
+    );
+
+    // The fleet's own certificate does connect.
+    fleet.open("r1").await.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_can_neither_publish_nor_read_under_another_robots_keys() {
+    // Without access control, r2 could speak for r1: what the test below checks is the rules.
+    {
+        let open = Fleet::start("no-acl", false);
+        let base = open.open("base").await;
+        let r2 = open.open("r2").await;
+        let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
+        keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(2)).await;
+        assert!(received(&forged, Duration::from_secs(2)).await.is_some());
+    }
+    let fleet = Fleet::start("acl", true);
+    let base = fleet.open("base").await;
+    let r1 = fleet.open("r1").await;
+    let r2 = fleet.open("r2").await;
+
+    // r2 impersonating r1: the base station hears nothing of it, but does hear r2's own key,
+    // so r2 was connected and its puts were routed.
+    let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
+    let own = base.declare_subscriber("fleet/r2/probe").await.unwrap();
+    tokio::join!(
+        keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(3)),
+        keep_putting(&r2, "fleet/r2/probe", Duration::from_secs(3)),
+    );
+    assert_eq!(
+        received(&own, Duration::from_secs(2)).await.as_deref(),
+        Some("fleet/r2/probe")
+    );
+    assert_eq!(received(&forged, Duration::from_millis(500)).await, None);
+
+    // r2 listening to r1: r1's puts reach the base station, not r2.
+    let spy = r2.declare_subscriber("fleet/r1/**").await.unwrap();
+    let base_r1 = base.declare_subscriber("fleet/r1/**").await.unwrap();
+    keep_putting(&r1, "fleet/r1/safety/state", Duration::from_secs(3)).await;
+    assert_eq!(
+        received(&base_r1, Duration::from_secs(2)).await.as_deref(),
+        Some("fleet/r1/safety/state")
+    );
+    assert_eq!(received(&spy, Duration::from_millis(500)).await, None);
+
+    // And r1 may not publish outside the fleet's keys at all.
+    let outside = base.declare_subscriber("elsewhere/**").await.unwrap();
+    keep_putting(&r1, "elsewhere/r1", Duration::from_secs(2)).await;
+    assert_eq!(received(&outside, Duration::from_millis(500)).await, None);
+}
+
+#[test]
+fn certs_keeps_the_authority_and_existing_identities() {
+    let out = std::env::temp_dir().join(format!("lidarfleet-certs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    make_certs(&out, &["--robots", "r1"]);
+    let ca = std::fs::read_to_string(out.join("ca/ca.pem")).unwrap();
+    let r1 = std::fs::read_to_string(out.join("r1/cert.pem")).unwrap();
+    // Adding a robot later: same authority, r1 untouched.
+    make_certs(&out, &["--robots", "r1,r3"]);
+    assert_eq!(std::fs::read_to_string(out.join("ca/ca.pem")).unwrap(), ca);
+    assert_eq!(
+        std::fs::read_to_string(out.join("r1/cert.pem")).unwrap(),
+        r1
+    );
+    assert_eq!(std::fs::read_to_string(out.join("r3/ca.pem")).unwrap(), ca);
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(out.join("r3/key.pem"))
+        .unwrap()
+        .permissions()
+        .mode();
+    assert_eq!(mode & 0o077, 0, "a private key others can read");
+    // A robot id that is not one is refused by name.
+    let bad = lidarfleet()
+        .args(["certs", "--out", out.to_str().unwrap(), "--robots", "R 1"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("R 1"));
+    std::fs::remove_dir_all(&out).unwrap();
+}
