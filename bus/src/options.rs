@@ -139,14 +139,9 @@ impl TransportOptions {
             set(
                 &mut config,
                 "connect",
-                "connect/retry/period_init_ms",
-                "250".into(),
-            )?;
-            set(
-                &mut config,
-                "connect",
-                "connect/retry/period_max_ms",
-                "1000".into(),
+                "connect/retry",
+                r#"{"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}"#
+                    .into(),
             )?;
         }
         if self.config_file.is_none() || self.multicast {
@@ -270,5 +265,6 @@ mod tests {
         let config = TransportOptions::default().to_config().unwrap();
         let text = format!("{config}");
         assert!(text.contains("127.0.0.1:0"), "{text}");
+        assert!(text.contains("\"period_max_ms\":1000"), "{text}");
     }
 }
