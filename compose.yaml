@@ -7,6 +7,10 @@
 # hand clouds over in iceoryx2 shared memory and talk Zenoh over loopback, each also connected to
 # the router for what leaves the robot. Ports inside a robot (loopback Zenoh 745x, metrics 910x)
 # are distinct because its processes share one network namespace.
+#
+# Every link to the router is mutual TLS: each host holds its own identity from `lidarfleet
+# certs` (deploy/certs/<name>, mounted read-only at /certs; build-image.sh makes them), and the
+# router lets robot rN use only fleet/rN/** (its --acl-robots) and the base station everything.
 version: "3.8"
 
 x-image: &image
@@ -16,7 +20,10 @@ x-image: &image
 services:
   router:
     <<: *image
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--metrics-addr", "0.0.0.0:9100"]
+    command: ["router", "--listen", "tls/0.0.0.0:7447", "--acl-robots", "r1,r2", "--acl-base", "base", "--metrics-addr", "0.0.0.0:9100"]
+    environment:
+      LIDARFLEET_TLS_DIR: /certs
+    volumes: ["./deploy/certs/router:/certs:ro"]
     networks: [base, robot1, robot2]
     # The host's loopback reaches the fleet too (operators' tools, the Compose test).
     ports: ["127.0.0.1:7447:7447"]
@@ -24,7 +31,10 @@ services:
   monitor:
     <<: *image
     depends_on: [router]
-    command: ["monitor", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
+    command: ["monitor", "--zenoh-mode", "client", "--connect", "tls/router:7447", "--metrics-addr", "0.0.0.0:9100"]
+    environment:
+      LIDARFLEET_TLS_DIR: /certs
+    volumes: ["./deploy/certs/base:/certs:ro"]
     networks: [base]
 
   # Prometheus scrapes every process (deploy/prometheus.yml); it joins the robots' networks to
@@ -42,12 +52,17 @@ services:
     depends_on: [router]
     environment:
       LIDARFLEET_ROBOT: r1
-      LIDARFLEET_CONNECT: "tcp/router:7447"
+      LIDARFLEET_CONNECT: "tls/router:7447"
+      LIDARFLEET_TLS_DIR: /certs
     command: ["sim", "--fleet-index", "0", "--obey-safety", "--listen", "tcp/127.0.0.1:7451", "--metrics-addr", "0.0.0.0:9101"]
     networks: [robot1]
+    # A link whose peer went silent is given up after ~13 s of retransmissions rather than
+    # Linux's default ~15 min, so Zenoh reconnects as soon as the network is back (a link cut
+    # while data was in flight otherwise waits out the retransmission back-off: ~25 s here).
+    sysctls: {net.ipv4.tcp_retries2: "5"}
     ipc: shareable
     shm_size: "256m"
-    volumes: ["r1-tmp:/tmp"]
+    volumes: ["r1-tmp:/tmp", "./deploy/certs/r1:/certs:ro"]
 
   r1-preprocess:
     <<: *image
@@ -55,11 +70,12 @@ services:
     environment: &r1
       LIDARFLEET_ROBOT: r1
       # The robot's simulator over loopback, and the router for what leaves the robot.
-      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tcp/router:7447"
+      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tls/router:7447"
+      LIDARFLEET_TLS_DIR: /certs
     command: ["preprocess", "--cloud-sensor", "top", "--listen", "tcp/127.0.0.1:7452", "--metrics-addr", "0.0.0.0:9102"]
     network_mode: "service:r1-sim"
     ipc: "service:r1-sim"
-    volumes: ["r1-tmp:/tmp"]
+    volumes: ["r1-tmp:/tmp", "./deploy/certs/r1:/certs:ro"]
 
   r1-safety:
     <<: *image
@@ -68,7 +84,7 @@ services:
     command: ["safety", "--listen", "tcp/127.0.0.1:7453", "--metrics-addr", "0.0.0.0:9103"]
     network_mode: "service:r1-sim"
     ipc: "service:r1-sim"
-    volumes: ["r1-tmp:/tmp"]
+    volumes: ["r1-tmp:/tmp", "./deploy/certs/r1:/certs:ro"]
 
   r1-localise:
     <<: *image
@@ -77,7 +93,7 @@ services:
     command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
     network_mode: "service:r1-sim"
     ipc: "service:r1-sim"
-    volumes: ["r1-tmp:/tmp"]
+    volumes: ["r1-tmp:/tmp", "./deploy/certs/r1:/certs:ro"]
 
   # Robot r2: the same group.
   r2-sim:
@@ -85,12 +101,17 @@ services:
     depends_on: [router]
     environment:
       LIDARFLEET_ROBOT: r2
-      LIDARFLEET_CONNECT: "tcp/router:7447"
+      LIDARFLEET_CONNECT: "tls/router:7447"
+      LIDARFLEET_TLS_DIR: /certs
     command: ["sim", "--fleet-index", "1", "--obey-safety", "--listen", "tcp/127.0.0.1:7451", "--metrics-addr", "0.0.0.0:9101"]
     networks: [robot2]
+    # A link whose peer went silent is given up after ~13 s of retransmissions rather than
+    # Linux's default ~15 min, so Zenoh reconnects as soon as the network is back (a link cut
+    # while data was in flight otherwise waits out the retransmission back-off: ~25 s here).
+    sysctls: {net.ipv4.tcp_retries2: "5"}
     ipc: shareable
     shm_size: "256m"
-    volumes: ["r2-tmp:/tmp"]
+    volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
 
   r2-preprocess:
     <<: *image
@@ -98,11 +119,12 @@ services:
     environment: &r2
       LIDARFLEET_ROBOT: r2
       # The robot's simulator over loopback, and the router for what leaves the robot.
-      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tcp/router:7447"
+      LIDARFLEET_CONNECT: "tcp/127.0.0.1:7451,tls/router:7447"
+      LIDARFLEET_TLS_DIR: /certs
     command: ["preprocess", "--cloud-sensor", "top", "--listen", "tcp/127.0.0.1:7452", "--metrics-addr", "0.0.0.0:9102"]
     network_mode: "service:r2-sim"
     ipc: "service:r2-sim"
-    volumes: ["r2-tmp:/tmp"]
+    volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
 
   r2-safety:
     <<: *image
@@ -111,7 +133,7 @@ services:
     command: ["safety", "--listen", "tcp/127.0.0.1:7453", "--metrics-addr", "0.0.0.0:9103"]
     network_mode: "service:r2-sim"
     ipc: "service:r2-sim"
-    volumes: ["r2-tmp:/tmp"]
+    volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
 
   r2-localise:
     <<: *image
@@ -120,7 +142,7 @@ services:
     command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
     network_mode: "service:r2-sim"
     ipc: "service:r2-sim"
-    volumes: ["r2-tmp:/tmp"]
+    volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
 
 networks:
   base:

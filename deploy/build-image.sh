@@ -20,6 +20,8 @@ done
 # The built-in world's walls as a ROS map, for the robots' localisers (/maps/office.yaml).
 mkdir -p "$build/rootfs/maps"
 "$binary" sim --write-map "$build/rootfs/maps/office.yaml" > /dev/null
+# The fleet's certificates (deploy/certs, not in git): made once, kept across builds.
+"$binary" certs --out deploy/certs --robots r1,r2 --base base > /dev/null
 cp deploy/Dockerfile "$build/Dockerfile"
 docker build --quiet -t lidarfleet:latest "$build"
 echo "built lidarfleet:latest ($(du -sh "$build/rootfs" | cut -f1) root file system)"

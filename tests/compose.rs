@@ -5,6 +5,8 @@
 //! an engine answers. Without it the test says why and passes.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -113,8 +115,13 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
             .unwrap()
             .success());
         let killed = Instant::now();
+        // Only states decided after the kill count (the subscriber may hold older ones).
+        let killed_ns = lidarfleet_bus::clock::now_ns();
         let stopped = loop {
             let state: lidarfleet_proto::safety::SafetyState = next_state(&mut states).await;
+            if state.header.stamp_ns < killed_ns {
+                continue;
+            }
             if state.decision == SafetyDecision::Stop && state.reason.contains("stale") {
                 break killed.elapsed();
             }
@@ -149,17 +156,78 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
     });
 }
 
-/// A client of the router on the host's loopback, as an operator's tool on the base would be.
+/// A client of the router on the host's loopback, as an operator's tool on the base would be:
+/// it holds the base station's identity.
 async fn router_client() -> zenoh::Session {
-    use lidarfleet_bus::{open_session, Mode, TransportOptions};
+    lidarfleet_bus::open_session(&client_options(Some("base")))
+        .await
+        .unwrap()
+}
 
-    open_session(&TransportOptions {
-        mode: Mode::Client,
-        connect: vec!["tcp/127.0.0.1:7447".into()],
-        ..TransportOptions::default()
-    })
-    .await
-    .unwrap()
+/// Options of a client of the router on the host's loopback holding `identity` (a folder of
+/// deploy/certs, as `lidarfleet certs` made it for build-image.sh), or no certificate.
+fn client_options(identity: Option<&str>) -> lidarfleet_bus::TransportOptions {
+    lidarfleet_bus::TransportOptions {
+        mode: lidarfleet_bus::Mode::Client,
+        // `localhost` is one of the names on the router's certificate.
+        connect: vec!["tls/localhost:7447".into()],
+        tls_dir: identity.map(|name| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("deploy/certs")
+                .join(name)
+        }),
+        ..Default::default()
+    }
+}
+
+/// Security: the router refuses a client without a certificate, and one with plain TCP; a
+/// client holding r2's certificate cannot publish under `fleet/r1/**` (the base station
+/// receives nothing from it, though it does receive r2's own keys).
+fn the_router_refuses_strangers_and_impersonators() {
+    use common::{keep_putting, received};
+
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let mut plain = client_options(None);
+        plain.connect = vec!["tcp/127.0.0.1:7447".into()];
+        assert!(
+            lidarfleet_bus::open_session(&plain).await.is_err(),
+            "plain TCP reached the router"
+        );
+        let mut anonymous = client_options(None).to_config().unwrap();
+        let ca = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/certs/base/ca.pem");
+        anonymous
+            .insert_json5(
+                "transport/link/tls/root_ca_certificate",
+                &format!("{:?}", ca.display().to_string()),
+            )
+            .unwrap();
+        assert!(
+            zenoh::open(anonymous).await.is_err(),
+            "a client without a certificate reached the router"
+        );
+
+        let base = router_client().await;
+        let r2 = lidarfleet_bus::open_session(&client_options(Some("r2")))
+            .await
+            .unwrap();
+        let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
+        let own = base.declare_subscriber("fleet/r2/intruder").await.unwrap();
+        tokio::join!(
+            keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(3)),
+            keep_putting(&r2, "fleet/r2/intruder", Duration::from_secs(3)),
+        );
+        assert_eq!(
+            received(&own, Duration::from_secs(2)).await.as_deref(),
+            Some("fleet/r2/intruder"),
+            "r2's identity did not reach the base at all"
+        );
+        assert_eq!(
+            received(&forged, Duration::from_millis(500)).await,
+            None,
+            "r2's identity published under fleet/r1/**"
+        );
+    });
 }
 
 async fn next_state(
@@ -239,8 +307,253 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
             "the base did not receive {robot}'s safety state: {received:?}"
         );
     }
+    end_to_end_latency_from_both_robots_to_the_base();
+    the_router_refuses_strangers_and_impersonators();
     a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
     every_process_reconnects_after_the_router_restarts();
+    a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete();
+}
+
+/// Figures (docs/BENCHMARKS.md): from acquisition on a robot to receipt by a base-station
+/// client, through the robot's TLS link and the router, for each robot's scans (40 Hz, 1081
+/// beams) and safety states (50 Hz), over 10 s. The containers share the host's clock.
+fn end_to_end_latency_from_both_robots_to_the_base() {
+    use lidarfleet_bus::{Metrics, Subscriber};
+    use lidarfleet_proto::safety::SafetyState;
+    use lidarfleet_proto::sensors::LaserScan;
+
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let session = router_client().await;
+        let metrics = Metrics::new("test", "compose");
+        let mut scans: Subscriber<LaserScan> =
+            Subscriber::declare_key(&session, "fleet/*/lidar/front/scan", &metrics)
+                .await
+                .unwrap();
+        let mut states: Subscriber<SafetyState> =
+            Subscriber::declare_key(&session, "fleet/*/safety/state", &metrics)
+                .await
+                .unwrap();
+        let mut latencies: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+        let end = tokio::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            let (key, latency) = tokio::select! {
+                r = scans.recv() => { let r = r.unwrap(); (r.key, r.latency_s) }
+                r = states.recv() => { let r = r.unwrap(); (r.key, r.latency_s) }
+                _ = tokio::time::sleep_until(end) => break,
+            };
+            latencies.entry(key).or_default().push(latency * 1e3);
+        }
+        for (key, ms) in &mut latencies {
+            ms.sort_by(f64::total_cmp);
+            let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+            println!(
+                "latency robot -> base, {key}: {} messages, p50 {:.2} ms, p99 {:.2} ms",
+                ms.len(),
+                at(0.5),
+                at(0.99)
+            );
+        }
+        for robot in ["r1", "r2"] {
+            for stream in ["lidar/front/scan", "safety/state"] {
+                let key = format!("fleet/{robot}/{stream}");
+                assert!(
+                    latencies.get(&key).is_some_and(|v| v.len() > 100),
+                    "too little of {key} at the base in 10 s: {:?}",
+                    latencies.get(&key).map(Vec::len)
+                );
+            }
+        }
+    });
+}
+
+/// `GET /metrics` of a process of the robot whose simulator container is `sim_service`, from
+/// inside the robot's network namespace (so it works while the robot is cut off).
+fn scrape_on_robot(sim_service: &str, port: u16) -> String {
+    let pid = inspect(sim_service, "{{.State.Pid}}");
+    let output = Command::new("nsenter")
+        .args(["-t", &pid, "-n", "curl", "-s", "--max-time", "5"])
+        .arg(format!("http://127.0.0.1:{port}/metrics"))
+        .output()
+        .expect("nsenter runs");
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+/// What r1's safety process has counted so far.
+#[derive(Debug, Clone, Copy)]
+struct SafetyCounts {
+    at: Instant,
+    states: f64,
+    hazard_lists: f64,
+    hazard_decisions: f64,
+    input_decisions: f64,
+}
+
+impl SafetyCounts {
+    fn of_r1() -> Self {
+        let body = scrape_on_robot("r1-sim", 9103);
+        let value = |name: &str| common::metric(&body, name).unwrap_or(0.0);
+        let decisions = |decision: &str, cause: &str| {
+            value(&format!(
+                "lidarfleet_safety_decisions_total{{decision=\"{decision}\",cause=\"{cause}\"}}"
+            ))
+        };
+        Self {
+            at: Instant::now(),
+            states: value("lidarfleet_messages_out_total{stream=\"fleet/r1/safety/state\"}"),
+            hazard_lists: value(
+                "lidarfleet_messages_out_total{stream=\"fleet/r1/safety/hazards\"}",
+            ),
+            hazard_decisions: decisions("stop", "hazard") + decisions("slow", "hazard"),
+            input_decisions: decisions("stop", "input"),
+        }
+    }
+}
+
+/// Link cut: r1's simulator container (whose network namespace the robot's processes share)
+/// leaves its network for 30 s. On the robot, safety goes on at its full rate on local inputs
+/// and still decides on hazards; after reconnection the base station hears r1 again within 5 s,
+/// and receives every hazard list r1 made meanwhile (lossless: sequence numbers contiguous).
+fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete() {
+    use lidarfleet_bus::{LosslessSubscriber, Metrics, Subscriber};
+    use lidarfleet_proto::safety::{HazardList, SafetyState};
+
+    let id = String::from_utf8(
+        compose()
+            .unwrap()
+            .args(["ps", "-q", "r1-sim"])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap()
+    .trim()
+    .to_string();
+    let network = inspect(
+        "r1-sim",
+        "{{range $name, $_ := .NetworkSettings.Networks}}{{$name}}{{end}}",
+    );
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let session = router_client().await;
+        let metrics = Metrics::new("test", "compose");
+        let mut hazards: LosslessSubscriber<HazardList> = LosslessSubscriber::declare_with_queue(
+            &session,
+            "fleet/r1/safety/hazards",
+            4096,
+            &metrics,
+        )
+        .await
+        .unwrap();
+        let mut states: Subscriber<SafetyState> =
+            Subscriber::declare_key(&session, "fleet/r1/safety/state", &metrics)
+                .await
+                .unwrap();
+        let mut seqs = Vec::new();
+        while seqs.len() < 20 {
+            seqs.push(next_hazards(&mut hazards).await);
+        }
+
+        let before = SafetyCounts::of_r1();
+        let cut_at_ns = lidarfleet_bus::clock::now_ns();
+        let cut = Command::new("docker")
+            .args(["network", "disconnect", &network, &id])
+            .status()
+            .unwrap();
+        assert!(cut.success(), "docker network disconnect failed");
+        tokio::time::sleep(Duration::from_secs(30)).await;
+        let during = SafetyCounts::of_r1();
+        let reconnect = Command::new("docker")
+            .args(["network", "connect", "--alias", "r1-sim", &network, &id])
+            .status()
+            .unwrap();
+        assert!(reconnect.success(), "docker network connect failed");
+        let reconnected = Instant::now();
+
+        let seconds = during.at.duration_since(before.at).as_secs_f64();
+        let rate = (during.states - before.states) / seconds;
+        let lists = during.hazard_lists - before.hazard_lists;
+        let hazard_decisions = during.hazard_decisions - before.hazard_decisions;
+        println!(
+            "cut off {seconds:.1} s: r1 published {rate:.1} safety states/s, {lists} hazard lists, \
+             {hazard_decisions} stop/slow decisions for hazards, {} for inputs",
+            during.input_decisions - before.input_decisions
+        );
+        assert!(
+            rate > 45.0,
+            "safety states at {rate:.1}/s while cut off (50 expected)"
+        );
+        assert!(
+            lists > 10.0 * seconds * 0.8,
+            "{lists} hazard lists in {seconds:.0} s"
+        );
+        // Its inputs are all on the robot: a stale one is at most a rare late frame on this
+        // machine's two cores (which the robot answers with a stop, as it should).
+        let input_stops = during.input_decisions - before.input_decisions;
+        let decisions = during.states - before.states;
+        assert!(
+            input_stops <= 0.01 * decisions,
+            "{input_stops} of {decisions} decisions stopped for a missing input while only the network was gone"
+        );
+        assert!(hazard_decisions > 0.0, "r1 met no hazard while cut off");
+
+        // The base hears r1 again (states queued from before the cut do not count).
+        let first = loop {
+            let remaining = Duration::from_secs(5).saturating_sub(reconnected.elapsed());
+            match tokio::time::timeout(remaining, states.recv()).await {
+                Ok(Ok(state)) if state.message.header.stamp_ns > cut_at_ns => {
+                    break reconnected.elapsed()
+                }
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => panic!("{e}"),
+                Err(_) => panic!("no safety state from r1 within 5 s of reconnection"),
+            }
+        };
+        println!(
+            "r1's safety state at the base {:.1} s after reconnection",
+            first.as_secs_f64()
+        );
+
+        // Every hazard list, the cut's included, in order.
+        let last_before = *seqs.last().unwrap();
+        let wanted = last_before + lists as u64 + 20;
+        while *seqs.last().unwrap() < wanted {
+            seqs.push(next_hazards(&mut hazards).await);
+        }
+        let gaps: Vec<_> = seqs.windows(2).filter(|w| w[1] != w[0] + 1).collect();
+        assert!(
+            gaps.is_empty(),
+            "hazard lists missing or repeated: {gaps:?}"
+        );
+        let text = metrics.render();
+        let recovered = common::metric(
+            &text,
+            "lidarfleet_recovered_total{stream=\"fleet/r1/safety/hazards\"}",
+        )
+        .unwrap_or(0.0);
+        println!(
+            "{} hazard lists in sequence, {recovered} of them recovered from r1's history, \
+             complete {:.1} s after reconnection",
+            seqs.len(),
+            reconnected.elapsed().as_secs_f64()
+        );
+        assert!(
+            recovered > 0.0,
+            "nothing was recovered: the cut lost nothing?"
+        );
+    });
+}
+
+async fn next_hazards(
+    hazards: &mut lidarfleet_bus::LosslessSubscriber<lidarfleet_proto::safety::HazardList>,
+) -> u64 {
+    tokio::time::timeout(Duration::from_secs(20), hazards.recv())
+        .await
+        .expect("no hazard list for 20 s")
+        .unwrap()
+        .message
+        .header
+        .seq
 }
 
 /// Router restart: both robots' safety states reach a client of the router again within 10 s

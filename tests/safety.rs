@@ -178,12 +178,12 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     let safety = scrape(base + 4).unwrap_or_default();
     let stops = metric(
         &safety,
-        "lidarfleet_safety_decisions_total{decision=\"stop\"}",
+        "lidarfleet_safety_decisions_total{decision=\"stop\",cause=\"hazard\"}",
     )
     .unwrap_or(0.0);
     let gos = metric(
         &safety,
-        "lidarfleet_safety_decisions_total{decision=\"go\"}",
+        "lidarfleet_safety_decisions_total{decision=\"go\",cause=\"clear\"}",
     )
     .unwrap_or(0.0);
     drop(demo);

@@ -16,11 +16,13 @@
 pub mod access;
 pub mod clock;
 pub mod lifecycle;
+pub mod lossless;
 pub mod metrics;
 pub mod options;
 pub mod shm;
 pub mod typed;
 
+pub use lossless::{LosslessPublisher, LosslessSubscriber};
 pub use metrics::Metrics;
 pub use options::{open_session, Mode, TransportOptions};
 pub use typed::{Publisher, Received, Subscriber};

@@ -10,7 +10,8 @@
 //! | `lidarfleet_messages_out_total` | `stream` | messages published |
 //! | `lidarfleet_bytes_in_total`, `lidarfleet_bytes_out_total` | `stream` | payload bytes |
 //! | `lidarfleet_decode_errors_total` | `stream`, `reason` | refused payloads, by `DecodeError::reason` |
-//! | `lidarfleet_drops_total` | `stream`, `reason` | messages dropped (queue full, no consumer, ...) |
+//! | `lidarfleet_drops_total` | `stream`, `reason` | messages dropped (queue full, no consumer, ...; `unrecovered`: lost by a lossless stream for good) |
+//! | `lidarfleet_recovered_total` | `stream` | messages of a lossless stream fetched again from its publisher's history after a gap |
 //! | `lidarfleet_shm_stale_nodes_cleaned_total` | | iceoryx2 resources of dead processes removed |
 //! | `lidarfleet_process_resident_memory_bytes` | | resident set size, shared memory included |
 //! | `lidarfleet_process_resident_shared_memory_bytes` | | resident shared-memory pages (iceoryx2) |
@@ -71,6 +72,7 @@ pub struct Metrics {
     pub bytes_out: Family<StreamLabel, Counter>,
     pub decode_errors: Family<ReasonLabel, Counter>,
     pub drops: Family<ReasonLabel, Counter>,
+    pub recovered: Family<StreamLabel, Counter>,
     pub shm_stale_nodes_cleaned: Counter,
     resident_memory: Gauge,
     shared_memory: Gauge,
@@ -91,6 +93,7 @@ impl Metrics {
             bytes_out: Family::default(),
             decode_errors: Family::default(),
             drops: Family::default(),
+            recovered: Family::default(),
             shm_stale_nodes_cleaned: Counter::default(),
             resident_memory: Gauge::default(),
             shared_memory: Gauge::default(),
@@ -135,6 +138,11 @@ impl Metrics {
             "lidarfleet_drops",
             "Messages dropped, by reason",
             metrics.drops.clone(),
+        );
+        registry.register(
+            "lidarfleet_recovered",
+            "Messages of lossless streams fetched again from the publisher's history after a gap",
+            metrics.recovered.clone(),
         );
         registry.register(
             "lidarfleet_shm_stale_nodes_cleaned",

@@ -135,7 +135,16 @@ impl TransportOptions {
         }
         if self.config_file.is_none() {
             // A robot whose link comes back (a cut cable, a router restart) reconnects within a
-            // second, rather than Zenoh's default back-off of up to 4 s.
+            // second or two, rather than Zenoh's default back-off of up to 4 s after an attempt
+            // that may hang for 10 s while the network is down: attempts retry every second at
+            // most, and one that has not opened in 2.5 s is given up (a TLS handshake on a LAN
+            // takes milliseconds).
+            set(
+                &mut config,
+                "connect",
+                "transport/unicast/open_timeout",
+                "2500".into(),
+            )?;
             set(
                 &mut config,
                 "connect",

@@ -12,7 +12,7 @@
 //! No class blocks: a slow or absent remote subscriber can never stall the producer (a safety
 //! loop on the robot must not wait on the network). What a congested link drops is counted by
 //! the subscriber's sequence-gap check and by Zenoh; lossless streams recover what they missed
-//! from the publisher's history (see docs/ARCHITECTURE.md).
+//! from the publisher's history ([`crate::lossless`]).
 
 use std::collections::HashSet;
 use std::marker::PhantomData;
@@ -237,7 +237,17 @@ impl<M: Message> Subscriber<M> {
         key_expr: &str,
         metrics: &Metrics,
     ) -> Result<Self, BusError> {
-        let raw = RawSubscriber::declare(session, key_expr, DEFAULT_QUEUE, metrics).await?;
+        Self::declare_key_with_queue(session, key_expr, DEFAULT_QUEUE, metrics).await
+    }
+
+    /// The same, queueing up to `queue` messages before it drops (and counts) new ones.
+    pub async fn declare_key_with_queue(
+        session: &Session,
+        key_expr: &str,
+        queue: usize,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
+        let raw = RawSubscriber::declare(session, key_expr, queue, metrics).await?;
         Ok(Self {
             raw,
             metrics: metrics.clone(),

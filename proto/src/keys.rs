@@ -12,7 +12,8 @@
 //! fleet/<robot>/camera/<camera>/detections                   (CameraDetections)
 //! fleet/<robot>/pose                     localisation        (PoseEstimate)
 //! fleet/<robot>/safety/state             go / slow / stop    (SafetyState)
-//! fleet/<robot>/safety/hazards           hazards             (HazardList)
+//! fleet/<robot>/safety/hazards           hazards             (HazardList; lossless)
+//! fleet/<robot>/safety/hazards/history   queryable: the hazard lists sent last, for recovery
 //! fleet/<robot>/safety/alert             plain words         (Alert)
 //! fleet/<robot>/sim/truth                simulator truth     (GroundTruthPose)
 //! fleet/<robot>/health/<process>         liveliness token of each process
@@ -199,6 +200,12 @@ pub fn split(key: &str) -> Option<(&str, &str)> {
 }
 
 /// The iceoryx2 service name of a key: the same hierarchy under `lidarfleet/`.
+/// `<key>/history`: where the publisher of a lossless stream on `key` answers queries for the
+/// messages it sent last (`?from=<seq>;to=<seq>`, inclusive).
+pub fn history(key: &str) -> String {
+    format!("{key}/history")
+}
+
 pub fn shm_service(key: &str) -> String {
     format!("lidarfleet/{key}")
 }

@@ -82,6 +82,9 @@ struct InputLabel {
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct DecisionLabel {
     decision: String,
+    /// Why: `hazard` (something in the path), `input` (an input missing, stale or unhealthy),
+    /// or `clear`.
+    cause: &'static str,
 }
 
 /// What a cloud thread reports.
@@ -224,8 +227,14 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
     let mut speed_check = lidarfleet_safety::consistency::SpeedCheck::default();
     let state_out =
         Publisher::declare(&ctx.session, &topics::safety_state(&robot), &ctx.metrics).await?;
-    let hazards_out =
-        Publisher::declare(&ctx.session, &topics::hazards(&robot), &ctx.metrics).await?;
+    // Lossless: the base station gets every hazard list, also those sent while its link was cut.
+    let hazards_out = lidarfleet_bus::LosslessPublisher::declare(
+        &ctx.session,
+        &topics::hazards(&robot),
+        lidarfleet_bus::lossless::DEFAULT_HISTORY,
+        &ctx.metrics,
+    )
+    .await?;
     let alert_out = Publisher::declare(&ctx.session, &topics::alert(&robot), &ctx.metrics).await?;
 
     let decision_latency: Family<InputLabel, Histogram, fn() -> Histogram> =
@@ -359,6 +368,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                     .map(|h| (h, h.distance_m)),
             )
             .min_by(|a, b| a.1.total_cmp(&b.1));
+        let input_failed = fault.is_some();
         let verdict = decider.decide(
             &Situation {
                 nearest_in_path_m: nearest.map(|(_, d)| d),
@@ -384,6 +394,11 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
         decisions
             .get_or_create(&DecisionLabel {
                 decision: format!("{:?}", state.decision).to_lowercase(),
+                cause: match state.decision {
+                    _ if input_failed => "input",
+                    SafetyDecision::Go => "clear",
+                    _ => "hazard",
+                },
             })
             .inc();
         if let Some((input, stamp)) = trigger {
