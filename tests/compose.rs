@@ -594,3 +594,42 @@ fn every_process_reconnects_after_the_router_restarts() {
         );
     });
 }
+
+/// The real-site templates (deploy/site) are valid Compose files once their variables are set,
+/// and refuse to start without them.
+#[test]
+fn the_site_templates_are_valid_compose_files() {
+    let Some(_) = compose() else {
+        println!("skipped: neither `docker compose` nor `docker-compose` runs here");
+        return;
+    };
+    for (file, vars) in [
+        ("deploy/site/robot.yaml", vec![("ROBOT", "r3"), ("BASE", "base.example")]),
+        ("deploy/site/base.yaml", vec![("ROBOTS", "r1,r2,r3")]),
+    ] {
+        let run = |with_vars: bool| {
+            let mut command = compose().unwrap();
+            command.args(["-f", file, "config"]);
+            for (name, value) in &vars {
+                command.env_remove(name);
+                if with_vars {
+                    command.env(name, value);
+                }
+            }
+            command.output().unwrap()
+        };
+        let ok = run(true);
+        assert!(
+            ok.status.success(),
+            "{file}: {}",
+            String::from_utf8_lossy(&ok.stderr)
+        );
+        let missing = run(false);
+        assert!(!missing.status.success(), "{file} started without its variables");
+        assert!(
+            String::from_utf8_lossy(&missing.stderr).contains(vars[0].0),
+            "{file}: {}",
+            String::from_utf8_lossy(&missing.stderr)
+        );
+    }
+}
