@@ -15,7 +15,7 @@
 //! | `lidarfleet_shm_stale_nodes_cleaned_total` | | iceoryx2 resources of dead processes removed |
 //! | `lidarfleet_process_resident_memory_bytes` | | resident set size, shared memory included |
 //! | `lidarfleet_process_resident_shared_memory_bytes` | | resident shared-memory pages (iceoryx2) |
-//! | `lidarfleet_process_cpu_seconds_total` | | user + system CPU time |
+//! | `lidarfleet_process_cpu_seconds` | | user + system CPU time (a gauge, read at each scrape) |
 //! | `lidarfleet_process_info` | `process`, `robot` | always 1 |
 
 use std::sync::{Arc, Mutex};

@@ -3,6 +3,7 @@
 
 use clap::Subcommand;
 
+mod fleet;
 mod handoff;
 mod hazards;
 mod preprocess;
@@ -14,6 +15,8 @@ mod vlp16;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// How many robots at full sensor rate one base station (router + monitor) keeps up with.
+    Fleet(fleet::FleetBenchArgs),
     /// Latency and throughput of iceoryx2, Zenoh peer-to-peer and Zenoh through a router.
     Transport(transport::TransportBenchArgs),
     /// Rays per second of each simulated sensor, single thread.
@@ -35,6 +38,7 @@ pub enum BenchCommand {
 pub async fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Transport(args) => transport::run(args).await,
+        BenchCommand::Fleet(args) => fleet::run(args).await,
         BenchCommand::Sim(args) => sim::run(args),
         BenchCommand::Vlp16(args) => vlp16::run(args),
         BenchCommand::Handoff(args) => handoff::run(args).await,
