@@ -279,3 +279,72 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     assert!(f("worst_m") < 0.35, "worst {} m", f("worst_m"));
     assert!(f("accepted_rate") > 0.9);
 }
+
+/// The localise service refuses a map it cannot use before doing anything else: it exits with an
+/// error naming the file and, where one is to blame, the field.
+#[test]
+fn the_localiser_refuses_a_bad_map_naming_the_file_and_field() {
+    let dir = std::env::temp_dir().join(format!("lidarfleet-badmap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let write = |name: &str, text: &[u8]| {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let good_header = "resolution: 0.05\norigin: [0.0, 0.0, 0.0]\n";
+    // A 4 x 4 PGM cut short after 5 of its 16 pixels.
+    let truncated = write("short.pgm", b"P5\n4 4\n255\n\xfe\xfe\xfe\xfe\xfe");
+    let cases = [
+        (dir.join("absent.yaml"), vec!["absent.yaml"]),
+        (
+            write(
+                "no-image.yaml",
+                format!("image: missing.pgm\n{good_header}").as_bytes(),
+            ),
+            vec!["missing.pgm"],
+        ),
+        (
+            write(
+                "mode.yaml",
+                format!("image: short.pgm\n{good_header}mode: fancy\n").as_bytes(),
+            ),
+            vec!["mode.yaml", "mode"],
+        ),
+        (
+            write(
+                "field.yaml",
+                format!("image: short.pgm\n{good_header}colour: blue\n").as_bytes(),
+            ),
+            vec!["field.yaml", "colour"],
+        ),
+        (
+            write(
+                "truncated.yaml",
+                format!("image: short.pgm\n{good_header}").as_bytes(),
+            ),
+            vec![truncated.file_name().unwrap().to_str().unwrap()],
+        ),
+    ];
+    for (map, expected) in cases {
+        let output = lidarfleet()
+            .args([
+                "localise",
+                "--map",
+                map.to_str().unwrap(),
+                "--initial-pose",
+                "0,0,0",
+            ])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{} was accepted", map.display());
+        for word in expected {
+            assert!(
+                stderr.contains(word),
+                "{}: the error does not name {word:?}: {stderr}",
+                map.display()
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
