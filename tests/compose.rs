@@ -604,7 +604,10 @@ fn the_site_templates_are_valid_compose_files() {
         return;
     };
     for (file, vars) in [
-        ("deploy/site/robot.yaml", vec![("ROBOT", "r3"), ("BASE", "base.example")]),
+        (
+            "deploy/site/robot.yaml",
+            vec![("ROBOT", "r3"), ("BASE", "base.example")],
+        ),
         ("deploy/site/base.yaml", vec![("ROBOTS", "r1,r2,r3")]),
     ] {
         let run = |with_vars: bool| {
@@ -625,7 +628,10 @@ fn the_site_templates_are_valid_compose_files() {
             String::from_utf8_lossy(&ok.stderr)
         );
         let missing = run(false);
-        assert!(!missing.status.success(), "{file} started without its variables");
+        assert!(
+            !missing.status.success(),
+            "{file} started without its variables"
+        );
         assert!(
             String::from_utf8_lossy(&missing.stderr).contains(vars[0].0),
             "{file}: {}",
