@@ -223,6 +223,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
+    let mut map_prefers = 0usize;
     let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
     let mut problem_scans = Vec::new();
@@ -289,6 +290,13 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
         let failed = e_m > 0.3 || e_deg > 5.0;
         failures += usize::from(failed);
+        // A failure the map itself prefers: the scan fits it at least as well where we put it
+        // as at the reference pose (the map, made from other scans, or the reference disagrees
+        // with this scan there).
+        if failed {
+            let at_reference = lidarfleet_localise::icp::inliers(&field, &points, truth, 0.05);
+            map_prefers += usize::from(result.inliers >= at_reference);
+        }
         if confidence >= args.confidence {
             claimed += 1;
             confident_wrong += usize::from(failed);
@@ -333,7 +341,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         q(&times_ms, 0.95)
     );
     println!(
-        "failures (over 0.3 m or 5 deg): {failures} of {} ({:.2} %)",
+        "failures (over 0.3 m or 5 deg): {failures} of {} ({:.2} %); {map_prefers} of them fit the map at least as well as the reference pose does",
         test.len(),
         fail_rate * 100.0
     );
