@@ -556,11 +556,12 @@ async fn next_hazards(
         .seq
 }
 
-/// Router restart: both robots' safety states reach a client of the router again within 10 s
-/// of the router being back, with nothing restarted by hand.
+/// Router restart: within 10 s of the router being back, with nothing restarted by hand, every
+/// process holds its liveliness token through it again (the monitor and the eight robot
+/// processes) and every robot process's output reaches a client of it.
 fn every_process_reconnects_after_the_router_restarts() {
-    use lidarfleet_bus::{Metrics, Subscriber};
-    use lidarfleet_proto::safety::SafetyState;
+    use lidarfleet_bus::typed::RawSubscriber;
+    use lidarfleet_bus::Metrics;
 
     let mut restart = compose().unwrap();
     assert!(restart
@@ -573,23 +574,51 @@ fn every_process_reconnects_after_the_router_restarts() {
     runtime.block_on(async {
         let session = router_client().await;
         let metrics = Metrics::new("test", "compose");
-        let mut states: Subscriber<SafetyState> =
-            Subscriber::declare_key(&session, "fleet/*/safety/state", &metrics)
-                .await
-                .unwrap();
-        let mut seen = std::collections::HashSet::new();
-        while seen.len() < 2 {
+        let mut streams = RawSubscriber::declare(&session, "fleet/**", 4096, &metrics)
+            .await
+            .unwrap();
+        let mut wanted: std::collections::BTreeSet<String> = ["r1", "r2"]
+            .iter()
+            .flat_map(|r| {
+                ["sim/truth", "lidar/front/projected", "safety/state", "pose"]
+                    .map(|stream| format!("fleet/{r}/{stream}"))
+            })
+            .collect();
+        while !wanted.is_empty() {
             let remaining = Duration::from_secs(10).saturating_sub(back.elapsed());
-            let received = tokio::time::timeout(remaining, states.recv())
+            let sample = tokio::time::timeout(remaining, streams.recv())
                 .await
                 .unwrap_or_else(|_| {
-                    panic!("10 s after the router restarted only {seen:?} came back")
+                    panic!("10 s after the router restarted, still nothing on {wanted:?}")
                 })
                 .unwrap();
-            seen.insert(received.message.header.robot.clone());
+            wanted.remove(&sample.key);
+        }
+        let streams_back = back.elapsed();
+        let mut alive = Vec::new();
+        while alive.len() < 9 {
+            assert!(
+                back.elapsed() < Duration::from_secs(10),
+                "10 s after the router restarted only these processes are alive: {alive:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let replies = session
+                .liveliness()
+                .get("fleet/*/health/**")
+                .timeout(Duration::from_secs(1))
+                .await
+                .unwrap();
+            alive.clear();
+            while let Ok(reply) = replies.recv_async().await {
+                if let Ok(token) = reply.result() {
+                    alive.push(token.key_expr().to_string());
+                }
+            }
         }
         println!(
-            "both robots' safety states through the restarted router after {:.1} s",
+            "through the restarted router: every robot process's output after {:.1} s, all nine \
+             processes' liveliness after {:.1} s",
+            streams_back.as_secs_f64(),
             back.elapsed().as_secs_f64()
         );
     });
