@@ -57,6 +57,37 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         }
     });
     let mut pipeline_ms: Vec<f64> = Vec::new();
+    // VLP-16 frames as they reach this host's shared-memory subscribers (as they reach
+    // preprocess): the simulator casts a frame's 28,800 rays after its stamp, which a real
+    // sensor does not.
+    let cloud_arrivals = std::sync::Arc::new(std::sync::Mutex::new(std::collections::HashMap::<
+        u64,
+        u64,
+    >::new()));
+    let stop_clouds = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let cloud_thread = (!args.no_lidar3d).then(|| {
+        let (writer, stop) = (cloud_arrivals.clone(), stop_clouds.clone());
+        let key = topics::cloud(&id, "top").key().to_string();
+        let metrics = metrics.clone();
+        std::thread::spawn(move || -> anyhow::Result<()> {
+            let node = lidarfleet_bus::shm::open_node(
+                &format!("bench_clouds_{}", std::process::id()),
+                &metrics,
+            )?;
+            let clouds = lidarfleet_bus::shm::CloudSubscriber::create(&node, &key)?;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Some(sample) = clouds.recv_timeout(Duration::from_millis(100))? {
+                    let now = lidarfleet_bus::clock::now_ns();
+                    writer
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(sample.header.stamp_ns, now);
+                }
+            }
+            Ok(())
+        })
+    });
+    let mut cloud_pipeline_ms: Vec<f64> = Vec::new();
     let node = |process: &str| -> Vec<String> {
         [process, "--robot", &robot, "--connect", &endpoint]
             .iter()
@@ -100,19 +131,26 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             if let (Some(now), Some(before)) = (age.age_ms, last_age[i]) {
                 if now < before && measuring {
                     latencies[i].push(f64::from(now));
-                    if names[i] == "lidar/front/labelled" {
-                        let frame_stamp = state
-                            .header
-                            .stamp_ns
-                            .saturating_sub((f64::from(now) * 1e6) as u64);
-                        let table = arrivals.lock().unwrap_or_else(|e| e.into_inner());
-                        // The age is rounded to f32 milliseconds: match within 20 us.
-                        if let Some((_, arrived)) =
-                            table.iter().find(|(s, _)| s.abs_diff(frame_stamp) < 20_000)
-                        {
-                            pipeline_ms
-                                .push(state.header.stamp_ns.saturating_sub(*arrived) as f64 / 1e6);
+                    let (table, into) = match names[i].as_str() {
+                        "lidar/front/labelled" => (&arrivals, &mut pipeline_ms),
+                        "lidar/top/labelled" => (&cloud_arrivals, &mut cloud_pipeline_ms),
+                        _ => {
+                            last_age[i] = age.age_ms;
+                            continue;
                         }
+                    };
+                    let frame_stamp = state
+                        .header
+                        .stamp_ns
+                        .saturating_sub((f64::from(now) * 1e6) as u64);
+                    let table = table.lock().unwrap_or_else(|e| e.into_inner());
+                    // The age is rounded to f32 milliseconds: match within 20 us per 10 ms.
+                    let tolerance = 20_000 + (f64::from(now) * 2e3) as u64;
+                    if let Some((_, arrived)) = table
+                        .iter()
+                        .find(|(s, _)| s.abs_diff(frame_stamp) < tolerance)
+                    {
+                        into.push(state.header.stamp_ns.saturating_sub(*arrived) as f64 / 1e6);
                     }
                 }
             }
@@ -120,6 +158,14 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         }
     }
     children.stop().await;
+    stop_clouds.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(thread) = cloud_thread {
+        match thread.join() {
+            Ok(Err(e)) => tracing::warn!("the cloud subscriber stopped: {e:#}"),
+            Err(_) => tracing::warn!("the cloud subscriber panicked"),
+            Ok(Ok(())) => {}
+        }
+    }
     let rate = counted as f64 / args.duration_s;
     println!("| input | frames | p50 (ms) | p99 (ms) | max (ms) |\n|---|---:|---:|---:|---:|");
     let mut figures = serde_json::Map::new();
@@ -143,19 +189,25 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         figures.insert(format!("{short}_p50_ms"), p50.into());
         figures.insert(format!("{short}_p99_ms"), p99.into());
     }
-    if !pipeline_ms.is_empty() {
-        pipeline_ms.sort_by(f64::total_cmp);
+    for (what, short, values) in [
+        ("scan", "front", &mut pipeline_ms),
+        ("VLP-16 frame", "top", &mut cloud_pipeline_ms),
+    ] {
+        if values.is_empty() {
+            continue;
+        }
+        values.sort_by(f64::total_cmp);
         let (p50, p99) = (
-            super::percentile(&pipeline_ms, 0.5),
-            super::percentile(&pipeline_ms, 0.99),
+            super::percentile(values, 0.5),
+            super::percentile(values, 0.99),
         );
         println!(
-            "| of it, scan received -> state published (preprocess, iceoryx2, safety) | {} | {p50:.2} | {p99:.2} | {:.2} |",
-            pipeline_ms.len(),
-            pipeline_ms.last().copied().unwrap_or(0.0)
+            "| of it, {what} received -> state published (preprocess, iceoryx2, safety) | {} | {p50:.2} | {p99:.2} | {:.2} |",
+            values.len(),
+            values.last().copied().unwrap_or(0.0)
         );
-        figures.insert("front_pipeline_p50_ms".into(), p50.into());
-        figures.insert("front_pipeline_p99_ms".into(), p99.into());
+        figures.insert(format!("{short}_pipeline_p50_ms"), p50.into());
+        figures.insert(format!("{short}_pipeline_p99_ms"), p99.into());
     }
     println!("safety states: {rate:.1} per second");
     figures.insert("states_per_s".into(), rate.into());
