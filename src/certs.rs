@@ -49,6 +49,9 @@ pub struct CertsArgs {
     pub force: bool,
 }
 
+/// The authority's folder under `--out`, so no identity may be called this.
+const AUTHORITY: &str = "ca";
+
 /// One certificate to issue: its common name and the names it answers to.
 struct Identity {
     name: String,
@@ -57,12 +60,15 @@ struct Identity {
 
 pub fn run(args: CertsArgs) -> anyhow::Result<()> {
     let mut identities = Vec::new();
-    if let Some(first) = args.router_names.first() {
+    anyhow::ensure!(
+        args.router_names.iter().all(|n| !n.is_empty()),
+        "--router-names: an empty name"
+    );
+    if !args.router_names.is_empty() {
         identities.push(Identity {
             name: "router".into(),
             alt_names: args.router_names.clone(),
         });
-        anyhow::ensure!(!first.is_empty(), "--router-names: an empty name");
     }
     for robot in &args.robots {
         identities.push(Identity {
@@ -86,7 +92,13 @@ pub fn run(args: CertsArgs) -> anyhow::Result<()> {
             alt_names: vec![service.clone()],
         });
     }
-    let (ca_pem, issuer) = authority(&args.out.join("ca"))?;
+    if let Some(clash) = identities.iter().find(|i| i.name == AUTHORITY) {
+        bail!(
+            "{:?} names the authority's folder; choose another name",
+            clash.name
+        );
+    }
+    let (ca_pem, issuer) = authority(&args.out.join(AUTHORITY))?;
     for identity in &identities {
         let dir = args.out.join(&identity.name);
         if dir.join("cert.pem").exists() && !args.force {

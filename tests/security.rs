@@ -189,5 +189,15 @@ fn certs_keeps_the_authority_and_existing_identities() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("R 1"));
+    // Nor may an identity take the authority's folder.
+    let clash = lidarfleet()
+        .args(["certs", "--out", out.to_str().unwrap(), "--robots", "ca"])
+        .output()
+        .unwrap();
+    assert!(
+        !clash.status.success(),
+        "a robot called ca replaced the authority"
+    );
+    assert_eq!(std::fs::read_to_string(out.join("ca/ca.pem")).unwrap(), ca);
     std::fs::remove_dir_all(&out).unwrap();
 }
