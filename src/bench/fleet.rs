@@ -242,17 +242,17 @@ async fn measure(
     }
     // Let what is in flight arrive and the monitor report it.
     tokio::time::sleep(Duration::from_millis(2500)).await;
-    let reports = reports.lock().unwrap_or_else(|e| e.into_inner());
-    let ended_totals = totals(&reports);
-    let mut p50s = Vec::new();
-    let mut p99s = Vec::new();
-    for (stream, p50, p99) in &reports.percentiles[percentiles_from..] {
-        if stream.starts_with(&prefix) {
-            p50s.push(*p50);
-            p99s.push(*p99);
+    let (ended_totals, mut p50s, p99s) = {
+        let reports = reports.lock().unwrap_or_else(|e| e.into_inner());
+        let (mut p50s, mut p99s) = (Vec::new(), Vec::new());
+        for (stream, p50, p99) in &reports.percentiles[percentiles_from..] {
+            if stream.starts_with(&prefix) {
+                p50s.push(*p50);
+                p99s.push(*p99);
+            }
         }
-    }
-    drop(reports);
+        (totals(&reports), p50s, p99s)
+    };
     for session in sessions {
         let _ = session.close().await;
     }
