@@ -265,6 +265,25 @@ impl ProcessUsage {
     }
 }
 
+/// `GET /metrics` from a process serving them on 127.0.0.1:`port` (blocking, 5 s at most): the
+/// body, or `None` while nothing answers. For tools and tests that read another process's
+/// figures.
+pub fn scrape(port: u16) -> Option<String> {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    stream
+        .set_read_timeout(Some(std::time::Duration::from_secs(5)))
+        .ok()?;
+    stream
+        .write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n")
+        .ok()?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response).ok()?;
+    response
+        .split_once("\r\n\r\n")
+        .map(|(_, body)| body.to_string())
+}
+
 /// Serves `GET /metrics` (Prometheus text) and `GET /healthz` on `addr` until the task is
 /// dropped. Returns the bound address (useful with port 0) and the serving future.
 pub async fn serve(

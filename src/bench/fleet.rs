@@ -416,20 +416,14 @@ fn free_port() -> anyhow::Result<u16> {
 
 /// `lidarfleet_process_cpu_seconds` of the process serving metrics on `port`.
 fn scrape_cpu(port: u16) -> Option<f64> {
-    use std::io::{Read, Write};
-    let mut stream = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    stream.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    stream
-        .write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n")
-        .ok()?;
-    let mut response = String::new();
-    stream.read_to_string(&mut response).ok()?;
-    response.lines().find_map(|line| {
-        line.strip_prefix("lidarfleet_process_cpu_seconds ")?
-            .trim()
-            .parse()
-            .ok()
-    })
+    lidarfleet_bus::metrics::scrape(port)?
+        .lines()
+        .find_map(|line| {
+            line.strip_prefix("lidarfleet_process_cpu_seconds ")?
+                .trim()
+                .parse()
+                .ok()
+        })
 }
 
 /// This process's user + system CPU seconds (the simulated robots).
