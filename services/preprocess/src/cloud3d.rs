@@ -260,13 +260,29 @@ fn radix_sort(items: &mut Vec<Keyed>, scratch: &mut Vec<Keyed>, bits: u32) {
     }
 }
 
-/// Whether at least `needed` of the 26 voxels around `voxel` are occupied.
-fn has_neighbours(occupied: &VoxelSet, (x, y, z): (i32, i32, i32), needed: u32) -> bool {
+/// Whether at least `needed` of the 26 voxels around the voxel of compact key `key` are
+/// occupied; `occupied` holds the frame's occupied voxels' compact keys, sorted. A binary search
+/// in the frame's few thousand voxels: a hash set of them cost 7 of a VLP-16 frame's 9 ms.
+fn has_neighbours(occupied: &[u64], compact: &CompactKeys, key: u64, needed: u32) -> bool {
+    let [bits_x, bits_y, bits_z] = compact.bits;
+    let mask = |bits: u32| (1u64 << bits) - 1;
+    let at = [
+        (key >> (bits_y + bits_z)) as i64,
+        ((key >> bits_z) & mask(bits_y)) as i64,
+        (key & mask(bits_z)) as i64,
+    ];
+    let limit = [1i64 << bits_x, 1i64 << bits_y, 1i64 << bits_z];
     let mut found = 0;
     for dx in -1..=1 {
         for dy in -1..=1 {
             for dz in -1..=1 {
-                if (dx, dy, dz) != (0, 0, 0) && occupied.contains(&pack((x + dx, y + dy, z + dz))) {
+                let n = [at[0] + dx, at[1] + dy, at[2] + dz];
+                if (dx, dy, dz) == (0, 0, 0) || (0..3).any(|a| n[a] < 0 || n[a] >= limit[a]) {
+                    continue;
+                }
+                let neighbour =
+                    ((n[0] as u64) << (bits_y + bits_z)) | ((n[1] as u64) << bits_z) | n[2] as u64;
+                if occupied.binary_search(&neighbour).is_ok() {
                     found += 1;
                     if found >= needed {
                         return true;
@@ -277,30 +293,6 @@ fn has_neighbours(occupied: &VoxelSet, (x, y, z): (i32, i32, i32), needed: u32) 
     }
     false
 }
-
-/// A fast hash for integer voxel keys (multiply-rotate, as rustc's FxHash): the default SipHash
-/// protects against adversarial keys, which voxel indices are not, at several times the cost.
-#[derive(Debug, Default, Clone, Copy)]
-struct VoxelHasher(u64);
-
-impl std::hash::Hasher for VoxelHasher {
-    fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.write_u64(u64::from(*b));
-        }
-    }
-    fn write_i32(&mut self, value: i32) {
-        self.write_u64(u64::from(value as u32));
-    }
-    fn write_u64(&mut self, value: u64) {
-        self.0 = (self.0.rotate_left(5) ^ value).wrapping_mul(0x517c_c1b7_2722_0a95);
-    }
-    fn finish(&self) -> u64 {
-        self.0
-    }
-}
-
-type VoxelSet = std::collections::HashSet<u64, std::hash::BuildHasherDefault<VoxelHasher>>;
 
 /// One occupied voxel's centroid and what is kept of its points.
 #[derive(Debug, Clone, Copy)]
@@ -320,7 +312,8 @@ pub struct Cloud3d {
     origin: Vector3<f64>,
     keyed: Vec<Keyed>,
     sort_scratch: Vec<Keyed>,
-    occupied: VoxelSet,
+    /// The frame's occupied voxels (compact keys, sorted), for the outlier test.
+    occupied: Vec<u64>,
     centroids: Vec<Centroid>,
     /// Centroid indices grouped by zone (`zone_start[z]..zone_start[z + 1]`), with their
     /// positions alongside so that each zone's fit reads contiguous memory.
@@ -365,7 +358,7 @@ impl Cloud3d {
             origin,
             keyed: Vec::new(),
             sort_scratch: Vec::new(),
-            occupied: VoxelSet::default(),
+            occupied: Vec::new(),
             centroids: Vec::new(),
             zone_of: Vec::new(),
             zone_start: vec![0; zones + 1],
@@ -474,8 +467,9 @@ impl Cloud3d {
         );
         if c.min_neighbours > 0 {
             self.occupied.clear();
-            self.occupied
-                .extend(self.keyed.iter().map(|k| pack(compact.voxel(k.key))));
+            // The points are sorted by voxel: their keys, once each, are the sorted voxels.
+            self.occupied.extend(self.keyed.iter().map(|k| k.key));
+            self.occupied.dedup();
         }
         self.centroids.clear();
         let mut start = 0;
@@ -487,7 +481,9 @@ impl Cloud3d {
                     .position(|k| k.key != key)
                     .unwrap_or(self.keyed.len() - start);
             let voxel = compact.voxel(key);
-            if c.min_neighbours > 0 && !has_neighbours(&self.occupied, voxel, c.min_neighbours) {
+            if c.min_neighbours > 0
+                && !has_neighbours(&self.occupied, &compact, key, c.min_neighbours)
+            {
                 out.dropped_outliers += 1;
                 start = end;
                 continue;
@@ -774,6 +770,45 @@ mod tests {
             radix_sort(&mut items, &mut Vec::new(), bits);
             let got: Vec<(u64, u16)> = items.iter().map(|k| (k.key, k.ring)).collect();
             assert_eq!(got, expected, "{bits} bits");
+        }
+    }
+
+    #[test]
+    fn the_neighbour_test_agrees_with_counting_the_26_voxels() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Sparse voxels in a small box (so that many have some neighbours), at the box's edges
+        // too, where neighbours fall outside the frame's extent.
+        let voxels: std::collections::BTreeSet<(i32, i32, i32)> = (0..400)
+            .map(|_| {
+                (
+                    rand::Rng::random_range(&mut rng, -6..6),
+                    rand::Rng::random_range(&mut rng, 10..22),
+                    rand::Rng::random_range(&mut rng, -3..2),
+                )
+            })
+            .collect();
+        let field = |k: u64, shift: u32| (k >> shift) & KEY_MASK;
+        let packed: Vec<u64> = voxels.iter().map(|&v| pack(v)).collect();
+        let axis = |a: usize| packed.iter().map(move |&k| field(k, [42, 21, 0][a]));
+        let compact = CompactKeys::new(
+            std::array::from_fn(|a| axis(a).min().unwrap()),
+            std::array::from_fn(|a| axis(a).max().unwrap()),
+        );
+        let mut occupied: Vec<u64> = packed.iter().map(|&k| compact.compact(k)).collect();
+        occupied.sort_unstable();
+        for &(x, y, z) in &voxels {
+            let around = (-1..=1)
+                .flat_map(|dx| (-1..=1).flat_map(move |dy| (-1..=1).map(move |dz| (dx, dy, dz))))
+                .filter(|&d| d != (0, 0, 0) && voxels.contains(&(x + d.0, y + d.1, z + d.2)))
+                .count() as u32;
+            let key = compact.compact(pack((x, y, z)));
+            for needed in 1..=4 {
+                assert_eq!(
+                    has_neighbours(&occupied, &compact, key, needed),
+                    around >= needed,
+                    "voxel ({x}, {y}, {z}), {around} neighbours, needed {needed}"
+                );
+            }
         }
     }
 
