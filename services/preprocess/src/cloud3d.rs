@@ -10,7 +10,8 @@
 //! 5. Voxel grid: one point per occupied voxel, the centroid of its points (voxels found by
 //!    sorting packed 64-bit keys, which is cache-friendly and leaves them in a fixed order).
 //! 6. Outliers: a voxel with fewer than `min_neighbours` occupied voxels among its 26 neighbours
-//!    is dropped (radius outlier removal at voxel resolution, O(n)).
+//!    is dropped (radius outlier removal at voxel resolution; neighbours by binary search in the
+//!    sorted voxels, O(n log n)).
 //! 7. Ground: the plane is fitted per zone, not once for the frame, so that slopes and uneven
 //!    floors are followed: zones are rings of range x sectors of azimuth around the sensor (the
 //!    concentric zone model of Patchwork, Lim et al. 2021). In each zone the lowest points seed a
