@@ -184,8 +184,6 @@ fn client_options(identity: Option<&str>) -> lidarfleet_bus::TransportOptions {
 /// client holding r2's certificate cannot publish under `fleet/r1/**` (the base station
 /// receives nothing from it, though it does receive r2's own keys).
 fn the_router_refuses_strangers_and_impersonators() {
-    use common::{keep_putting, received};
-
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let mut plain = client_options(None);
@@ -211,22 +209,7 @@ fn the_router_refuses_strangers_and_impersonators() {
         let r2 = lidarfleet_bus::open_session(&client_options(Some("r2")))
             .await
             .unwrap();
-        let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
-        let own = base.declare_subscriber("fleet/r2/intruder").await.unwrap();
-        tokio::join!(
-            keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(3)),
-            keep_putting(&r2, "fleet/r2/intruder", Duration::from_secs(3)),
-        );
-        assert_eq!(
-            received(&own, Duration::from_secs(2)).await.as_deref(),
-            Some("fleet/r2/intruder"),
-            "r2's identity did not reach the base at all"
-        );
-        assert_eq!(
-            received(&forged, Duration::from_millis(500)).await,
-            None,
-            "r2's identity published under fleet/r1/**"
-        );
+        common::assert_r2_cannot_speak_for_r1(&base, &r2).await;
     });
 }
 

@@ -133,17 +133,7 @@ async fn a_robot_can_neither_publish_nor_read_under_another_robots_keys() {
 
     // r2 impersonating r1: the base station hears nothing of it, but does hear r2's own key,
     // so r2 was connected and its puts were routed.
-    let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
-    let own = base.declare_subscriber("fleet/r2/probe").await.unwrap();
-    tokio::join!(
-        keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(3)),
-        keep_putting(&r2, "fleet/r2/probe", Duration::from_secs(3)),
-    );
-    assert_eq!(
-        received(&own, Duration::from_secs(2)).await.as_deref(),
-        Some("fleet/r2/probe")
-    );
-    assert_eq!(received(&forged, Duration::from_millis(500)).await, None);
+    common::assert_r2_cannot_speak_for_r1(&base, &r2).await;
 
     // r2 listening to r1: r1's puts reach the base station, not r2.
     let spy = r2.declare_subscriber("fleet/r1/**").await.unwrap();

@@ -122,3 +122,25 @@ pub async fn keep_putting(session: &zenoh::Session, key: &str, duration: Duratio
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
+
+/// Security: a client holding r2's identity (`r2`) puts under `fleet/r1/**` and under its own
+/// keys; the base station (`base`) must hear only the latter, so r2 was connected and routed
+/// and only the access control stopped the former.
+pub async fn assert_r2_cannot_speak_for_r1(base: &zenoh::Session, r2: &zenoh::Session) {
+    let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
+    let own = base.declare_subscriber("fleet/r2/intruder").await.unwrap();
+    tokio::join!(
+        keep_putting(r2, "fleet/r1/intruder", Duration::from_secs(3)),
+        keep_putting(r2, "fleet/r2/intruder", Duration::from_secs(3)),
+    );
+    assert_eq!(
+        received(&own, Duration::from_secs(2)).await.as_deref(),
+        Some("fleet/r2/intruder"),
+        "r2's identity did not reach the base at all"
+    );
+    assert_eq!(
+        received(&forged, Duration::from_millis(500)).await,
+        None,
+        "r2's identity published under fleet/r1/**"
+    );
+}
