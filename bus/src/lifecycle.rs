@@ -43,3 +43,19 @@ pub async fn declare_alive(
         .await
         .map_err(|e| BusError::zenoh("declare liveliness token", e))
 }
+
+/// Lowers the calling thread's scheduling priority to `nice` (0 normal, 19 lowest), so that
+/// under contention other threads run first. A thread that cannot be lowered runs on at normal
+/// priority (logged).
+pub fn lower_thread_priority(nice: i32) {
+    // SAFETY: two system calls about the calling thread; no memory is handed over.
+    let result =
+        unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, nice) };
+    if result != 0 {
+        tracing::debug!(
+            nice,
+            "could not lower this thread's priority: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+}

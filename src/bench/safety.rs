@@ -88,6 +88,9 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         })
     });
     let mut cloud_pipeline_ms: Vec<f64> = Vec::new();
+    // From the stamp to the frame's arrival beside preprocess: the simulator's casting and the
+    // transport.
+    let (mut delivery_ms, mut cloud_delivery_ms): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let node = |process: &str| -> Vec<String> {
         [process, "--robot", &robot, "--connect", &endpoint]
             .iter()
@@ -131,9 +134,13 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             if let (Some(now), Some(before)) = (age.age_ms, last_age[i]) {
                 if now < before && measuring {
                     latencies[i].push(f64::from(now));
-                    let (table, into) = match names[i].as_str() {
-                        "lidar/front/labelled" => (&arrivals, &mut pipeline_ms),
-                        "lidar/top/labelled" => (&cloud_arrivals, &mut cloud_pipeline_ms),
+                    let (table, into, delivery) = match names[i].as_str() {
+                        "lidar/front/labelled" => (&arrivals, &mut pipeline_ms, &mut delivery_ms),
+                        "lidar/top/labelled" => (
+                            &cloud_arrivals,
+                            &mut cloud_pipeline_ms,
+                            &mut cloud_delivery_ms,
+                        ),
                         _ => {
                             last_age[i] = age.age_ms;
                             continue;
@@ -146,11 +153,12 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
                     let table = table.lock().unwrap_or_else(|e| e.into_inner());
                     // The age is rounded to f32 milliseconds: match within 20 us per 10 ms.
                     let tolerance = 20_000 + (f64::from(now) * 2e3) as u64;
-                    if let Some((_, arrived)) = table
+                    if let Some((stamp, arrived)) = table
                         .iter()
                         .find(|(s, _)| s.abs_diff(frame_stamp) < tolerance)
                     {
                         into.push(state.header.stamp_ns.saturating_sub(*arrived) as f64 / 1e6);
+                        delivery.push(arrived.saturating_sub(*stamp) as f64 / 1e6);
                     }
                 }
             }
@@ -190,8 +198,26 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         figures.insert(format!("{short}_p99_ms"), p99.into());
     }
     for (what, short, values) in [
-        ("scan", "front", &mut pipeline_ms),
-        ("VLP-16 frame", "top", &mut cloud_pipeline_ms),
+        (
+            "scan stamped -> received (simulator's ray casting, Zenoh)",
+            "front_delivery",
+            &mut delivery_ms,
+        ),
+        (
+            "scan received -> state published (preprocess, iceoryx2, safety)",
+            "front_pipeline",
+            &mut pipeline_ms,
+        ),
+        (
+            "VLP-16 frame stamped -> received (simulator's ray casting, iceoryx2)",
+            "top_delivery",
+            &mut cloud_delivery_ms,
+        ),
+        (
+            "VLP-16 frame received -> state published (preprocess, iceoryx2, safety)",
+            "top_pipeline",
+            &mut cloud_pipeline_ms,
+        ),
     ] {
         if values.is_empty() {
             continue;
@@ -202,12 +228,12 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             super::percentile(values, 0.99),
         );
         println!(
-            "| of it, {what} received -> state published (preprocess, iceoryx2, safety) | {} | {p50:.2} | {p99:.2} | {:.2} |",
+            "| of it, {what} | {} | {p50:.2} | {p99:.2} | {:.2} |",
             values.len(),
             values.last().copied().unwrap_or(0.0)
         );
-        figures.insert(format!("{short}_pipeline_p50_ms"), p50.into());
-        figures.insert(format!("{short}_pipeline_p99_ms"), p99.into());
+        figures.insert(format!("{short}_p50_ms"), p50.into());
+        figures.insert(format!("{short}_p99_ms"), p99.into());
     }
     println!("safety states: {rate:.1} per second");
     figures.insert("states_per_s".into(), rate.into());

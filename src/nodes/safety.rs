@@ -210,6 +210,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             config,
             velocity.clone(),
             frames_tx.clone(),
+            // A 3D cloud (not a push-broom scan): stairs are measured in it.
             index >= args.scan_sensors.len(),
         )?;
     }
@@ -451,7 +452,7 @@ fn spawn_cloud_thread(
     config: SafetyConfig,
     velocity: Arc<Mutex<Velocity>>,
     frames: mpsc::Sender<Frame>,
-    measure_stairs: bool,
+    is_cloud: bool,
 ) -> anyhow::Result<()> {
     let node = open_node(&format!("safety_{robot}_{sensor}"), &ctx.metrics)?;
     let metrics = ctx.metrics.clone();
@@ -504,7 +505,7 @@ fn spawn_cloud_thread(
                 metrics.observe_stage("hazards", started);
                 let pose = velocity.lock().unwrap_or_else(|e| e.into_inner()).pose;
                 // Stairs need several lasers' lines: only 3D clouds (rings), not push-broom scans.
-                let stair = if measure_stairs && hazards.is_ok() {
+                let stair = if is_cloud && hazards.is_ok() {
                     lidarfleet_safety::stairs::measure(
                         &points,
                         config.corridor_half_width_m(),

@@ -171,8 +171,8 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
         None
     };
     let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
-    let mut ticker = tokio::time::interval_at(started + step, step);
-    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    // To the tens of microseconds, not tokio's millisecond: a scan is stamped at its step.
+    let mut ticker = lidarfleet_bus::clock::PreciseTicker::new(started.into_std(), step)?;
     let mut applied_limit = f64::NAN;
     loop {
         ticker.tick().await;
@@ -269,6 +269,9 @@ async fn spawn_cloud_thread(
     std::thread::Builder::new()
         .name("cloud".into())
         .spawn(move || {
+            // Casting a frame takes a core for tens of milliseconds, work a real sensor does in
+            // its own hardware: it must not delay the robot's processes on a small machine.
+            lidarfleet_bus::lifecycle::lower_thread_priority(10);
             while let Ok(due) = receiver.recv() {
                 let started = Instant::now();
                 let fill = |cloud: &mut ShmCloud| {

@@ -77,6 +77,14 @@ impl SolidBox {
         (t_near <= t_far).then_some((t_near, t_far))
     }
 
+    /// Whether the ray could meet the box before `t_max`, by its bounding sphere: a few
+    /// multiplications, where the slab test needs a sine and cosine. Most of a tilted scan's rays
+    /// meet the floor within a metre, before all but the nearest boxes.
+    pub fn within_reach(&self, ray: &Ray, t_max: f64) -> bool {
+        let reach = t_max + self.half_extents.norm();
+        (ray.origin - self.center).norm_squared() <= reach * reach
+    }
+
     /// Where the ray enters the box from outside.
     pub fn hit(&self, ray: &Ray) -> Option<f64> {
         let (t_near, _) = self.slab(ray)?;
@@ -91,8 +99,12 @@ impl SolidBox {
 
     /// Whether `p` lies inside.
     pub fn contains(&self, p: &Point3<f64>) -> bool {
-        let (sin, cos) = self.yaw_rad.sin_cos();
         let o = p - self.center;
+        // Outside the bounding sphere: no need of the rotation's sine and cosine.
+        if o.norm_squared() > self.half_extents.norm_squared() {
+            return false;
+        }
+        let (sin, cos) = self.yaw_rad.sin_cos();
         let local = [cos * o.x + sin * o.y, -sin * o.x + cos * o.y, o.z];
         (0..3).all(|a| local[a].abs() <= self.half_extents[a])
     }
@@ -131,6 +143,14 @@ pub struct Cylinder {
 }
 
 impl Cylinder {
+    /// Whether the ray could meet the cylinder before `t_max`, by its bounding sphere.
+    pub fn within_reach(&self, ray: &Ray, t_max: f64) -> bool {
+        let half_height = (self.z_max_m - self.z_min_m) / 2.0;
+        let reach = t_max + (self.radius_m * self.radius_m + half_height * half_height).sqrt();
+        let centre = Point3::new(self.x_m, self.y_m, self.z_min_m + half_height);
+        (ray.origin - centre).norm_squared() <= reach * reach
+    }
+
     pub fn hit(&self, ray: &Ray) -> Option<f64> {
         let (ox, oy) = (ray.origin.x - self.x_m, ray.origin.y - self.y_m);
         let (dx, dy, dz) = (ray.direction.x, ray.direction.y, ray.direction.z);

@@ -185,9 +185,16 @@ impl Lidar2dConfig {
         let (angle_min, increment) = (self.angle_min_rad(), self.angle_increment_rad());
         let mut ranges = Vec::with_capacity(self.beams);
         let mut intensities = Vec::with_capacity(self.beams);
-        for beam in 0..self.beams {
-            let angle = angle_min + beam as f64 * increment;
-            let direction = rotation * Vector3::new(angle.cos(), angle.sin(), 0.0);
+        // Beam directions by rotating the first by the increment, beam after beam: a complex
+        // multiplication instead of a sine and cosine each (drift over 1081 beams: 1e-13 rad).
+        let (mut sin, mut cos) = angle_min.sin_cos();
+        let (step_sin, step_cos) = increment.sin_cos();
+        for _ in 0..self.beams {
+            let direction = rotation * Vector3::new(cos, sin, 0.0);
+            (cos, sin) = (
+                cos * step_cos - sin * step_sin,
+                sin * step_cos + cos * step_sin,
+            );
             let ray = Ray { origin, direction };
             let roll: f64 = rng.random();
             let (range, intensity) = if roll < self.dropout_probability {

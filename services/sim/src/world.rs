@@ -274,19 +274,24 @@ impl Scene<'_> {
                 Surface::Ceiling,
             );
         }
+        // The floor or ceiling usually bounds the range first; objects beyond it are skipped.
         for (i, b) in world.boxes.iter().enumerate() {
-            keep(&mut best, b.hit(ray), Surface::Box(i));
+            if b.within_reach(ray, limit(&best)) {
+                keep(&mut best, b.hit(ray), Surface::Box(i));
+            }
         }
         for (i, sphere) in world.spheres.iter().enumerate() {
             keep(&mut best, sphere.hit(ray), Surface::Sphere(i));
         }
         for (i, body) in self.people.iter().enumerate() {
             for part in body {
-                keep(&mut best, part.hit(ray), Surface::Person(i));
+                if part.within_reach(ray, limit(&best)) {
+                    keep(&mut best, part.hit(ray), Surface::Person(i));
+                }
             }
         }
         for (i, body) in &self.robots {
-            if Some(*i) != exclude_robot {
+            if Some(*i) != exclude_robot && body.within_reach(ray, limit(&best)) {
                 keep(&mut best, body.hit(ray), Surface::Robot(*i));
             }
         }
