@@ -204,14 +204,17 @@ impl Simulator {
                 // Spread robots sharing a route over its waypoints.
                 let start = index / world.routes.len() * 2;
                 let motion = RouteFollower::new(route, start, config.drive);
-                let mut schedules = vec![
-                    (Sensor::Imu, Schedule::every(config.imu.rate_hz)),
-                    (Sensor::Odometry, Schedule::every(config.odometry.rate_hz)),
-                    (Sensor::Truth, Schedule::every(config.truth_hz)),
-                ];
+                // The scan first: events of a step are sent in this order, and the scan is
+                // the one a stop decision waits for.
+                let mut schedules = Vec::new();
                 if let Some(c) = &config.lidar2d {
                     schedules.push((Sensor::Lidar2d, Schedule::every(c.rate_hz)));
                 }
+                schedules.extend([
+                    (Sensor::Imu, Schedule::every(config.imu.rate_hz)),
+                    (Sensor::Odometry, Schedule::every(config.odometry.rate_hz)),
+                    (Sensor::Truth, Schedule::every(config.truth_hz)),
+                ]);
                 if let Some(c) = &config.lidar3d {
                     schedules.push((Sensor::Lidar3d, Schedule::every(c.rate_hz)));
                 }
