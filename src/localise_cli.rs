@@ -591,8 +591,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
                         .collect();
                     let step = match (odom_at_scan, odom_now) {
-                        (Some(before), Some(now)) => before.between(&now),
-                        _ => Pose2::IDENTITY,
+                        (Some(before), Some(now)) => Some(before.between(&now)),
+                        _ => None,
                     };
                     odom_at_scan = odom_now;
                     if let Some(matcher) = matcher

@@ -273,10 +273,10 @@ fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
 fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     let figures = simulated_drive(&[], "100");
     let f = |k: &str| figures[k].as_f64().unwrap();
-    // Measured: RMSE 6.4 cm, worst 27 cm, 99.4 % accepted: the error along the corridor grows
-    // between doorways and is corrected at each (the goal is 5 cm).
-    assert!(f("rmse_m") < 0.1, "RMSE {} m", f("rmse_m"));
-    assert!(f("worst_m") < 0.35, "worst {} m", f("worst_m"));
+    // Measured: RMSE 3.2 cm, worst 18 cm, 99.5 % accepted (seeds 1-3); the goal is
+    // 5 cm. The error along the corridor grows between doorways and is corrected at each.
+    assert!(f("rmse_m") < 0.05, "RMSE {} m", f("rmse_m"));
+    assert!(f("worst_m") < 0.3, "worst {} m", f("worst_m"));
     assert!(f("accepted_rate") > 0.9);
 }
 

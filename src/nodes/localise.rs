@@ -173,8 +173,8 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
             .collect();
         let odometry_step = match (odom_at_last_scan, odom_now) {
-            (Some(before), Some(now)) => before.between(&now),
-            _ => Pose2::IDENTITY,
+            (Some(before), Some(now)) => Some(before.between(&now)),
+            _ => None,
         };
         odom_at_last_scan = odom_now;
         let t0 = Instant::now();

@@ -23,8 +23,14 @@ pub struct TrackerParams {
     pub lost_after: u32,
     /// How far odometry's prediction may be off at a scan (x, y in metres, yaw in radians):
     /// the match is pulled towards the prediction with these, so directions the scan leaves
-    /// open (along a corridor) keep the prediction instead of drifting.
+    /// open (along a corridor) keep the prediction instead of drifting, and each scan's noise
+    /// is averaged with what the scans before it said. Wheel odometry errs by well under a
+    /// millimetre over one 25 ms scan; these also carry the uncertainty of the pose it starts
+    /// from.
     pub prediction_sigma: [f64; 3],
+    /// The same with no odometry (the pose is predicted to stay where it was): as far as the
+    /// robot can move between two scans.
+    pub unpredicted_sigma: [f64; 3],
     /// The matcher's settings; points further than `max_distance_m` from the map's walls at
     /// the prediction are clutter (people, furniture), not walls.
     pub icp: IcpParams,
@@ -38,7 +44,8 @@ impl Default for TrackerParams {
             max_turn_deg: 10.0,
             min_points: 20,
             lost_after: 40,
-            prediction_sigma: [0.5, 0.5, 10f64.to_radians()],
+            prediction_sigma: [0.02, 0.02, 0.5f64.to_radians()],
+            unpredicted_sigma: [0.5, 0.5, 10f64.to_radians()],
             icp: IcpParams {
                 max_distance_m: 0.2,
                 ..IcpParams::default()
@@ -83,16 +90,16 @@ impl Tracker {
         self.pose
     }
 
-    /// Moves the pose by `odometry_step` (the motion since the last scan, in the robot frame)
-    /// and matches `points` (the scan in the robot frame) from there.
+    /// Moves the pose by `odometry_step` (the motion since the last scan, in the robot frame;
+    /// `None` without odometry) and matches `points` (the scan in the robot frame) from there.
     pub fn update(
         &mut self,
         field: &DistanceField,
         points: &[[f64; 2]],
-        odometry_step: Pose2,
+        odometry_step: Option<Pose2>,
     ) -> Track {
         let p = &self.params;
-        let predicted = self.pose.compose(&odometry_step);
+        let predicted = self.pose.compose(&odometry_step.unwrap_or(Pose2::IDENTITY));
         let mut track = Track {
             pose: predicted,
             score: 0.0,
@@ -105,7 +112,11 @@ impl Tracker {
         if points.len() >= p.min_points {
             let prior = Prior {
                 pose: predicted,
-                sigma: p.prediction_sigma,
+                sigma: if odometry_step.is_some() {
+                    p.prediction_sigma
+                } else {
+                    p.unpredicted_sigma
+                },
             };
             // From odometry's prediction at scan rate one start suffices; extra starts turned a
             // few degrees only let clutter the map lacks (boxes by the walls) pick a wrong one.
@@ -168,7 +179,7 @@ mod tests {
             x_m: 0.1,
             ..Pose2::IDENTITY
         };
-        let track = tracker.update(&field, &[[1.0, 0.0]; 5], step);
+        let track = tracker.update(&field, &[[1.0, 0.0]; 5], Some(step));
         assert_eq!(track.status, LocaliserStatus::Degraded);
         assert!(!track.accepted);
         assert!((track.pose.x_m - 2.1).abs() < 1e-9);
@@ -178,7 +189,7 @@ mod tests {
             y_m: 3.02,
             yaw_rad: 0.01,
         };
-        let track = tracker.update(&field, &scan(&map, truth, 0.01, 2), Pose2::IDENTITY);
+        let track = tracker.update(&field, &scan(&map, truth, 0.01, 2), None);
         assert!(track.accepted && track.status == LocaliserStatus::Tracking);
         assert!((track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m) < 0.02);
     }
@@ -209,7 +220,7 @@ mod tests {
         let statuses: Vec<_> = (0..3)
             .map(|k| {
                 tracker
-                    .update(&field, &scan(&map, truth, 0.01, k), Pose2::IDENTITY)
+                    .update(&field, &scan(&map, truth, 0.01, k), None)
                     .status
             })
             .collect();
