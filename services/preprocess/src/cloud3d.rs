@@ -230,18 +230,24 @@ impl CompactKeys {
     }
 }
 
-/// Least-significant-digit radix sort on `key`'s low `bits` bits, 11 bits a pass through
-/// `scratch` (three passes for a 100 m frame at 0.1 m): several times faster than a comparison
-/// sort on a frame of 10^5 points, and no allocation once both buffers have grown.
-fn radix_sort(items: &mut Vec<Keyed>, scratch: &mut Vec<Keyed>, bits: u32) {
+/// Stable least-significant-digit radix sort by the low `bits` bits of `key`, 11 bits a pass
+/// through `scratch` (three passes for a 100 m frame's voxels at 0.1 m): several times faster
+/// than a comparison sort on 10^5 items, and no allocation once both buffers have grown. (Also
+/// what safety's DBSCAN sorts its grid cells with.)
+pub fn radix_sort_by_key<T: Copy + Default>(
+    items: &mut Vec<T>,
+    scratch: &mut Vec<T>,
+    bits: u32,
+    key: impl Fn(&T) -> u64,
+) {
     const DIGIT: u32 = 11;
     const BUCKETS: usize = 1 << DIGIT;
     scratch.clear();
-    scratch.resize(items.len(), Keyed::default());
+    scratch.resize(items.len(), T::default());
     let mut counts = [0usize; BUCKETS];
     for pass in 0..bits.div_ceil(DIGIT) {
         let shift = pass * DIGIT;
-        let digit = |k: &Keyed| ((k.key >> shift) as usize) & (BUCKETS - 1);
+        let digit = |k: &T| ((key(k) >> shift) as usize) & (BUCKETS - 1);
         counts.fill(0);
         for k in items.iter() {
             counts[digit(k)] += 1;
@@ -461,10 +467,11 @@ impl Cloud3d {
         for k in &mut self.keyed {
             k.key = compact.compact(k.key);
         }
-        radix_sort(
+        radix_sort_by_key(
             &mut self.keyed,
             &mut self.sort_scratch,
             compact.total_bits(),
+            |k| k.key,
         );
         if c.min_neighbours > 0 {
             self.occupied.clear();
@@ -768,7 +775,7 @@ mod tests {
                 .collect();
             let mut expected: Vec<(u64, u16)> = items.iter().map(|k| (k.key, k.ring)).collect();
             expected.sort_by_key(|&(key, _)| key); // stable, as LSD radix sort is
-            radix_sort(&mut items, &mut Vec::new(), bits);
+            radix_sort_by_key(&mut items, &mut Vec::new(), bits, |k| k.key);
             let got: Vec<(u64, u16)> = items.iter().map(|k| (k.key, k.ring)).collect();
             assert_eq!(got, expected, "{bits} bits");
         }

@@ -27,6 +27,7 @@ pub struct DbscanParams {
 pub struct Dbscan {
     /// (cell key, point index), sorted by key.
     order: Vec<(u64, u32)>,
+    order_scratch: Vec<(u64, u32)>,
     /// Per occupied cell: its key, and its points as a range of `order`.
     cells: Vec<(u64, u32, u32)>,
     /// Per cell, its neighbour cells (itself included) as a range of `neighbours`.
@@ -67,15 +68,41 @@ impl Dbscan {
     pub fn run(&mut self, points: &[[f64; 3]], params: DbscanParams) -> &Labels {
         let n = points.len();
         let eps_squared = params.eps_m * params.eps_m;
-        let side = params.eps_m / 3f64.sqrt();
+        let inverse_side = 3f64.sqrt() / params.eps_m;
+        // Floor by truncation and a correction: `f64::floor` is a libm call on baseline x86-64.
+        let floor = |v: f64| {
+            let scaled = v * inverse_side;
+            let truncated = scaled as i64;
+            truncated - i64::from((truncated as f64) > scaled)
+        };
         self.order.clear();
-        self.order.extend(points.iter().enumerate().map(|(i, p)| {
-            (
-                cell_key(std::array::from_fn(|a| (p[a] / side).floor() as i64)),
-                i as u32,
-            )
-        }));
-        self.order.sort_unstable();
+        let (mut low, mut high) = ([MASK; 3], [0u64; 3]);
+        for (i, p) in points.iter().enumerate() {
+            let key = cell_key([floor(p[0]), floor(p[1]), floor(p[2])]);
+            for (a, shift) in [42, 21, 0].into_iter().enumerate() {
+                let field = (key >> shift) & MASK;
+                (low[a], high[a]) = (low[a].min(field), high[a].max(field));
+            }
+            self.order.push((key, i as u32));
+        }
+        // Sorted by the keys narrowed to the bits the cloud's extent needs (the same order):
+        // a radix sort of three passes instead of a comparison sort.
+        let bits: [u32; 3] =
+            std::array::from_fn(|a| u64::BITS - high[a].saturating_sub(low[a]).leading_zeros());
+        let narrow = |key: u64| {
+            [42, 21, 0]
+                .into_iter()
+                .enumerate()
+                .fold(0u64, |narrowed, (a, shift)| {
+                    (narrowed << bits[a]) | (((key >> shift) & MASK) - low[a])
+                })
+        };
+        lidarfleet_preprocess::cloud3d::radix_sort_by_key(
+            &mut self.order,
+            &mut self.order_scratch,
+            bits.iter().sum(),
+            |&(key, _)| narrow(key),
+        );
         self.cells.clear();
         for (slot, &(key, _)) in self.order.iter().enumerate() {
             match self.cells.last_mut() {

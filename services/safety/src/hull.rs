@@ -7,19 +7,54 @@
 /// The convex hull, counter-clockwise, without repeated or collinear points. Fewer than three
 /// distinct points come back as they are (deduplicated).
 pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let finite = |p: &&[f64; 2]| p[0].is_finite() && p[1].is_finite();
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
+    // Akl and Toussaint's filter: the points furthest along eight directions 45 deg apart are on
+    // the hull, counter-clockwise; a point strictly inside their octagon is not, and most of a
+    // cluster's points are, so only the rest are sorted.
+    const DIRECTIONS: [[f64; 2]; 8] = [
+        [1., 0.],
+        [1., 1.],
+        [0., 1.],
+        [-1., 1.],
+        [-1., 0.],
+        [-1., -1.],
+        [0., -1.],
+        [1., -1.],
+    ];
+    let mut furthest: [Option<(f64, [f64; 2])>; 8] = [None; 8];
+    for p in points.iter().filter(finite) {
+        for (best, d) in furthest.iter_mut().zip(DIRECTIONS) {
+            let along = p[0] * d[0] + p[1] * d[1];
+            if best.is_none_or(|(b, _)| along > b) {
+                *best = Some((along, *p));
+            }
+        }
+    }
+    let mut octagon: Vec<[f64; 2]> = Vec::with_capacity(8);
+    for (_, p) in furthest.into_iter().flatten() {
+        if octagon.last() != Some(&p) && octagon.first() != Some(&p) {
+            octagon.push(p);
+        }
+    }
+    let inside = |p: &[f64; 2]| {
+        octagon.len() >= 3
+            && (0..octagon.len())
+                .all(|k| cross(octagon[k], octagon[(k + 1) % octagon.len()], *p) > 0.0)
+    };
     let mut sorted: Vec<[f64; 2]> = points
         .iter()
+        .filter(finite)
+        .filter(|p| !inside(p))
         .copied()
-        .filter(|p| p[0].is_finite() && p[1].is_finite())
         .collect();
-    sorted.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    sorted.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     sorted.dedup();
     if sorted.len() < 3 {
         return sorted;
     }
-    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
-        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-    };
     let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * sorted.len());
     for pass in 0..2 {
         let start = hull.len();
