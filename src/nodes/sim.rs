@@ -18,7 +18,7 @@ use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, PointCloud, Wh
 use lidarfleet_proto::shm::{ShmCloud, ShmPoint};
 use lidarfleet_proto::sim::GroundTruthPose;
 use lidarfleet_proto::{topics, Frame, RobotId};
-use lidarfleet_sim::simulator::{CloudDue, CloudRenderer};
+use lidarfleet_sim::simulator::{Assembled, CloudAssembler, CloudDue, CloudRenderer};
 use lidarfleet_sim::world::WorldConfig;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
 use prometheus_client::metrics::counter::Counter;
@@ -212,8 +212,9 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
                 Event::Cloud(due) => {
                     if let Some((clouds, key)) = &clouds {
                         if let Err(TrySendError::Full(_)) = clouds.try_send(due) {
-                            // The renderer is still casting the last frame: this one is dropped,
-                            // as a real driver drops a revolution nobody read.
+                            // The caster is more than a frame behind: this slice is lost, and
+                            // with it its frame (counted when the frame ends), as a real
+                            // driver drops a revolution nobody read.
                             metrics.count_drop(key, "renderer_busy");
                         }
                     }
@@ -251,9 +252,10 @@ async fn spawn_safety_listener(ctx: &NodeContext, robot: &RobotId) -> anyhow::Re
     Ok(shared)
 }
 
-/// Starts the thread that casts 3D frames straight into loaned shared-memory samples, and
-/// serialises a copy for Zenoh only while a subscriber elsewhere wants one. A slow frame never
-/// delays the other sensors.
+/// Starts the thread that casts 3D frames slice by slice as the sensor turns (each slice as soon
+/// as its physics step is done), and when a revolution is complete publishes it into a loaned
+/// shared-memory sample, serialising a copy for Zenoh only while a subscriber elsewhere wants
+/// one. Casting never delays the other sensors.
 async fn spawn_cloud_thread(
     ctx: &NodeContext,
     robot: &RobotId,
@@ -265,27 +267,38 @@ async fn spawn_cloud_thread(
         CloudOutput::open(&ctx.session, &format!("sim_{robot}"), &topic, &ctx.metrics).await?;
     let metrics = ctx.metrics.clone();
     let runtime = tokio::runtime::Handle::current();
-    let (sender, receiver) = sync_channel::<CloudDue>(1);
+    // Two revolutions' slices at the default 200 Hz physics and 10 Hz sensor.
+    let (sender, receiver) = sync_channel::<CloudDue>(40);
     std::thread::Builder::new()
         .name("cloud".into())
         .spawn(move || {
-            // Casting a frame takes a core for tens of milliseconds, work a real sensor does in
-            // its own hardware: it must not delay the robot's processes on a small machine.
+            // Casting takes a fifth of a core, work a real sensor does in its own hardware: it
+            // must not delay the robot's processes on a small machine.
             lidarfleet_bus::lifecycle::lower_thread_priority(10);
+            let mut assembler = CloudAssembler::new(renderer);
             while let Ok(due) = receiver.recv() {
                 let started = Instant::now();
-                let fill = |cloud: &mut ShmCloud| {
-                    renderer.render(&due, |p| {
-                        // The capacity holds any configured sensor (validated), so a push cannot fail.
-                        let _ = cloud.push(ShmPoint::from(&p));
-                    })
-                };
-                if let Err(e) = runtime.block_on(output.publish(&due.header, Frame::Sensor, fill)) {
-                    tracing::warn!("cloud not published: {e}");
-                    metrics.count_drop(output.key(), "publish_error");
+                let rays_cast = due.columns.len() * assembler.renderer().lasers();
+                match assembler.add(&due) {
+                    Assembled::Pending => {}
+                    Assembled::Incomplete => metrics.count_drop(output.key(), "incomplete"),
+                    Assembled::Frame(points) => {
+                        let fill = |cloud: &mut ShmCloud| {
+                            for p in points {
+                                // The capacity holds any configured sensor (validated), so a
+                                // push cannot fail.
+                                let _ = cloud.push(ShmPoint::from(p));
+                            }
+                        };
+                        let published = output.publish(&due.header, Frame::Sensor, fill);
+                        if let Err(e) = runtime.block_on(published) {
+                            tracing::warn!("cloud not published: {e}");
+                            metrics.count_drop(output.key(), "publish_error");
+                        }
+                    }
                 }
-                rays.inc_by(renderer.rays_per_frame() as u64);
-                metrics.observe_stage("sim_cloud", started);
+                rays.inc_by(rays_cast as u64);
+                metrics.observe_stage("sim_cloud_slice", started);
             }
         })?;
     Ok(sender)

@@ -319,6 +319,20 @@ impl Lidar3dConfig {
         pose: &Pose2,
         robot: usize,
         rng: &mut impl Rng,
+        sink: impl FnMut(Point, Trace),
+    ) {
+        self.scan_columns(scene, pose, robot, rng, 0..self.columns(), sink);
+    }
+
+    /// Part of a revolution: the azimuth columns `columns` (column `k` at `k * azimuth_step_deg`),
+    /// each return with its ground truth as in [`Self::scan_traced`].
+    pub fn scan_columns(
+        &self,
+        scene: &Scene<'_>,
+        pose: &Pose2,
+        robot: usize,
+        rng: &mut impl Rng,
+        columns: std::ops::Range<usize>,
         mut sink: impl FnMut(Point, Trace),
     ) {
         let (origin, rotation) = self.mount.in_world(pose);
@@ -328,7 +342,7 @@ impl Lidar3dConfig {
             .iter()
             .map(|e| e.to_radians().sin_cos())
             .collect();
-        for column in 0..self.columns() {
+        for column in columns.start..columns.end.min(self.columns()) {
             let (sin_az, cos_az) = (column as f64 * self.azimuth_step_deg)
                 .to_radians()
                 .sin_cos();

@@ -2,8 +2,12 @@
 //!
 //! [`Simulator::advance`] steps physics at `physics_hz` up to a simulated time and returns every
 //! measurement that fell due, stamped with its acquisition time (`epoch_ns` + simulated time).
-//! 3D LiDAR frames come back as [`CloudDue`] and are cast only when the caller asks
-//! ([`Simulator::render_cloud`]), straight into the caller's storage. Every measurement draws its
+//! 3D LiDAR frames come back as [`CloudDue`] slices, one per physics step, each the part of the
+//! revolution the sensor swept during it, and are cast only when the caller asks
+//! ([`CloudRenderer`]), straight into the caller's storage; a [`CloudAssembler`] puts a frame
+//! together from its slices, in the sensor's frame at the end of the revolution, and the frame is
+//! stamped then, as a real driver stamps a frame when its last packet arrives. Every measurement
+//! draws its
 //! noise from a generator seeded by (seed, robot, sensor, sequence number), so a run is the same
 //! for the same seed whatever the caller does in between.
 
@@ -13,7 +17,7 @@ use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, Point, WheelOdometry};
 use lidarfleet_proto::sim::GroundTruthPose;
 use lidarfleet_proto::{Header, RobotId};
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
@@ -111,11 +115,16 @@ pub enum Event {
     Truth(GroundTruthPose),
 }
 
-/// A 3D frame to be cast with [`Simulator::render_cloud`].
+/// A slice of a 3D frame, to be cast with a [`CloudRenderer`]: the azimuth columns the sensor
+/// swept during one physics step, from the robot's pose and the world's state at that step.
 #[derive(Debug, Clone)]
 pub struct CloudDue {
     pub robot: usize,
+    /// The frame's header (`seq` the frame's; the stamp the end of this slice).
     pub header: Header,
+    pub columns: std::ops::Range<usize>,
+    /// The revolution's last slice: the frame is complete.
+    pub last: bool,
     pose: Pose2,
     time_s: f64,
     bodies: Vec<(usize, SolidBox)>,
@@ -364,6 +373,36 @@ impl Simulator {
         for index in 0..self.robots.len() {
             for k in 0..self.robots[index].schedules.len() {
                 let (sensor, schedule) = &mut self.robots[index].schedules[k];
+                if let Sensor::Lidar3d = sensor {
+                    let (period, next, seq) = (schedule.period_ns, schedule.next_ns, schedule.seq);
+                    let last = next <= now;
+                    if last {
+                        schedule.seq += 1;
+                        while schedule.next_ns <= now {
+                            schedule.next_ns += period;
+                        }
+                    }
+                    let columns = self.config.lidar3d.as_ref().map_or(0, |c| c.columns());
+                    // The columns swept by time t of the revolution that ends at `next`.
+                    let swept = |t: u64| {
+                        let into = (t + period).saturating_sub(next).min(period);
+                        (u128::from(into) * columns as u128 / u128::from(period)) as usize
+                    };
+                    let from = swept(now.saturating_sub(self.step_ns));
+                    let to = if last { columns } else { swept(now) };
+                    if from < to || last {
+                        let bodies = bodies.get_or_insert_with(|| self.bodies()).clone();
+                        events.push(self.cloud_slice(
+                            index,
+                            seq,
+                            self.epoch_ns + now,
+                            time_s,
+                            bodies,
+                            (from..to, last),
+                        ));
+                    }
+                    continue;
+                }
                 if schedule.next_ns > now {
                     continue;
                 }
@@ -411,20 +450,7 @@ impl Simulator {
                     (ranges_m, intensities),
                 ))
             }
-            Sensor::Lidar3d => {
-                let config = self
-                    .config
-                    .lidar3d
-                    .as_ref()
-                    .expect("scheduled only when configured");
-                Event::Cloud(CloudDue {
-                    robot: index,
-                    header: Header::new(id, format!("lidar/{}", config.name), seq, stamp_ns),
-                    pose,
-                    time_s,
-                    bodies,
-                })
-            }
+            Sensor::Lidar3d => unreachable!("3D frames are cut into slices by emit_due"),
             Sensor::Imu => {
                 let m = &robot.motion;
                 let (linear_acceleration_mps2, angular_velocity_radps) = self.config.imu.measure(
@@ -476,11 +502,26 @@ impl Simulator {
         }
     }
 
-    /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
-    pub fn render_cloud(&self, due: &CloudDue, sink: impl FnMut(Point)) {
-        if let Some(renderer) = self.cloud_renderer() {
-            renderer.render(due, sink);
-        }
+    fn cloud_slice(
+        &self,
+        index: usize,
+        seq: u64,
+        stamp_ns: u64,
+        time_s: f64,
+        bodies: Vec<(usize, SolidBox)>,
+        (columns, last): (std::ops::Range<usize>, bool),
+    ) -> Event {
+        let robot = &self.robots[index];
+        let name = self.config.lidar3d.as_ref().map_or("", |c| c.name.as_str());
+        Event::Cloud(CloudDue {
+            robot: index,
+            header: Header::new(robot.id.as_str(), format!("lidar/{name}"), seq, stamp_ns),
+            columns,
+            last,
+            pose: robot.motion.pose,
+            time_s,
+            bodies,
+        })
     }
 
     /// What it takes to cast 3D frames on another thread, while the simulation goes on.
@@ -502,8 +543,9 @@ pub struct CloudRenderer {
 }
 
 impl CloudRenderer {
-    /// Casts the 3D frame `due` and hands each return to `sink`, in the sensor frame.
-    pub fn render(&self, due: &CloudDue, sink: impl FnMut(Point)) {
+    /// Casts the slice `due` and hands each return to `sink`, in the sensor's frame at the
+    /// slice's time.
+    pub fn render(&self, due: &CloudDue, mut sink: impl FnMut(Point)) {
         let scene = self.world.scene(due.time_s, due.bodies.clone());
         let seed = mix(&[
             self.seed,
@@ -511,13 +553,111 @@ impl CloudRenderer {
             Sensor::Lidar3d as u64,
             due.header.seq,
             1,
+            due.columns.start as u64,
         ]);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.lidar
-            .scan_into(&scene, &due.pose, due.robot, &mut rng, sink);
+        self.lidar.scan_columns(
+            &scene,
+            &due.pose,
+            due.robot,
+            &mut rng,
+            due.columns.clone(),
+            |p, _| sink(p),
+        );
     }
 
     pub fn rays_per_frame(&self) -> usize {
         self.lidar.rays_per_frame()
+    }
+
+    /// Rays per azimuth column.
+    pub fn lasers(&self) -> usize {
+        self.lidar.elevations_deg.len()
+    }
+
+    /// The sensor's pose in the world at robot pose `pose`.
+    fn sensor_pose(&self, pose: &Pose2) -> Isometry3<f64> {
+        let (origin, rotation) = self.lidar.mount.in_world(pose);
+        Isometry3::from_parts(
+            Translation3::from(origin.coords),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+}
+
+/// Puts 3D frames together from their slices: casts each as it comes, and when the last one
+/// has, moves every slice's returns into the sensor's frame at the end of the revolution (the
+/// motion compensation a driver does with the robot's odometry; here with its true pose), so
+/// the frame is exact for a still world whatever the robot did meanwhile.
+#[derive(Debug)]
+pub struct CloudAssembler {
+    renderer: CloudRenderer,
+    /// The frame being put together: its sequence number, and the column its next slice starts.
+    frame: Option<(u64, usize)>,
+    points: Vec<Point>,
+    /// Per slice cast so far: where its points end in `points`, and the sensor's pose then.
+    slices: Vec<(usize, Isometry3<f64>)>,
+}
+
+/// What a slice made of its frame.
+#[derive(Debug, PartialEq)]
+pub enum Assembled<'a> {
+    /// The frame is not complete yet.
+    Pending,
+    /// The frame, complete, in the sensor frame at its end.
+    Frame(&'a [Point]),
+    /// The frame's last slice came but an earlier one never did (the caster fell behind): the
+    /// frame is dropped.
+    Incomplete,
+}
+
+impl CloudAssembler {
+    pub fn new(renderer: CloudRenderer) -> Self {
+        Self {
+            renderer,
+            frame: None,
+            points: Vec::new(),
+            slices: Vec::new(),
+        }
+    }
+
+    pub fn renderer(&self) -> &CloudRenderer {
+        &self.renderer
+    }
+
+    /// Casts `due` into its frame.
+    pub fn add(&mut self, due: &CloudDue) -> Assembled<'_> {
+        let continues = self.frame == Some((due.header.seq, due.columns.start));
+        if !continues {
+            self.points.clear();
+            self.slices.clear();
+        }
+        let whole = continues || due.columns.start == 0;
+        self.frame = whole.then_some((due.header.seq, due.columns.end));
+        if whole {
+            let points = &mut self.points;
+            self.renderer.render(due, |p| points.push(p));
+            self.slices
+                .push((self.points.len(), self.renderer.sensor_pose(&due.pose)));
+        }
+        if !due.last {
+            return Assembled::Pending;
+        }
+        self.frame = None;
+        if !whole {
+            return Assembled::Incomplete;
+        }
+        let end = self.renderer.sensor_pose(&due.pose).inverse();
+        let mut start = 0;
+        for &(stop, pose) in &self.slices {
+            let to_end = end * pose;
+            for p in &mut self.points[start..stop] {
+                let moved =
+                    to_end * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+                (p.x_m, p.y_m, p.z_m) = (moved.x as f32, moved.y as f32, moved.z as f32);
+            }
+            start = stop;
+        }
+        Assembled::Frame(&self.points)
     }
 }

@@ -8,6 +8,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::raycast::{Ray, SolidBox};
 use crate::sensors::{CameraConfig, Lidar2dConfig, Lidar3dConfig, Mount};
+use crate::simulator::{Assembled, CloudAssembler};
 use crate::world::{Person, Surface, World};
 use crate::{Event, SimConfig, Simulator};
 
@@ -232,7 +233,9 @@ fn sensors_keep_their_rates_and_stamps() {
     let events = sim.advance(1_005_000_000);
     let count = |f: fn(&Event) -> bool| events.iter().filter(|e| f(e)).count();
     assert_eq!(count(|e| matches!(e, Event::Scan(_))), 40);
-    assert_eq!(count(|e| matches!(e, Event::Cloud(_))), 10);
+    // 3D frames: one slice per physics step (200 Hz), the last of each revolution marked.
+    assert_eq!(count(|e| matches!(e, Event::Cloud(c) if c.last)), 10);
+    assert_eq!(count(|e| matches!(e, Event::Cloud(_))), 201);
     assert_eq!(count(|e| matches!(e, Event::Imu(_))), 100);
     assert_eq!(count(|e| matches!(e, Event::Odometry(_))), 50);
     assert_eq!(count(|e| matches!(e, Event::Detections(_))), 15);
@@ -248,20 +251,29 @@ fn sensors_keep_their_rates_and_stamps() {
         .collect();
     assert_eq!(scan_stamps[0], 5_000_000_000 + 25_000_000);
     assert!(scan_stamps.windows(2).all(|w| w[1] - w[0] == 25_000_000));
-    // A rendered frame has about one return per ray indoors.
-    let due = events
-        .iter()
-        .find_map(|e| {
-            if let Event::Cloud(c) = e {
-                Some(c.clone())
-            } else {
-                None
+    // A frame assembled from its slices covers the revolution once, with about one return per
+    // ray indoors, and is stamped at its end.
+    let mut assembler = CloudAssembler::new(sim.cloud_renderer().unwrap());
+    let mut frames = Vec::new();
+    let mut next_column = 0;
+    for e in &events {
+        if let Event::Cloud(c) = e {
+            assert_eq!(c.columns.start, next_column, "slices follow each other");
+            next_column = if c.last { 0 } else { c.columns.end };
+            if let Assembled::Frame(points) = assembler.add(c) {
+                frames.push((c.header.clone(), points.len()));
             }
-        })
-        .unwrap();
-    let mut points = 0;
-    sim.render_cloud(&due, |_| points += 1);
-    assert!(points > 20_000 && points <= 28_800, "{points}");
+        }
+    }
+    assert_eq!(frames.len(), 10);
+    for (k, (header, points)) in frames.iter().enumerate() {
+        assert_eq!(header.seq, k as u64);
+        assert_eq!(
+            header.stamp_ns,
+            5_000_000_000 + (k as u64 + 1) * 100_000_000
+        );
+        assert!(*points > 20_000 && *points <= 28_800, "{points}");
+    }
 }
 
 #[test]
@@ -336,5 +348,79 @@ fn a_speed_limit_of_zero_brakes_the_robot_to_a_standstill_and_then_it_detours() 
     assert!(
         sim.true_pose(0).x_m > still.x_m + 1.0,
         "drives on once the limit is lifted"
+    );
+}
+
+#[test]
+fn an_assembled_frame_is_motion_compensated_to_the_end_of_its_revolution() {
+    // Noise-free returns in the office with nothing that moves but the robot, driving east
+    // along the corridor towards the end wall.
+    let mut world = crate::world::WorldConfig::office();
+    world.people.clear();
+    world.boxes.clear();
+    let lidar = Lidar3dConfig {
+        range_sigma_m: 0.0,
+        ..Lidar3dConfig::default()
+    };
+    let config = SimConfig {
+        world,
+        lidar2d: None,
+        camera: None,
+        lidar3d: Some(lidar.clone()),
+        ..SimConfig::default()
+    };
+    let mut sim = Simulator::new(config, &[RobotId::new("r1").unwrap()], 0).unwrap();
+    sim.advance(4_000_000_000);
+    let mut assembler = CloudAssembler::new(sim.cloud_renderer().unwrap());
+    let mut start = None;
+    let frame = 'frame: loop {
+        for e in sim.advance(sim.time_ns() + 5_000_000) {
+            if let Event::Cloud(c) = e {
+                if c.columns.start == 0 {
+                    start = Some(sim.true_pose(0));
+                }
+                if let Assembled::Frame(points) = assembler.add(&c) {
+                    break 'frame points.to_vec();
+                }
+            }
+        }
+    };
+    let (start, end) = (start.unwrap(), sim.true_pose(0));
+    let moved = (end.x_m - start.x_m).hypot(end.y_m - start.y_m);
+    assert!(
+        moved > 0.05,
+        "the robot moved only {moved} m during the revolution"
+    );
+    // The same revolution cast at once from where it ended, for the wall's true place.
+    let mut at_once = Vec::new();
+    let scene = sim.world().scene(sim.time_ns() as f64 * 1e-9, Vec::new());
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    lidar.scan_into(&scene, &end, 0, &mut rng, |p| at_once.push(p));
+    let (origin, rotation) = lidar.mount.in_world(&end);
+    let on_end_wall = |points: &[lidarfleet_proto::sensors::Point]| -> Vec<f64> {
+        points
+            .iter()
+            .map(|p| origin + rotation * Vector3::new(p.x_m.into(), p.y_m.into(), p.z_m.into()))
+            .filter(|w| w.x > 29.0 && (5.2..7.3).contains(&w.y) && (0.2..2.2).contains(&w.z))
+            .map(|w| w.x)
+            .collect()
+    };
+    let truth = on_end_wall(&at_once);
+    let assembled = on_end_wall(&frame);
+    assert!(
+        truth.len() >= 20 && assembled.len() >= 20,
+        "{} {}",
+        truth.len(),
+        assembled.len()
+    );
+    let wall_x = truth.iter().sum::<f64>() / truth.len() as f64;
+    // Cast at the start of the revolution, uncompensated, the wall would be `moved` further.
+    let worst = assembled
+        .iter()
+        .map(|x| (x - wall_x).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.005,
+        "a return is {worst} m off the wall (moved {moved} m)"
     );
 }
