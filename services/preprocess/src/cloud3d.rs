@@ -268,33 +268,35 @@ pub fn radix_sort_by_key<T: Copy + Default>(
 }
 
 /// Whether at least `needed` of the 26 voxels around the voxel of compact key `key` are
-/// occupied; `occupied` holds the frame's occupied voxels' compact keys, sorted. A binary search
-/// in the frame's few thousand voxels: a hash set of them cost 7 of a VLP-16 frame's 9 ms.
+/// occupied; `occupied` holds the frame's occupied voxels' compact keys, sorted, this one's
+/// among them. z is the keys' lowest field, so the three voxels of a neighbouring column around
+/// this z are one run of keys: one binary search per column, nine in all (a hash set of the
+/// voxels cost 7 of a VLP-16 frame's 9 ms; a search per neighbour, 26, about half of what is
+/// left).
 fn has_neighbours(occupied: &[u64], compact: &CompactKeys, key: u64, needed: u32) -> bool {
     let [bits_x, bits_y, bits_z] = compact.bits;
     let mask = |bits: u32| (1u64 << bits) - 1;
-    let at = [
+    let (x, y, z) = (
         (key >> (bits_y + bits_z)) as i64,
         ((key >> bits_z) & mask(bits_y)) as i64,
-        (key & mask(bits_z)) as i64,
-    ];
-    let limit = [1i64 << bits_x, 1i64 << bits_y, 1i64 << bits_z];
+        key & mask(bits_z),
+    );
+    let (z_low, z_high) = (z.saturating_sub(1), (z + 1).min(mask(bits_z)));
     let mut found = 0;
     for dx in -1..=1 {
         for dy in -1..=1 {
-            for dz in -1..=1 {
-                let n = [at[0] + dx, at[1] + dy, at[2] + dz];
-                if (dx, dy, dz) == (0, 0, 0) || (0..3).any(|a| n[a] < 0 || n[a] >= limit[a]) {
-                    continue;
-                }
-                let neighbour =
-                    ((n[0] as u64) << (bits_y + bits_z)) | ((n[1] as u64) << bits_z) | n[2] as u64;
-                if occupied.binary_search(&neighbour).is_ok() {
-                    found += 1;
-                    if found >= needed {
-                        return true;
-                    }
-                }
+            let (nx, ny) = (x + dx, y + dy);
+            if nx < 0 || ny < 0 || nx >= 1 << bits_x || ny >= 1 << bits_y {
+                continue;
+            }
+            let column = ((nx as u64) << (bits_y + bits_z)) | ((ny as u64) << bits_z);
+            let (low, high) = (column | z_low, column | z_high);
+            let start = occupied.partition_point(|&k| k < low);
+            let run = occupied[start..].iter().take_while(|&&k| k <= high).count() as u32;
+            // This voxel is in its own column's run.
+            found += run - u32::from(dx == 0 && dy == 0);
+            if found >= needed {
+                return true;
             }
         }
     }
