@@ -282,13 +282,13 @@ async fn spawn_cloud_thread(
                 match assembler.add(&due) {
                     Assembled::Pending => {}
                     Assembled::Incomplete => metrics.count_drop(output.key(), "incomplete"),
-                    Assembled::Frame(points) => {
+                    Assembled::Frame(frame) => {
                         let fill = |cloud: &mut ShmCloud| {
-                            for p in points {
+                            frame.for_each(|p| {
                                 // The capacity holds any configured sensor (validated), so a
                                 // push cannot fail.
-                                let _ = cloud.push(ShmPoint::from(p));
-                            }
+                                let _ = cloud.push(ShmPoint::from(&p));
+                            })
                         };
                         let published = output.publish(&due.header, Frame::Sensor, fill);
                         if let Err(e) = runtime.block_on(published) {

@@ -17,7 +17,7 @@ use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_proto::sensors::{CameraDetections, Imu, LaserScan, Point, WheelOdometry};
 use lidarfleet_proto::sim::GroundTruthPose;
 use lidarfleet_proto::{Header, RobotId};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
@@ -604,8 +604,8 @@ pub struct CloudAssembler {
 pub enum Assembled<'a> {
     /// The frame is not complete yet.
     Pending,
-    /// The frame, complete, in the sensor frame at its end.
-    Frame(&'a [Point]),
+    /// The frame, complete.
+    Frame(AssembledFrame<'a>),
     /// The frame's last slice came but an earlier one never did (the caster fell behind): the
     /// frame is dropped.
     Incomplete,
@@ -647,17 +647,50 @@ impl CloudAssembler {
         if !whole {
             return Assembled::Incomplete;
         }
-        let end = self.renderer.sensor_pose(&due.pose).inverse();
+        Assembled::Frame(AssembledFrame {
+            points: &self.points,
+            slices: &self.slices,
+            end: self.renderer.sensor_pose(&due.pose).inverse(),
+        })
+    }
+}
+
+/// A complete frame, its slices still each in the sensor frame they were cast in: moved into
+/// the frame at the end of the revolution as they are read, so that publishing takes one pass.
+#[derive(Debug, PartialEq)]
+pub struct AssembledFrame<'a> {
+    points: &'a [Point],
+    slices: &'a [(usize, Isometry3<f64>)],
+    /// World to the sensor at the end of the revolution.
+    end: Isometry3<f64>,
+}
+
+impl AssembledFrame<'_> {
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Every return, in the sensor frame at the end of the revolution.
+    pub fn for_each(&self, mut sink: impl FnMut(Point)) {
         let mut start = 0;
-        for &(stop, pose) in &self.slices {
-            let to_end = end * pose;
-            for p in &mut self.points[start..stop] {
-                let moved =
-                    to_end * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
-                (p.x_m, p.y_m, p.z_m) = (moved.x as f32, moved.y as f32, moved.z as f32);
+        for &(stop, pose) in self.slices {
+            let to_end = self.end * pose;
+            let rotation: Matrix3<f32> = to_end.rotation.to_rotation_matrix().matrix().cast();
+            let translation: Vector3<f32> = to_end.translation.vector.cast();
+            for p in &self.points[start..stop] {
+                let moved = rotation * Vector3::new(p.x_m, p.y_m, p.z_m) + translation;
+                sink(Point {
+                    x_m: moved.x,
+                    y_m: moved.y,
+                    z_m: moved.z,
+                    ..*p
+                });
             }
             start = stop;
         }
-        Assembled::Frame(&self.points)
     }
 }

@@ -260,8 +260,8 @@ fn sensors_keep_their_rates_and_stamps() {
         if let Event::Cloud(c) = e {
             assert_eq!(c.columns.start, next_column, "slices follow each other");
             next_column = if c.last { 0 } else { c.columns.end };
-            if let Assembled::Frame(points) = assembler.add(c) {
-                frames.push((c.header.clone(), points.len()));
+            if let Assembled::Frame(frame) = assembler.add(c) {
+                frames.push((c.header.clone(), frame.len()));
             }
         }
     }
@@ -379,8 +379,10 @@ fn an_assembled_frame_is_motion_compensated_to_the_end_of_its_revolution() {
                 if c.columns.start == 0 {
                     start = Some(sim.true_pose(0));
                 }
-                if let Assembled::Frame(points) = assembler.add(&c) {
-                    break 'frame points.to_vec();
+                if let Assembled::Frame(frame) = assembler.add(&c) {
+                    let mut points = Vec::new();
+                    frame.for_each(|p| points.push(p));
+                    break 'frame points;
                 }
             }
         }
