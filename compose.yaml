@@ -90,7 +90,7 @@ services:
     <<: *image
     depends_on: [r1-sim]
     environment: *r1
-    command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
+    command: ["localise", "--map", "/maps/office.yaml", "--walls", "at-faces", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
     network_mode: "service:r1-sim"
     ipc: "service:r1-sim"
     volumes: ["r1-tmp:/tmp", "./deploy/certs/r1:/certs:ro"]
@@ -139,7 +139,7 @@ services:
     <<: *image
     depends_on: [r2-sim]
     environment: *r2
-    command: ["localise", "--map", "/maps/office.yaml", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
+    command: ["localise", "--map", "/maps/office.yaml", "--walls", "at-faces", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
     network_mode: "service:r2-sim"
     ipc: "service:r2-sim"
     volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
-use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::icp::align_multi_start;
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
@@ -549,7 +549,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let robot: lidarfleet_proto::RobotId = "e1".parse()?;
     let mut sim = Simulator::new(config, &[robot], 0)?;
     let map = sim.world().map.clone();
-    let field = DistanceField::new(&map, 1.0);
+    // The simulator casts its rays against the occupied cells' faces.
+    let field = DistanceField::with_walls(&map, 1.0, Walls::AtFaces);
     let mut pushbroom = PushBroom::new(PushBroomConfig::default())?;
     let mut tracker = Tracker::new(TrackerParams::default(), sim.true_pose(0));
     let started = Instant::now();

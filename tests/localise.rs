@@ -127,7 +127,8 @@ async fn office_run(
     let _sim = node("sim", &["--no-lidar3d", "--no-camera"]);
     let _preprocess = node("preprocess", &[]);
     let map_arg = map.to_string_lossy().to_string();
-    let mut args = vec!["--map", map_arg.as_str()];
+    // The simulator's walls are its map's occupied cells, hit at their faces.
+    let mut args = vec!["--map", map_arg.as_str(), "--walls", "at-faces"];
     args.extend_from_slice(localise_args);
     let _localise = node("localise", &args);
     let mut truths: Vec<(u64, f64, f64)> = Vec::new();
@@ -273,7 +274,7 @@ fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
 fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     let figures = simulated_drive(&[], "100");
     let f = |k: &str| figures[k].as_f64().unwrap();
-    // Measured: RMSE 3.2 cm, worst 18 cm, 99.5 % accepted (seeds 1-3); the goal is
+    // Measured: RMSE 2.0 cm, worst 18 cm, 100 % accepted (seeds 1-3); the goal is
     // 5 cm. The error along the corridor grows between doorways and is corrected at each.
     assert!(f("rmse_m") < 0.05, "RMSE {} m", f("rmse_m"));
     assert!(f("worst_m") < 0.3, "worst {} m", f("worst_m"));

@@ -25,7 +25,7 @@ use anyhow::Context;
 use clap::Args;
 use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
-use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::tracking::{Tracker, TrackerParams};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
@@ -35,6 +35,13 @@ use prometheus_client::metrics::counter::Counter;
 
 use crate::node::{NodeArgs, NodeContext};
 
+/// `--walls` (see [`Walls`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WallsArg {
+    InCells,
+    AtFaces,
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct LocaliseArgs {
     #[command(flatten)]
@@ -42,6 +49,11 @@ pub struct LocaliseArgs {
     /// The ROS map_server map (YAML naming a PGM or PNG).
     #[arg(long)]
     pub map: PathBuf,
+    /// Where the map's walls lie in its occupied cells: `in-cells` for a map built from laser
+    /// hits (SLAM, `lidarfleet map build`), `at-faces` for a drawn map or the simulator's, whose
+    /// cells are solid.
+    #[arg(long, value_enum, default_value_t = WallsArg::InCells)]
+    pub walls: WallsArg,
     /// The LiDAR whose projected scans are matched.
     #[arg(long, default_value = "front")]
     pub sensor: String,
@@ -99,7 +111,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "--relocalise-window must be at least 1"
     );
     let started = Instant::now();
-    let field = Arc::new(DistanceField::new(&map, 1.0));
+    let walls = match args.walls {
+        WallsArg::InCells => Walls::InCells,
+        WallsArg::AtFaces => Walls::AtFaces,
+    };
+    let field = Arc::new(DistanceField::with_walls(&map, 1.0, walls));
     let matcher = Arc::new(GlobalMatcher::new(&map, &field, GlobalParams::default()));
     tracing::info!(
         "map {}: {} x {} cells at {} m, distance field and search pyramid in {:.0} ms",

@@ -2,24 +2,48 @@
 
 use lidarfleet_formats::rosmap::{distance_field, Cell, OccupancyMap};
 
+/// Where a map's walls are, within its occupied cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Walls {
+    /// Inside them: a map built from laser hits (`lidarfleet map build`, SLAM), where a cell is
+    /// occupied because returns fell in it, on average at its centre. Zero at the centre of a
+    /// wall's outermost occupied cell, half a cell's slope to the next free cell's centre.
+    #[default]
+    InCells,
+    /// At their faces: a map whose occupied cells are solid (drawn plans, and the simulator,
+    /// which casts its rays against the cells' faces). Zero at the faces and rising on both
+    /// sides, so that returns are not pulled half a cell into their walls: a pull that does not
+    /// cancel where the robot sees its walls unevenly, and biased the office's heading by
+    /// 0.5 deg.
+    AtFaces,
+}
+
 #[derive(Debug, Clone)]
 pub struct DistanceField {
+    walls: Walls,
     width: usize,
     height: usize,
     resolution_m: f64,
     origin: [f64; 2],
-    /// Metres from each cell centre to the nearest occupied cell's face, capped.
+    /// Metres from each cell centre to the nearest occupied cell's face, capped; occupied
+    /// cells hold minus half a cell, so that between cell centres the field crosses zero at the
+    /// faces (see [`Self::sample_surface`]).
     distance_m: Vec<f32>,
     cap_m: f32,
 }
 
 impl DistanceField {
-    /// From a map; distances are capped at `cap_m` (nothing further is a match anyway).
-    /// Unknown cells count as free.
+    /// From a map built from laser hits ([`Walls::InCells`]); distances are capped at `cap_m`
+    /// (nothing further is a match anyway). Unknown cells count as free.
     pub fn new(map: &OccupancyMap, cap_m: f64) -> Self {
+        Self::with_walls(map, cap_m, Walls::InCells)
+    }
+
+    pub fn with_walls(map: &OccupancyMap, cap_m: f64, walls: Walls) -> Self {
         let occupied: Vec<bool> = map.cells.iter().map(|c| *c == Cell::Occupied).collect();
         let cells = distance_field(&occupied, map.width, map.height);
         Self {
+            walls,
             width: map.width,
             height: map.height,
             resolution_m: map.resolution_m,
@@ -28,15 +52,34 @@ impl DistanceField {
             // hits a wall's face, so this removes a half-cell bias along every wall's normal.
             distance_m: cells
                 .into_iter()
-                .map(|d| ((d - 0.5).max(0.0) * map.resolution_m).min(cap_m) as f32)
+                .map(|d| ((d - 0.5) * map.resolution_m).min(cap_m) as f32)
                 .collect(),
             cap_m: cap_m as f32,
         }
     }
 
     /// The distance to the nearest wall at (x, y) and its gradient, bilinear between cell
-    /// centres; `None` outside the map.
+    /// centres, zero from an occupied cell's centre on; `None` outside the map. What the
+    /// global search scores a place by.
     pub fn sample(&self, x_m: f64, y_m: f64) -> Option<(f64, [f64; 2])> {
+        self.bilinear(x_m, y_m, |d| d.max(0.0))
+    }
+
+    /// The distance to the nearest wall's surface at (x, y) and its gradient, as the map's
+    /// [`Walls`] place it: what ICP matches against.
+    pub fn sample_surface(&self, x_m: f64, y_m: f64) -> Option<(f64, [f64; 2])> {
+        if self.walls == Walls::InCells {
+            return self.sample(x_m, y_m);
+        }
+        let (d, g) = self.bilinear(x_m, y_m, |d| d)?;
+        Some(if d < 0.0 {
+            (-d, [-g[0], -g[1]])
+        } else {
+            (d, g)
+        })
+    }
+
+    fn bilinear(&self, x_m: f64, y_m: f64, value: impl Fn(f64) -> f64) -> Option<(f64, [f64; 2])> {
         let r = self.resolution_m;
         let (u, v) = (
             (x_m - self.origin[0]) / r - 0.5,
@@ -50,7 +93,7 @@ impl DistanceField {
             return None;
         }
         let (fu, fv) = (u - i as f64, v - j as f64);
-        let at = |i: usize, j: usize| f64::from(self.distance_m[j * self.width + i]);
+        let at = |i: usize, j: usize| value(f64::from(self.distance_m[j * self.width + i]));
         let (d00, d10, d01, d11) = (at(i, j), at(i + 1, j), at(i, j + 1), at(i + 1, j + 1));
         let d = d00 * (1.0 - fu) * (1.0 - fv)
             + d10 * fu * (1.0 - fv)
@@ -61,9 +104,9 @@ impl DistanceField {
         Some((d, [gx, gy]))
     }
 
-    /// The distance at cell (column, row)'s centre.
+    /// The distance at cell (column, row)'s centre (0 in occupied cells).
     pub fn at_cell(&self, column: usize, row: usize) -> f64 {
-        f64::from(self.distance_m[row * self.width + column])
+        f64::from(self.distance_m[row * self.width + column]).max(0.0)
     }
 
     pub fn resolution_m(&self) -> f64 {

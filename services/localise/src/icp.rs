@@ -91,7 +91,7 @@ pub fn align_with_prior(
                 pose.x_m + c * p[0] - s * p[1],
                 pose.y_m + s * p[0] + c * p[1],
             );
-            let Some((d, grad)) = field.sample(wx, wy) else {
+            let Some((d, grad)) = field.sample_surface(wx, wy) else {
                 continue;
             };
             if d > params.max_distance_m {
@@ -171,7 +171,7 @@ pub fn inliers(field: &DistanceField, points: &[[f64; 2]], pose: Pose2, inlier_m
         .iter()
         .filter(|p| {
             field
-                .sample(
+                .sample_surface(
                     pose.x_m + c * p[0] - s * p[1],
                     pose.y_m + s * p[0] + c * p[1],
                 )
@@ -355,5 +355,29 @@ pub(crate) mod tests {
         assert!((d - 0.5).abs() < 0.06, "{d}");
         assert!(g[0] > 0.9 && g[1].abs() < 0.1, "{g:?}");
         assert!(field.sample(-1.0, 4.0).is_none());
+    }
+
+    #[test]
+    fn with_walls_at_faces_the_field_is_zero_on_the_face_and_rises_on_both_sides() {
+        use crate::field::Walls;
+        let (hits, solid) = (
+            DistanceField::new(&room(), 1.0),
+            DistanceField::with_walls(&room(), 1.0, Walls::AtFaces),
+        );
+        // The left wall's inner face is at x = 0.1.
+        let (on_face, _) = solid.sample_surface(0.1, 4.0).unwrap();
+        assert!(on_face.abs() < 1e-6, "{on_face}");
+        let (outside, g_out) = solid.sample_surface(0.12, 4.0).unwrap();
+        let (inside, g_in) = solid.sample_surface(0.08, 4.0).unwrap();
+        assert!((outside - 0.02).abs() < 1e-6 && (inside - 0.02).abs() < 1e-6);
+        assert!(g_out[0] > 0.99 && g_in[0] < -0.99, "{g_out:?} {g_in:?}");
+        // A map built from hits has its wall at the occupied cells' centres, on average where
+        // the hits in them fell: the wall's last cell is centred at x = 0.075.
+        let (at_centre, _) = hits.sample_surface(0.075, 4.0).unwrap();
+        let (at_face, _) = hits.sample_surface(0.1, 4.0).unwrap();
+        assert!(
+            at_centre.abs() < 1e-6 && at_face > 0.01,
+            "{at_centre} {at_face}"
+        );
     }
 }
