@@ -197,6 +197,7 @@ impl Simulator {
     /// A simulation of `robots` whose time 0 is wall-clock `epoch_ns`.
     pub fn new(config: SimConfig, robots: &[RobotId], epoch_ns: u64) -> Result<Self, SimError> {
         config.validate()?;
+        let step_ns = (1e9 / config.physics_hz).round() as u64;
         if robots.is_empty() {
             return Err(SimError::Config {
                 field: "robots",
@@ -225,7 +226,12 @@ impl Simulator {
                     (Sensor::Truth, Schedule::every(config.truth_hz)),
                 ]);
                 if let Some(c) = &config.lidar3d {
-                    schedules.push((Sensor::Lidar3d, Schedule::every(c.rate_hz)));
+                    // Real sensors are not synchronised: the revolution ends two physics steps
+                    // after a scan would, not on it (locked together, every frame's last slice
+                    // waited for the scan cast in the same step).
+                    let mut schedule = Schedule::every(c.rate_hz);
+                    schedule.next_ns += 2 * step_ns;
+                    schedules.push((Sensor::Lidar3d, schedule));
                 }
                 if let Some(c) = &config.camera {
                     schedules.push((Sensor::Camera, Schedule::every(c.rate_hz)));
@@ -244,7 +250,6 @@ impl Simulator {
                 }
             })
             .collect();
-        let step_ns = (1e9 / config.physics_hz).round() as u64;
         Ok(Self {
             config,
             world,

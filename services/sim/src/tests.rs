@@ -233,9 +233,11 @@ fn sensors_keep_their_rates_and_stamps() {
     let events = sim.advance(1_005_000_000);
     let count = |f: fn(&Event) -> bool| events.iter().filter(|e| f(e)).count();
     assert_eq!(count(|e| matches!(e, Event::Scan(_))), 40);
-    // 3D frames: one slice per physics step (200 Hz), the last of each revolution marked.
-    assert_eq!(count(|e| matches!(e, Event::Cloud(c) if c.last)), 10);
-    assert_eq!(count(|e| matches!(e, Event::Cloud(_))), 201);
+    // 3D frames: one slice per physics step (200 Hz) from 15 ms on, the last of each revolution
+    // marked. Revolutions end 10 ms after the 100 ms marks (the sensors are not synchronised):
+    // nine by 1.005 s.
+    assert_eq!(count(|e| matches!(e, Event::Cloud(c) if c.last)), 9);
+    assert_eq!(count(|e| matches!(e, Event::Cloud(_))), 199);
     assert_eq!(count(|e| matches!(e, Event::Imu(_))), 100);
     assert_eq!(count(|e| matches!(e, Event::Odometry(_))), 50);
     assert_eq!(count(|e| matches!(e, Event::Detections(_))), 15);
@@ -265,12 +267,12 @@ fn sensors_keep_their_rates_and_stamps() {
             }
         }
     }
-    assert_eq!(frames.len(), 10);
+    assert_eq!(frames.len(), 9);
     for (k, (header, points)) in frames.iter().enumerate() {
         assert_eq!(header.seq, k as u64);
         assert_eq!(
             header.stamp_ns,
-            5_000_000_000 + (k as u64 + 1) * 100_000_000
+            5_010_000_000 + (k as u64 + 1) * 100_000_000
         );
         assert!(*points > 20_000 && *points <= 28_800, "{points}");
     }
