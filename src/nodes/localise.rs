@@ -12,13 +12,18 @@
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
 //! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
 //! apart and linked by odometry, are searched for
-//! over the whole map (branch and bound, [`lidarfleet_localise::global`]); the first result
+//! over the whole map, each alone and joined (branch and bound, [`lidarfleet_localise::global`]); the first result
 //! from a full window with at least `--min-confidence` becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
+//!
+//! Odometry is read by its own task into a short history ([`OdometryHistory`]), and each scan
+//! takes the odometry at its own stamp: read in one loop with the scans, a scan handled after a
+//! long search would have been linked to whatever odometry had been read by then (once the
+//! odometry queue overflowed during the search, seconds old), metres from where it was taken.
 
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -27,9 +32,11 @@ use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::{Tracker, TrackerParams};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
+use lidarfleet_proto::sensors::WheelOdometry;
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
 
@@ -153,8 +160,24 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         &ctx.metrics,
     )
     .await?;
-    let mut odometry =
+    let odometry =
         Subscriber::declare(&ctx.session, &topics::odometry(&robot), &ctx.metrics).await?;
+    // Odometry is read as it comes, also while a scan is being matched or searched for, and
+    // each scan takes the odometry of its own stamp.
+    let history = Arc::new(Mutex::new(OdometryHistory::new(ODOMETRY_SPAN_NS)));
+    let reorders: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_odometry_out_of_order",
+        "Odometry readings older than one already received, dropped",
+        reorders.clone(),
+    );
+    let without_odometry: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_scans_without_odometry",
+        "Scans with no odometry at their stamp (none yet, or none within 100 ms of it)",
+        without_odometry.clone(),
+    );
+    let odometry_task = tokio::spawn(follow_odometry(odometry, history.clone(), reorders));
     let out = Publisher::declare(&ctx.session, &topics::pose(&robot), &ctx.metrics).await?;
     let poor: Counter = Counter::default();
     ctx.metrics.register(
@@ -171,17 +194,17 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let mut window = ScanWindow::new(args.relocalise_window);
     // The last search's best pose and confidence, republished until the robot has moved.
     let mut last_search = (Pose2::IDENTITY, 0.0);
-    let (mut odom_now, mut odom_at_last_scan): (Option<Pose2>, Option<Pose2>) = (None, None);
+    let mut odom_at_last_scan: Option<Pose2> = None;
     let mut seq = 0u64;
     loop {
-        let scan = tokio::select! {
-            received = odometry.recv() => {
-                let o = received?.message;
-                odom_now = Some(Pose2 { x_m: o.x_m, y_m: o.y_m, yaw_rad: o.yaw_rad });
-                continue;
-            }
-            received = scans.recv() => received?.message,
-        };
+        if odometry_task.is_finished() {
+            return odometry_task.await?.context("odometry");
+        }
+        let scan = scans.recv().await?.message;
+        let odom_now = lock(&history)?.at(scan.header.stamp_ns);
+        if odom_now.is_none() {
+            without_odometry.inc();
+        }
         let points: Vec<[f64; 2]> = scan
             .points
             .iter()
@@ -303,6 +326,36 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         .await?;
     }
 }
+
+/// Keeps `history` up to date with the odometry stream.
+async fn follow_odometry(
+    mut odometry: Subscriber<WheelOdometry>,
+    history: Arc<Mutex<OdometryHistory>>,
+    reorders: Counter,
+) -> anyhow::Result<()> {
+    loop {
+        let o = odometry.recv().await?.message;
+        let pose = Pose2 {
+            x_m: o.x_m,
+            y_m: o.y_m,
+            yaw_rad: o.yaw_rad,
+        };
+        if !lock(&history)?.push(o.header.stamp_ns, pose) {
+            reorders.inc();
+        }
+    }
+}
+
+fn lock(
+    history: &Mutex<OdometryHistory>,
+) -> anyhow::Result<std::sync::MutexGuard<'_, OdometryHistory>> {
+    history
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the odometry history's lock is poisoned"))
+}
+
+/// Odometry kept for matching scans to: longer than any scan waits in its queue.
+const ODOMETRY_SPAN_NS: u64 = 5_000_000_000;
 
 /// The covariance published with a pose the localiser does not know.
 const UNKNOWN: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];

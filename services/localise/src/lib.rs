@@ -16,10 +16,12 @@
 //! - [`tracking::Tracker`]: each scan matched near odometry's prediction, accepted only
 //!   where the match supports it; `Degraded` and `Lost` when it cannot.
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
+//! - [`odometry::OdometryHistory`]: wheel odometry at a scan's stamp, not at its arrival.
 
 pub mod field;
 pub mod global;
 pub mod icp;
 pub mod landmark;
 pub mod mapping;
+pub mod odometry;
 pub mod tracking;
