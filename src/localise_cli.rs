@@ -60,6 +60,10 @@ pub struct EvalSimArgs {
     /// report how often and how fast the whole map search finds the true pose (0: never).
     #[arg(long, default_value_t = 0.0)]
     pub relocalise_every_m: f64,
+    /// Relocalise from the last this many scans, taken `--relocalise-every-m` apart and linked
+    /// by odometry, as the `localise` service does (1: each scan alone).
+    #[arg(long, default_value_t = 1)]
+    pub relocalise_window: usize,
     #[arg(long)]
     pub json: bool,
 }
@@ -559,6 +563,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let pyramid_ms = started.elapsed().as_secs_f64() * 1e3;
     // (milliseconds, found the true pose, confidence) per relocalisation.
     let mut relocalisations: Vec<(f64, bool, f64)> = Vec::new();
+    let window_size = args.relocalise_window.max(1);
+    let mut window = ScanWindow::new(window_size);
     let mut next_relocalisation_m = 0.0;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
@@ -602,14 +608,23 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     {
                         next_relocalisation_m += args.relocalise_every_m;
                         let t0 = Instant::now();
-                        let found = matcher.relocalise(&field, &points);
-                        let ms = t0.elapsed().as_secs_f64() * 1e3;
-                        let truth = sim.true_pose(0);
-                        let right = found.best().is_some_and(|b| {
-                            (b.pose.x_m - truth.x_m).hypot(b.pose.y_m - truth.y_m) < 0.3
-                                && wrap(b.pose.yaw_rad - truth.yaw_rad).abs() < 5f64.to_radians()
-                        });
-                        relocalisations.push((ms, right, found.confidence));
+                        window.push(
+                            matcher,
+                            &field,
+                            odom_now.unwrap_or(Pose2::IDENTITY),
+                            points.clone(),
+                        );
+                        if window.len() == window_size {
+                            let found = window.relocalise(matcher, &field);
+                            let ms = t0.elapsed().as_secs_f64() * 1e3;
+                            let truth = sim.true_pose(0);
+                            let right = found.best().is_some_and(|b| {
+                                (b.pose.x_m - truth.x_m).hypot(b.pose.y_m - truth.y_m) < 0.3
+                                    && wrap(b.pose.yaw_rad - truth.yaw_rad).abs()
+                                        < 5f64.to_radians()
+                            });
+                            relocalisations.push((ms, right, found.confidence));
+                        }
                     }
                     let t0 = Instant::now();
                     let track = tracker.update(&field, &points, step);
@@ -698,11 +713,12 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
             .iter()
             .filter(|r| !r.1 && r.2 >= 0.6)
             .count();
+        let confident = relocalisations.iter().filter(|r| r.2 >= 0.6).count();
         let mut ms: Vec<f64> = relocalisations.iter().map(|r| r.0).collect();
         ms.sort_by(f64::total_cmp);
         println!(
-            "relocalisation from one scan, every {} m: {found} of {n} found the true pose, \
-             {confident_wrong} wrong at confidence >= 0.6; median {:.0} ms, worst {:.0} ms \
+            "relocalisation from {window_size} scan(s) {} m apart: {found} of {n} found the true \
+             pose; {confident} at confidence >= 0.6, {confident_wrong} of them wrong; median {:.0} ms, worst {:.0} ms \
              (search pyramid built in {pyramid_ms:.0} ms)",
             args.relocalise_every_m,
             q(&ms, 0.5),
@@ -711,6 +727,7 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         if let Some(object) = figures.as_object_mut() {
             object.insert("relocalisations".into(), n.into());
             object.insert("relocalised_rate".into(), (found as f64 / n as f64).into());
+            object.insert("relocalise_confident".into(), confident.into());
             object.insert("relocalise_confident_wrong".into(), confident_wrong.into());
             object.insert("ms_per_relocalisation_median".into(), q(&ms, 0.5).into());
         }

@@ -281,6 +281,30 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     assert!(f("accepted_rate") > 0.9);
 }
 
+#[test]
+fn windows_of_scans_in_the_office_corridor_are_never_confidently_placed_at_another_doorway() {
+    // The office corridor repeats every 6 m (a door each side per room): a few metres of
+    // push-broom scans fit every copy alike, and only its ends tell them apart. Relocalised
+    // from the last 6 scans, 1 m apart, every metre of a 40 m drive up the corridor and back.
+    let figures = simulated_drive(
+        &["--relocalise-every-m", "1", "--relocalise-window", "6"],
+        "40",
+    );
+    // Measured (seed 1): 35 windows, 8 at confidence >= 0.6 (near the corridor's east end),
+    // none of them wrong; before the windows were also searched for joined, 2 of 35 were for
+    // seed 2 (0.85 and 3 m away along the corridor), and CI's run of the service test above
+    // once fixed on a copy 12 m away.
+    assert!(
+        figures["relocalisations"].as_u64().unwrap() >= 30,
+        "{figures}"
+    );
+    assert!(
+        figures["relocalise_confident"].as_u64().unwrap() >= 4,
+        "{figures}"
+    );
+    assert_eq!(figures["relocalise_confident_wrong"], 0, "{figures}");
+}
+
 /// The localise service refuses a map it cannot use before doing anything else: it exits with an
 /// error naming the file and, where one is to blame, the field.
 #[test]

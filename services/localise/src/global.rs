@@ -292,22 +292,28 @@ impl GlobalMatcher {
         evaluated: usize,
     ) -> Relocalisation {
         let icp = IcpParams::default();
-        let mut refined: Vec<(Alignment, f64)> = kept
+        let refined: Vec<(Alignment, f64)> = kept
             .iter()
             .map(|start| {
                 let a = align(field, points, *start, &icp);
                 (a, log_likelihood(field, points, a.pose))
             })
             .collect();
-        refined.sort_by(|a, b| b.1.total_cmp(&a.1));
         // One entry per place: ICP may bring two candidates to the same pose.
-        let mut places: Vec<(Alignment, f64)> = Vec::new();
-        for (a, l) in refined {
-            if places.iter().all(|(p, _)| self.distinct(&p.pose, &a.pose)) {
-                places.push((a, l));
+        rank(self.merge_near(refined), self.params.tempering, evaluated)
+    }
+
+    /// Of `places`, the most likely of each group nearer than `distinct_m` and
+    /// `distinct_deg`, most likely first.
+    fn merge_near(&self, mut places: Vec<(Alignment, f64)>) -> Vec<(Alignment, f64)> {
+        places.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let mut kept: Vec<(Alignment, f64)> = Vec::new();
+        for (a, l) in places {
+            if kept.iter().all(|(k, _)| self.distinct(&k.pose, &a.pose)) {
+                kept.push((a, l));
             }
         }
-        rank(places, self.params.tempering, evaluated)
+        kept
     }
 
     fn distinct(&self, a: &Pose2, b: &Pose2) -> bool {
@@ -318,10 +324,10 @@ impl GlobalMatcher {
 
 /// The last few scans and the places each fits, for relocalising from several scans at once:
 /// one scan of a room or corridor often fits several places, a few metres of driving rarely do.
-/// Scans are not joined into one (odometry between them errs by degrees); instead every place
-/// found for any of them is carried to the latest scan by odometry, refined there by ICP, and
-/// scored by walking it back through the window, refining at each scan, summing the scans'
-/// tempered log-likelihoods.
+/// The scans are not simply joined into one (odometry between them may err by degrees); every place
+/// found for any of them, or for the scans joined by odometry, is carried to the latest scan,
+/// and scored by walking it back through the window, refining at each scan, summing the
+/// scans' log-likelihoods ([`ScanWindow::relocalise`]).
 #[derive(Debug, Clone)]
 pub struct ScanWindow {
     capacity: usize,
@@ -381,8 +387,39 @@ impl ScanWindow {
         self.scans.is_empty()
     }
 
+    /// The window's scans in the latest scan's frame, by odometry.
+    pub fn joined(&self) -> Vec<[f64; 2]> {
+        let Some(latest) = self.scans.back() else {
+            return Vec::new();
+        };
+        self.scans
+            .iter()
+            .flat_map(|scan| {
+                let to_latest = latest.odometry.between(&scan.odometry);
+                let (s, c) = to_latest.yaw_rad.sin_cos();
+                scan.points.iter().map(move |p| {
+                    [
+                        to_latest.x_m + c * p[0] - s * p[1],
+                        to_latest.y_m + s * p[0] + c * p[1],
+                    ]
+                })
+            })
+            .collect()
+    }
+
     /// The latest scan's places over the whole window; each place's `log_likelihood` is the
-    /// window's sum.
+    /// window's sum. The window's scans partly see the same walls again, so their evidence is
+    /// tempered by a further square root of their number: between one scan's worth (had they
+    /// all seen the same) and all of theirs (had none), so that small differences in how well
+    /// the copies of a place that repeats are fitted do not add up to confidence in one.
+    ///
+    /// Where the places come from: each scan's own (carried to the latest by odometry and
+    /// refined there) and the joined window's (the scans joined by odometry and searched for
+    /// as one: a few metres of driving pick out the places that fit them all, where one scan's
+    /// places are spread along whatever it cannot tell apart, such as a corridor). Each is
+    /// walked back through the window, refined at each earlier scan from where odometry puts
+    /// it. Places are scored before near ones are merged, so the better of two nearby fits is
+    /// kept.
     pub fn relocalise(&self, matcher: &GlobalMatcher, field: &DistanceField) -> Relocalisation {
         let Some(latest) = self.scans.back() else {
             return Relocalisation {
@@ -391,25 +428,41 @@ impl ScanWindow {
                 evaluated: 0,
             };
         };
-        let tempering = matcher.params.tempering;
-        let mut refined: Vec<(Alignment, f64)> = Vec::new();
+        // Starts that ICP brought to the same pose are scored once.
+        let same = |a: &Pose2, b: &Pose2| {
+            (a.x_m - b.x_m).hypot(a.y_m - b.y_m) < 0.1
+                && wrap(a.yaw_rad - b.yaw_rad).abs() < 2f64.to_radians()
+        };
+        let tempering = matcher.params.tempering / (self.scans.len() as f64).sqrt();
+        let mut starts: Vec<Alignment> = Vec::new();
+        let mut add = |a: Alignment| {
+            if starts.iter().all(|r| !same(&r.pose, &a.pose)) {
+                starts.push(a);
+            }
+        };
+        let mut evaluated = 0;
+        if self.scans.len() > 1 {
+            // Refined on the joined scans: the latest alone may slide along a corridor.
+            let found = matcher.relocalise(field, &self.joined());
+            evaluated = found.evaluated;
+            for place in found.places {
+                add(place.alignment);
+            }
+        }
         for scan in &self.scans {
             let carried = scan.odometry.between(&latest.odometry);
             for place in &scan.places {
-                let a = align_multi_start(field, &latest.points, place.compose(&carried));
-                if refined
-                    .iter()
-                    .all(|(r, _)| matcher.distinct(&r.pose, &a.pose))
-                {
-                    let own = log_likelihood(field, &latest.points, a.pose);
-                    refined.push((a, own));
-                }
+                add(align_multi_start(
+                    field,
+                    &latest.points,
+                    place.compose(&carried),
+                ));
             }
         }
-        let places = refined
+        let places = starts
             .into_iter()
-            .map(|(a, own)| {
-                let mut total = own;
+            .map(|a| {
+                let mut total = log_likelihood(field, &latest.points, a.pose);
                 let mut pose = a.pose;
                 for pair in (0..self.scans.len() - 1).rev() {
                     let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
@@ -421,7 +474,7 @@ impl ScanWindow {
                 (a, total)
             })
             .collect();
-        rank(places, tempering, 0)
+        rank(matcher.merge_near(places), tempering, evaluated)
     }
 }
 
