@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::{DistanceField, Walls};
-use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::icp::align_multi_start;
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
@@ -561,8 +561,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let matcher = (args.relocalise_every_m > 0.0)
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
     let pyramid_ms = started.elapsed().as_secs_f64() * 1e3;
-    // (milliseconds, found the true pose, confidence) per relocalisation.
-    let mut relocalisations: Vec<(f64, bool, f64)> = Vec::new();
+    // (milliseconds, found the true pose, confidence, confirmed) per relocalisation.
+    let mut relocalisations: Vec<(f64, bool, f64, bool)> = Vec::new();
+    let mut confirm = Confirmation::new(0.3, 5.0);
     let window_size = args.relocalise_window.max(1);
     let mut window = ScanWindow::new(window_size);
     let mut next_relocalisation_m = 0.0;
@@ -623,7 +624,18 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                                     && wrap(b.pose.yaw_rad - truth.yaw_rad).abs()
                                         < 5f64.to_radians()
                             });
-                            relocalisations.push((ms, right, found.confidence));
+                            // As the service takes a fix: confident, and confirmed by the
+                            // next confident window.
+                            let confirmed = match found.best() {
+                                Some(best) if found.confidence >= 0.6 => {
+                                    confirm.offer(best.pose, odom_now.unwrap_or(Pose2::IDENTITY))
+                                }
+                                _ => {
+                                    confirm.reset();
+                                    false
+                                }
+                            };
+                            relocalisations.push((ms, right, found.confidence, confirmed));
                         }
                     }
                     let t0 = Instant::now();
@@ -714,6 +726,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
             .filter(|r| !r.1 && r.2 >= 0.6)
             .count();
         let confident = relocalisations.iter().filter(|r| r.2 >= 0.6).count();
+        let confirmed = relocalisations.iter().filter(|r| r.3).count();
+        let confirmed_wrong = relocalisations.iter().filter(|r| r.3 && !r.1).count();
         let mut ms: Vec<f64> = relocalisations.iter().map(|r| r.0).collect();
         ms.sort_by(f64::total_cmp);
         println!(
@@ -724,11 +738,19 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
             q(&ms, 0.5),
             ms.last().copied().unwrap_or(0.0)
         );
+        if window_size > 1 {
+            println!(
+                "confirmed by the next confident window (as the service takes a fix): \
+                 {confirmed}, {confirmed_wrong} of them wrong"
+            );
+        }
         if let Some(object) = figures.as_object_mut() {
             object.insert("relocalisations".into(), n.into());
             object.insert("relocalised_rate".into(), (found as f64 / n as f64).into());
             object.insert("relocalise_confident".into(), confident.into());
             object.insert("relocalise_confident_wrong".into(), confident_wrong.into());
+            object.insert("relocalise_confirmed".into(), confirmed.into());
+            object.insert("relocalise_confirmed_wrong".into(), confirmed_wrong.into());
             object.insert("ms_per_relocalisation_median".into(), q(&ms, 0.5).into());
         }
     }

@@ -303,6 +303,12 @@ fn windows_of_scans_in_the_office_corridor_are_never_confidently_placed_at_anoth
         "{figures}"
     );
     assert_eq!(figures["relocalise_confident_wrong"], 0, "{figures}");
+    // And what the service takes: a confident window confirmed by the next.
+    assert!(
+        figures["relocalise_confirmed"].as_u64().unwrap() >= 2,
+        "{figures}"
+    );
+    assert_eq!(figures["relocalise_confirmed_wrong"], 0, "{figures}");
 }
 
 /// The localise service refuses a map it cannot use before doing anything else: it exits with an

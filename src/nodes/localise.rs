@@ -13,7 +13,8 @@
 //! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
 //! apart and linked by odometry, are searched for
 //! over the whole map, each alone and joined (branch and bound, [`lidarfleet_localise::global`]); the first result
-//! from a full window with at least `--min-confidence` becomes the pose and tracking resumes. While relocalising,
+//! from a full window with at least `--min-confidence`, once the next such window agrees with it
+//! (`--confirm-m`, `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
 //!
@@ -31,7 +32,7 @@ use clap::Args;
 use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
-use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::{Tracker, TrackerParams};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
@@ -90,6 +91,12 @@ pub struct LocaliseArgs {
     /// Least confidence of a relocalisation for tracking to resume from it.
     #[arg(long, default_value_t = 0.6)]
     pub min_confidence: f64,
+    /// A confident relocalisation is taken once the next confident one agrees with it (carried
+    /// by odometry) within this distance and angle.
+    #[arg(long, default_value_t = 0.3)]
+    pub confirm_m: f64,
+    #[arg(long, default_value_t = 5.0)]
+    pub confirm_deg: f64,
 }
 
 /// What the localiser does with the next scan.
@@ -112,6 +119,12 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         args.min_confidence > 0.0 && args.min_confidence <= 1.0,
         "--min-confidence must be in (0, 1], got {}",
         args.min_confidence
+    );
+    anyhow::ensure!(
+        args.confirm_m > 0.0 && args.confirm_deg > 0.0,
+        "--confirm-m and --confirm-deg must be positive, got {} and {}",
+        args.confirm_m,
+        args.confirm_deg
     );
     anyhow::ensure!(
         args.relocalise_window >= 1,
@@ -192,6 +205,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         relocalised.clone(),
     );
     let mut window = ScanWindow::new(args.relocalise_window);
+    let mut confirm = Confirmation::new(args.confirm_m, args.confirm_deg);
     // The last search's best pose and confidence, republished until the robot has moved.
     let mut last_search = (Pose2::IDENTITY, 0.0);
     let mut odom_at_last_scan: Option<Pose2> = None;
@@ -222,6 +236,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 // Without odometry the scans cannot be linked: each is searched for alone.
                 if odom_now.is_none() {
                     window.clear();
+                    confirm.reset();
                 }
                 let at = odom_now.unwrap_or(Pose2::IDENTITY);
                 // The window's scans are spaced by driving: scans from one spot add nothing.
@@ -249,9 +264,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     ctx.metrics.observe_stage("relocalise", t0);
                     match found.best() {
                         // A fix needs the whole window: one scan of a corridor fits too many places.
+                        // ... and a later window that agrees.
                         Some(best)
                             if found.confidence >= args.min_confidence
-                                && window.len() >= args.relocalise_window =>
+                                && window.len() >= args.relocalise_window
+                                && confirm.offer(best.pose, at) =>
                         {
                             relocalised.inc();
                             window.clear();
@@ -271,6 +288,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                             )
                         }
                         Some(best) => {
+                            if found.confidence < args.min_confidence
+                                || window.len() < args.relocalise_window
+                            {
+                                confirm.reset();
+                            }
                             last_search = (best.pose, found.confidence);
                             (
                                 best.pose,
@@ -279,7 +301,10 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                                 LocaliserStatus::Relocalising,
                             )
                         }
-                        None => (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising),
+                        None => {
+                            confirm.reset();
+                            (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising)
+                        }
                     }
                 }
             }

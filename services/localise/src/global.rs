@@ -577,6 +577,46 @@ impl Search<'_> {
     }
 }
 
+/// A relocalisation is taken only once a later one agrees with it: the place found, carried
+/// by odometry to the later scan, within `distance_m` and `angle_deg` of the place found
+/// there. One window's confident answer can still be wrong where the next one's is not (the
+/// right corridor, slid half a metre along it by the newest scan); two in a row that agree
+/// rarely are.
+#[derive(Debug, Clone)]
+pub struct Confirmation {
+    pub distance_m: f64,
+    pub angle_deg: f64,
+    /// The last confident place and the odometry at its scan.
+    pending: Option<(Pose2, Pose2)>,
+}
+
+impl Confirmation {
+    pub fn new(distance_m: f64, angle_deg: f64) -> Self {
+        Self {
+            distance_m,
+            angle_deg,
+            pending: None,
+        }
+    }
+
+    /// Offers a confident place found for the scan taken at `odometry`; true when the previous
+    /// confident place agrees with it (it is then forgotten: the next fix needs two again).
+    pub fn offer(&mut self, place: Pose2, odometry: Pose2) -> bool {
+        let agrees = self.pending.is_some_and(|(before, at)| {
+            let carried = before.compose(&at.between(&odometry));
+            (carried.x_m - place.x_m).hypot(carried.y_m - place.y_m) <= self.distance_m
+                && wrap(carried.yaw_rad - place.yaw_rad).abs() <= self.angle_deg.to_radians()
+        });
+        self.pending = (!agrees).then_some((place, odometry));
+        agrees
+    }
+
+    /// Forgets the pending place: the window gave no confident one, or was cleared.
+    pub fn reset(&mut self) {
+        self.pending = None;
+    }
+}
+
 /// The scan's log-likelihood at `pose`: each point's distance to the nearest wall under a
 /// mixture of a 5 cm Gaussian (a hit) and a uniform outlier over the field's range, and each
 /// beam that would have had to pass through a wall before its return counted as an outlier.
@@ -763,6 +803,29 @@ mod tests {
         assert!((best.x_m - truth.x_m).abs() < 0.3, "{found:?}");
         assert!((best.y_m - truth.y_m).abs() < 0.02, "{found:?}");
         assert!(found.confidence > 0.7, "{found:?}");
+    }
+
+    #[test]
+    fn a_relocalisation_is_confirmed_only_by_a_later_one_that_agrees() {
+        let pose = |x_m: f64, y_m: f64, yaw_deg: f64| Pose2 {
+            x_m,
+            y_m,
+            yaw_rad: yaw_deg.to_radians(),
+        };
+        let mut confirm = Confirmation::new(0.3, 5.0);
+        // Odometry's frame is turned 90 deg from the map's: 1 m forward is +y in odometry.
+        assert!(!confirm.offer(pose(10.0, 5.0, 0.0), pose(0.0, 0.0, 90.0)));
+        // 1 m further on: the map place moved 1 m along +x.
+        assert!(confirm.offer(pose(11.05, 5.0, 1.0), pose(0.0, 1.0, 90.0)));
+        // Used up: the next needs a new pair.
+        assert!(!confirm.offer(pose(12.0, 5.0, 0.0), pose(0.0, 2.0, 90.0)));
+        // Slid 0.5 m along the corridor: no.
+        assert!(!confirm.offer(pose(13.5, 5.0, 0.0), pose(0.0, 3.0, 90.0)));
+        // But it is kept as the new candidate, which the next one confirms.
+        assert!(confirm.offer(pose(14.5, 5.0, 0.0), pose(0.0, 4.0, 90.0)));
+        confirm.offer(pose(20.0, 5.0, 0.0), pose(0.0, 5.0, 90.0));
+        confirm.reset();
+        assert!(!confirm.offer(pose(21.0, 5.0, 0.0), pose(0.0, 6.0, 90.0)));
     }
 
     #[test]
