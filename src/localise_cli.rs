@@ -68,6 +68,9 @@ pub struct EvalSimArgs {
     pub json: bool,
 }
 
+/// Bins of `eval localise --global`'s calibration table (0.2 wide).
+const CONFIDENCE_BINS: usize = 5;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Split {
     /// The map from the first `--map-fraction` of the scans, the rest localised.
@@ -228,6 +231,8 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
     let mut map_prefers = 0usize;
+    // Per confidence bin: (relocalisations, right).
+    let mut calibration = [(0usize, 0usize); CONFIDENCE_BINS];
     let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
     let mut problem_scans = Vec::new();
@@ -305,6 +310,10 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             claimed += 1;
             confident_wrong += usize::from(failed);
         }
+        // Calibration: how often a relocalisation of each confidence is right.
+        let bin = ((confidence * CONFIDENCE_BINS as f64) as usize).min(CONFIDENCE_BINS - 1);
+        calibration[bin].0 += 1;
+        calibration[bin].1 += usize::from(!failed);
         errors_m.push(e_m);
         errors_deg.push(e_deg);
     }
@@ -364,7 +373,29 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             (1.0 - fail_rate) * 100.0,
             args.confidence
         );
+        println!("| confidence | relocalisations | right |\n|---|---:|---:|");
+        for (k, (count, right)) in calibration.iter().enumerate() {
+            let width = 1.0 / CONFIDENCE_BINS as f64;
+            println!(
+                "| {:.1}-{:.1} | {count} | {} |",
+                k as f64 * width,
+                (k + 1) as f64 * width,
+                if *count == 0 {
+                    "-".to_string()
+                } else {
+                    format!("{:.0} %", 100.0 * *right as f64 / *count as f64)
+                }
+            );
+        }
         if let Some(object) = figures.as_object_mut() {
+            object.insert(
+                "calibration".into(),
+                calibration
+                    .iter()
+                    .map(|(count, right)| serde_json::json!([count, right]))
+                    .collect::<Vec<_>>()
+                    .into(),
+            );
             object.insert("success_rate".into(), (1.0 - fail_rate).into());
             object.insert("claimed_rate".into(), (claimed as f64 / n).into());
             object.insert("confident_wrong".into(), confident_wrong.into());
