@@ -11,10 +11,10 @@
 //!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
 //! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
-//! apart and linked by odometry, are searched for
-//! over the whole map, each alone and joined (branch and bound, [`lidarfleet_localise::global`]); the first result
-//! from a full window with at least `--min-confidence`, once the next such window agrees with it
-//! (`--confirm-m`, `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
+//! apart and linked by odometry, are searched for over the whole map, each alone and joined
+//! (branch and bound, [`lidarfleet_localise::global`]); a result from a full window with at
+//! least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
+//! `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
 //!
@@ -263,8 +263,8 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     window = back;
                     ctx.metrics.observe_stage("relocalise", t0);
                     match found.best() {
-                        // A fix needs the whole window: one scan of a corridor fits too many places.
-                        // ... and a later window that agrees.
+                        // A fix needs the whole window (one scan of a corridor fits too many
+                        // places) and the next confident window to agree with it.
                         Some(best)
                             if found.confidence >= args.min_confidence
                                 && window.len() >= args.relocalise_window
