@@ -180,8 +180,8 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let history = Arc::new(Mutex::new(OdometryHistory::new(ODOMETRY_SPAN_NS)));
     let reorders: Counter = Counter::default();
     ctx.metrics.register(
-        "lidarfleet_localise_odometry_out_of_order",
-        "Odometry readings older than one already received, dropped",
+        "lidarfleet_localise_odometry_dropped",
+        "Odometry readings dropped: older than one already received, or not finite",
         reorders.clone(),
     );
     let without_odometry: Counter = Counter::default();

@@ -31,9 +31,13 @@ impl OdometryHistory {
     }
 
     /// Adds a reading. One older than the newest (reordered in transit) is dropped: odometry
-    /// is a running total, so nothing is lost by it. Returns whether it was kept.
+    /// is a running total, so nothing is lost by it; so is one that is not finite. Returns
+    /// whether it was kept.
     pub fn push(&mut self, stamp_ns: u64, pose: Pose2) -> bool {
-        if self.readings.back().is_some_and(|(s, _)| *s >= stamp_ns) {
+        let finite = [pose.x_m, pose.y_m, pose.yaw_rad]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || self.readings.back().is_some_and(|(s, _)| *s >= stamp_ns) {
             return false;
         }
         self.readings.push_back((stamp_ns, pose));
@@ -115,7 +119,7 @@ mod tests {
     }
 
     #[test]
-    fn old_readings_go_and_late_ones_are_dropped() {
+    fn old_readings_go_and_late_or_broken_ones_are_dropped() {
         let mut history = OdometryHistory::new(100_000_000);
         for k in 0..20u64 {
             history.push(k * 20_000_000, pose(k as f64, 0.0));
@@ -123,6 +127,10 @@ mod tests {
         assert!(
             !history.push(100_000_000, pose(-1.0, 0.0)),
             "older than the newest"
+        );
+        assert!(
+            !history.push(390_000_000, pose(f64::NAN, 0.0)),
+            "not finite"
         );
         // Kept: 280..380 ms.
         assert!(history.at(270_000_000).is_none());
