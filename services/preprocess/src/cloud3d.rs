@@ -571,7 +571,9 @@ impl Cloud3d {
             for (p, &index) in zone.iter().zip(&self.zone_members[range]) {
                 // A zone's plane is ground if it is upright enough, no higher or lower than the
                 // steepest allowed slope could take the floor this far out, and not the ceiling.
-                let distance = (p[0] - origin.x).hypot(p[1] - origin.y);
+                // (Not `hypot`: a libm call per point, and no overflow to guard against.)
+                let (dx, dy) = (p[0] - origin.x, p[1] - origin.y);
+                let distance = (dx * dx + dy * dy).sqrt();
                 let height = match plane {
                     Some((normal, d))
                         if normal.z >= min_normal_z && {

@@ -6,8 +6,9 @@
 //! - a cell holding at least `min_points` points is all core points, with no distance computed;
 //! - all core points of a cell are in one cluster, so clusters are a union-find over cells, and
 //!   two neighbouring cells are joined as soon as one pair of their core points is within `eps`;
-//! - each cell's neighbour cells are found once, in one sweep over the sorted cell keys with a
-//!   cursor per (dx, dy) column offset (the z neighbours follow in key order).
+//! - each cell's neighbour cells are found once, and each column's (a column: the cells of one
+//!   (x, y)) neighbour columns once for all its cells, in one sweep over the sorted columns with a
+//!   cursor per (dx, dy) offset.
 //!
 //! The result is exactly DBSCAN's: core points (at least `min_points` neighbours within `eps`,
 //! themselves included), clusters as connected components of core points, border points joined
@@ -33,15 +34,37 @@ pub struct Dbscan {
     /// Per cell, its neighbour cells (itself included) as a range of `neighbours`.
     neighbour_ranges: Vec<(u32, u32)>,
     neighbours: Vec<u32>,
+    /// Per occupied (x, y) column: its key (z bits zero), and its cells as a range of `cells`.
+    columns: Vec<(u64, u32, u32)>,
+    /// Per column, its neighbour columns (itself included) as a range of `around`.
+    around_ranges: Vec<(u32, u32)>,
+    around: Vec<u32>,
+    /// The occupied columns as bits, and the set bits before each word.
+    bitmap: Vec<u64>,
+    ranks: Vec<u32>,
+    near: Vec<(u32, u32)>,
+    /// The points in cell order, and each point's slot in it.
+    sorted: Vec<[f64; 3]>,
+    slot_of: Vec<u32>,
+    /// Per slot: a core point?
     core: Vec<bool>,
     cell_has_core: Vec<bool>,
     parent: Vec<u32>,
+    /// Per slot: its cell.
     cell_of: Vec<u32>,
     root_id: Vec<u32>,
     labels: Labels,
 }
 
 const OFFSET: i64 = 1 << 20;
+/// Clouds whose columns' extent needs more bits than this (2 MiB) find neighbour columns by
+/// sweeping instead.
+const MAX_BITMAP_BITS: usize = 1 << 24;
+/// The 5 x 5 column offsets, as 5 * (dx + 2) + (dy + 2), nearest first (so that counting
+/// neighbours stops early in dense places).
+const NEAREST_FIRST: [u32; 25] = [
+    12, 7, 11, 13, 17, 6, 8, 16, 18, 2, 10, 14, 22, 1, 3, 5, 9, 15, 19, 21, 23, 0, 4, 20, 24,
+];
 const MASK: u64 = (1 << 21) - 1;
 
 fn cell_key(c: [i64; 3]) -> u64 {
@@ -111,72 +134,93 @@ impl Dbscan {
             }
         }
         // Neighbour cells: offsets of up to two cells per axis (side * sqrt(3) = eps; a cell
-        // two away can still hold a point within eps, three away cannot).
+        // two away can still hold a point within eps, three away cannot). Cells of one (x, y)
+        // column are consecutive in key order, z ascending, and share their neighbour columns,
+        // so those are found once a column.
+        self.columns.clear();
+        for (c, &(key, _, _)) in self.cells.iter().enumerate() {
+            let xy = key & !MASK;
+            match self.columns.last_mut() {
+                Some(last) if last.0 == xy => last.2 = c as u32 + 1,
+                _ => self.columns.push((xy, c as u32, c as u32 + 1)),
+            }
+        }
+        let rows = (high[0] - low[0]) as usize + 5;
+        let width = (high[1] - low[1]) as usize + 5;
+        if rows.saturating_mul(width) <= MAX_BITMAP_BITS {
+            self.columns_around_by_bitmap([low[0], low[1]], rows, width);
+        } else {
+            self.columns_around_by_cursors();
+        }
         self.neighbours.clear();
         self.neighbour_ranges.clear();
-        // Cells come in key order, so for each (dx, dy) column offset the place where the
-        // neighbour column starts only moves forward: one cursor per offset sweeps the cells
-        // once, instead of a binary search per cell and offset.
-        // Nearest columns first, so that counting neighbours stops early in dense places.
-        let mut columns: [(i64, i64); 25] =
-            std::array::from_fn(|k| (k as i64 / 5 - 2, k as i64 % 5 - 2));
-        columns.sort_by_key(|&(dx, dy)| dx * dx + dy * dy);
-        let mut cursors = [0usize; 25];
-        for &(key, _, _) in &self.cells {
-            let start = self.neighbours.len() as u32;
-            let (x, y, z) = ((key >> 42) & MASK, (key >> 21) & MASK, key & MASK);
-            for (&(dx, dy), cursor) in columns.iter().zip(cursors.iter_mut()) {
-                let (cx, cy) = (x as i64 + dx, y as i64 + dy);
-                if !(0..=MASK as i64).contains(&cx) || !(0..=MASK as i64).contains(&cy) {
-                    continue;
-                }
-                let column = ((cx as u64) << 42) | ((cy as u64) << 21);
-                let low = column | z.saturating_sub(2);
-                let high = column | (z + 2).min(MASK);
-                while *cursor < self.cells.len() && self.cells[*cursor].0 < low {
-                    *cursor += 1;
-                }
-                for (j, c) in self.cells[*cursor..].iter().enumerate() {
-                    if c.0 > high {
-                        break;
+        let z_of = |key: u64| key & MASK;
+        for (column, &(_, first, last)) in self.columns.iter().enumerate() {
+            // Per neighbour column: the first of its cells not below the current cell's z - 2
+            // (cells come z ascending), and its end.
+            let (s, e) = self.around_ranges[column];
+            self.near.clear();
+            self.near.extend(
+                self.around[s as usize..e as usize]
+                    .iter()
+                    .map(|&c| (self.columns[c as usize].1, self.columns[c as usize].2)),
+            );
+            for c in first..last {
+                let start = self.neighbours.len() as u32;
+                let z = z_of(self.cells[c as usize].0);
+                for (lo, end) in self.near.iter_mut() {
+                    while *lo < *end && z_of(self.cells[*lo as usize].0) + 2 < z {
+                        *lo += 1;
                     }
-                    self.neighbours.push((*cursor + j) as u32);
+                    for k in *lo..*end {
+                        if z_of(self.cells[k as usize].0) > z + 2 {
+                            break;
+                        }
+                        self.neighbours.push(k);
+                    }
                 }
+                self.neighbour_ranges
+                    .push((start, self.neighbours.len() as u32));
             }
-            self.neighbour_ranges
-                .push((start, self.neighbours.len() as u32));
         }
-        let (order, cells) = (&self.order, &self.cells);
-        let members = |cell: u32| {
+        // From here on points are addressed by their slot in cell order, copied so that a
+        // cell's points are contiguous (the distance tests read them cell by cell).
+        self.sorted.clear();
+        self.sorted
+            .extend(self.order.iter().map(|&(_, i)| points[i as usize]));
+        self.slot_of.clear();
+        self.slot_of.resize(n, 0);
+        for (slot, &(_, i)) in self.order.iter().enumerate() {
+            self.slot_of[i as usize] = slot as u32;
+        }
+        let (sorted, cells) = (&self.sorted, &self.cells);
+        let slots = |cell: u32| {
             let (_, s, e) = cells[cell as usize];
-            order[s as usize..e as usize]
+            s as usize..e as usize
+        };
+        let within = |p: &[f64; 3], cell: u32| {
+            sorted[slots(cell)]
                 .iter()
-                .map(|&(_, i)| i as usize)
+                .filter(|q| squared(p, q) <= eps_squared)
+                .count()
         };
         // Core points.
         self.core.clear();
         self.core.resize(n, false);
         for (c, &(_, s, e)) in cells.iter().enumerate() {
             if (e - s) as usize >= params.min_points {
-                for i in members(c as u32) {
-                    self.core[i] = true;
-                }
+                self.core[slots(c as u32)].fill(true);
                 continue;
             }
             let (ns, ne) = self.neighbour_ranges[c];
-            for i in members(c as u32) {
+            for i in slots(c as u32) {
                 // Every point of its own cell is within eps.
                 let mut count = (e - s) as usize;
-                'count: for &other in &self.neighbours[ns as usize..ne as usize] {
-                    if other as usize == c {
-                        continue;
-                    }
-                    for j in members(other) {
-                        if squared(&points[i], &points[j]) <= eps_squared {
-                            count += 1;
-                            if count >= params.min_points {
-                                break 'count;
-                            }
+                for &other in &self.neighbours[ns as usize..ne as usize] {
+                    if other as usize != c {
+                        count += within(&sorted[i], other);
+                        if count >= params.min_points {
+                            break;
                         }
                     }
                 }
@@ -185,9 +229,12 @@ impl Dbscan {
         }
         // Clusters: union-find over cells with core points.
         let core = &self.core;
+        let has_core_within = |p: &[f64; 3], cell: u32| {
+            slots(cell).any(|j| core[j] && squared(p, &sorted[j]) <= eps_squared)
+        };
         self.cell_has_core.clear();
         self.cell_has_core
-            .extend((0..cells.len() as u32).map(|c| members(c).any(|i| core[i])));
+            .extend((0..cells.len() as u32).map(|c| slots(c).any(|i| core[i])));
         self.parent.clear();
         self.parent.extend(0..cells.len() as u32);
         for a in 0..cells.len() {
@@ -195,56 +242,45 @@ impl Dbscan {
                 continue;
             }
             let (ns, ne) = self.neighbour_ranges[a];
+            // a's root, kept as it merges (only this loop merges it meanwhile).
+            let mut ra = find(&mut self.parent, a as u32);
             for &b in &self.neighbours[ns as usize..ne as usize] {
-                let b = b as usize;
-                if b <= a || !self.cell_has_core[b] {
+                if b as usize <= a || !self.cell_has_core[b as usize] {
                     continue;
                 }
-                let (ra, rb) = (
-                    find(&mut self.parent, a as u32),
-                    find(&mut self.parent, b as u32),
-                );
+                let rb = find(&mut self.parent, b);
                 if ra == rb {
                     continue;
                 }
-                let close = members(a as u32).filter(|&i| core[i]).any(|i| {
-                    members(b as u32)
-                        .any(|j| core[j] && squared(&points[i], &points[j]) <= eps_squared)
-                });
-                if close {
+                if slots(a as u32).any(|i| core[i] && has_core_within(&sorted[i], b)) {
                     self.parent[ra.max(rb) as usize] = ra.min(rb);
+                    ra = ra.min(rb);
                 }
             }
         }
         // Labels, numbered by first appearance; border points take a core neighbour's cluster.
-        let cell_of = &mut self.cell_of;
-        cell_of.clear();
-        cell_of.resize(n, 0);
-        for (c, _) in cells.iter().enumerate() {
-            for i in members(c as u32) {
-                cell_of[i] = c as u32;
-            }
+        self.cell_of.clear();
+        self.cell_of.resize(n, 0);
+        for (c, &(_, s, e)) in cells.iter().enumerate() {
+            self.cell_of[s as usize..e as usize].fill(c as u32);
         }
-        let cell_of = &self.cell_of;
         self.root_id.clear();
         self.root_id.resize(cells.len(), u32::MAX);
         self.labels.clear();
         self.labels.resize(n, None);
         let mut next = 0u32;
         for i in 0..n {
-            let cell = if core[i] {
-                Some(cell_of[i])
+            let slot = self.slot_of[i] as usize;
+            let own = self.cell_of[slot];
+            let cell = if core[slot] {
+                Some(own)
             } else {
-                let c = cell_of[i] as usize;
-                let (ns, ne) = self.neighbour_ranges[c];
+                let (ns, ne) = self.neighbour_ranges[own as usize];
                 self.neighbours[ns as usize..ne as usize]
                     .iter()
                     .copied()
                     .filter(|&other| self.cell_has_core[other as usize])
-                    .find(|&other| {
-                        members(other)
-                            .any(|j| core[j] && squared(&points[i], &points[j]) <= eps_squared)
-                    })
+                    .find(|&other| has_core_within(&sorted[slot], other))
             };
             if let Some(cell) = cell {
                 let root = find(&mut self.parent, cell) as usize;
@@ -258,8 +294,93 @@ impl Dbscan {
         &self.labels
     }
 
+    /// Each column's neighbour columns (itself included, nearest first) into `around`, from a
+    /// bitmap of the occupied columns over the cloud's extent (rows x, bit y, with a margin of
+    /// two each side): which of the 5 x 5 columns around one are occupied is read from five
+    /// rows of bits, and an occupied column's index in `columns` is its rank (the set bits
+    /// before it, from a count per word).
+    fn columns_around_by_bitmap(&mut self, low: [u64; 2], rows: usize, width: usize) {
+        let words = (rows * width).div_ceil(64) + 1;
+        self.bitmap.clear();
+        self.bitmap.resize(words, 0);
+        let bit = |xy: u64| {
+            let (x, y) = (((xy >> 42) & MASK) - low[0], ((xy >> 21) & MASK) - low[1]);
+            (x as usize + 2) * width + y as usize + 2
+        };
+        for &(xy, _, _) in &self.columns {
+            let b = bit(xy);
+            self.bitmap[b / 64] |= 1 << (b % 64);
+        }
+        self.ranks.clear();
+        let mut before = 0u32;
+        for &word in &self.bitmap {
+            self.ranks.push(before);
+            before += word.count_ones();
+        }
+        let (bitmap, ranks) = (&self.bitmap, &self.ranks);
+        // Five bits from `start` on.
+        let five = |start: usize| {
+            let (w, o) = (start / 64, start % 64);
+            let mut v = bitmap[w] >> o;
+            if o > 59 {
+                v |= bitmap[w + 1] << (64 - o);
+            }
+            (v & 31) as u32
+        };
+        let rank =
+            |b: usize| ranks[b / 64] + (bitmap[b / 64] & ((1u64 << (b % 64)) - 1)).count_ones();
+        self.around.clear();
+        self.around_ranges.clear();
+        for &(xy, _, _) in &self.columns {
+            let b = bit(xy);
+            // Bit 5 * (dx + 2) + (dy + 2): is column (x + dx, y + dy) occupied?
+            let mut grid = 0u32;
+            for dx in 0..5 {
+                grid |= five(b + dx * width - 2 * width - 2) << (5 * dx);
+            }
+            let start = self.around.len() as u32;
+            for &k in &NEAREST_FIRST {
+                if grid >> k & 1 == 1 {
+                    let (dx, dy) = (k / 5, k % 5);
+                    self.around
+                        .push(rank(b + dx as usize * width + dy as usize - 2 * width - 2));
+                }
+            }
+            self.around_ranges.push((start, self.around.len() as u32));
+        }
+    }
+
+    /// `columns_around_by_bitmap` for clouds too wide for a bitmap: the columns come in key
+    /// order, so for each (dx, dy) offset the neighbour column only moves forward, and one
+    /// cursor per offset sweeps the columns once.
+    fn columns_around_by_cursors(&mut self) {
+        self.around.clear();
+        self.around_ranges.clear();
+        let mut cursors = [0usize; 25];
+        for &(xy, _, _) in &self.columns {
+            let (x, y) = ((xy >> 42) & MASK, (xy >> 21) & MASK);
+            let start = self.around.len() as u32;
+            for (&k, cursor) in NEAREST_FIRST.iter().zip(cursors.iter_mut()) {
+                let (cx, cy) = (x as i64 + k as i64 / 5 - 2, y as i64 + k as i64 % 5 - 2);
+                if !(0..=MASK as i64).contains(&cx) || !(0..=MASK as i64).contains(&cy) {
+                    continue;
+                }
+                let column = ((cx as u64) << 42) | ((cy as u64) << 21);
+                while *cursor < self.columns.len() && self.columns[*cursor].0 < column {
+                    *cursor += 1;
+                }
+                if self.columns.get(*cursor).is_some_and(|c| c.0 == column) {
+                    self.around.push(*cursor as u32);
+                }
+            }
+            self.around_ranges.push((start, self.around.len() as u32));
+        }
+    }
+
     /// Whether point `i` of the last run was a core point.
     pub fn is_core(&self, i: usize) -> bool {
-        self.core.get(i).copied().unwrap_or(false)
+        self.slot_of
+            .get(i)
+            .is_some_and(|&slot| self.core[slot as usize])
     }
 }

@@ -51,7 +51,8 @@ impl Corridor {
         // Centre of the turn at (0, 1/k); angle swept from the robot to the point's foot.
         let radius = 1.0 / k;
         let (dx, dy) = (x, y - radius);
-        let distance = dx.hypot(dy);
+        // Not `hypot` (a libm call; no overflow to guard against at these scales).
+        let distance = (dx * dx + dy * dy).sqrt();
         let angle = if k > 0.0 { dx.atan2(-dy) } else { dx.atan2(dy) };
         PathCoordinates {
             along_m: angle * radius.abs(),

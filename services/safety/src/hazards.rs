@@ -204,8 +204,9 @@ impl Detector {
             z_max = z_max.max(p[2]);
             let c = corridor.locate(p[0], p[1]);
             let ahead = (c.along_m - front_m).max(0.0);
-            nearest_any =
-                nearest_any.min(ahead.hypot((c.lateral_m.abs() - corridor.half_width_m).max(0.0)));
+            // Squared until the end (`hypot` is a slow libm call, once per point).
+            let aside = (c.lateral_m.abs() - corridor.half_width_m).max(0.0);
+            nearest_any = nearest_any.min(ahead * ahead + aside * aside);
             if corridor.contains(c, front_m) {
                 in_path = true;
                 nearest_in = nearest_in.min(ahead);
@@ -232,7 +233,11 @@ impl Detector {
                 size_m: [rect.length_m, rect.width_m, z_max - z_min],
                 yaw_rad: rect.yaw_rad,
             },
-            distance_m: if in_path { nearest_in } else { nearest_any },
+            distance_m: if in_path {
+                nearest_in
+            } else {
+                nearest_any.sqrt()
+            },
             in_path,
         })
     }

@@ -163,6 +163,41 @@ fn dbscan_matches_petal_clustering_and_a_brute_force() {
     }
 }
 
+/// A cloud too wide for the neighbour-column bitmap (two copies of a scene 2 km apart) takes
+/// the other way of finding neighbour columns; each copy must cluster exactly as the scene
+/// alone does through the bitmap (checked against the brute force above).
+#[test]
+fn dbscan_on_a_cloud_kilometres_wide_clusters_each_part_as_alone() {
+    let params = DbscanParams {
+        eps_m: 0.25,
+        min_points: 5,
+    };
+    for seed in 0..3 {
+        let points = scene(seed);
+        let n = points.len();
+        let mut alone = Dbscan::default();
+        let labels = alone.run(&points, params).clone();
+        let core: Vec<bool> = (0..n).map(|i| alone.is_core(i)).collect();
+        let expected = partition(&labels, &core);
+
+        let mut wide = points.clone();
+        wide.extend(points.iter().map(|p| [p[0] + 2000.0, p[1] - 2000.0, p[2]]));
+        let mut ours = Dbscan::default();
+        let wide_labels = ours.run(&wide, params).clone();
+        let wide_core: Vec<bool> = (0..2 * n).map(|i| ours.is_core(i)).collect();
+        assert_eq!(
+            partition(&wide_labels[..n], &wide_core[..n]),
+            expected,
+            "seed {seed}: the scene"
+        );
+        assert_eq!(
+            partition(&wide_labels[n..], &wide_core[n..]),
+            expected,
+            "seed {seed}: its copy 2 km away"
+        );
+    }
+}
+
 trait MinSamples {
     fn min_samples(&self) -> usize;
 }
