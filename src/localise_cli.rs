@@ -231,6 +231,9 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
     let mut map_prefers = 0usize;
+    // (scans the map explains at their reference pose, failures among them)
+    let mut covered = (0usize, 0usize);
+    let mut covered_errors = Vec::new();
     // Per confidence bin: (relocalisations, right).
     let mut calibration = [(0usize, 0usize); CONFIDENCE_BINS];
     let (mut errors_m, mut errors_deg, mut times_ms, mut failures) =
@@ -302,9 +305,17 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         // A failure the map itself prefers: the scan fits it at least as well where we put it
         // as at the reference pose (the map, made from other scans, or the reference disagrees
         // with this scan there).
+        let at_reference = lidarfleet_localise::icp::inliers(&field, &points, truth, 0.05);
         if failed {
-            let at_reference = lidarfleet_localise::icp::inliers(&field, &points, truth, 0.05);
             map_prefers += usize::from(result.inliers >= at_reference);
+        }
+        // Scans the map explains at their reference pose: at least half their points within
+        // 5 cm of it there (the others look at what the map's scans did not see, or saw
+        // elsewhere).
+        if 2 * at_reference >= points.len() {
+            covered.0 += 1;
+            covered.1 += usize::from(failed);
+            covered_errors.push((e_m, e_deg));
         }
         if confidence >= args.confidence {
             claimed += 1;
@@ -358,6 +369,18 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         test.len(),
         fail_rate * 100.0
     );
+    let covered_fail_rate = covered.1 as f64 / covered.0.max(1) as f64;
+    let covered_m = sorted(covered_errors.iter().map(|e| e.0).collect());
+    let covered_deg = sorted(covered_errors.iter().map(|e| e.1).collect());
+    println!(
+        "scans the map explains at their reference pose (half their points within 5 cm): {} of {}, {} of them failed ({:.2} %), median {:.4} m, {:.3} deg",
+        covered.0,
+        test.len(),
+        covered.1,
+        covered_fail_rate * 100.0,
+        q(&covered_m, 0.5),
+        q(&covered_deg, 0.5),
+    );
     let mut figures = serde_json::json!({
         "scans": test.len(),
         "median_m": q(&errors_m, 0.5),
@@ -365,6 +388,10 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "median_deg": q(&errors_deg, 0.5),
         "fail_rate": fail_rate,
         "ms_per_scan_median": q(&times_ms, 0.5),
+        "covered_scans": covered.0,
+        "covered_fail_rate": covered_fail_rate,
+        "covered_median_m": q(&covered_m, 0.5),
+        "covered_median_deg": q(&covered_deg, 0.5),
     });
     if args.global {
         let n = test.len().max(1) as f64;
@@ -421,55 +448,88 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     };
     if let Some(path) = relations_path {
         let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
-        let find = |t: f64| {
-            estimates
+        let relations = read_relations(&path, &text);
+        let at = |poses: &[(f64, Pose2)], t: f64| {
+            poses
                 .iter()
                 .find(|(s, _)| (s - t).abs() < 1e-4)
                 .map(|(_, p)| *p)
         };
-        let (mut trans, mut rot) = (Vec::new(), Vec::new());
-        for (number, line) in text.lines().enumerate() {
-            let v: Vec<f64> = line
-                .split_whitespace()
-                .filter_map(|w| w.parse().ok())
-                .collect();
-            if v.len() != 8 {
-                if !line.trim().is_empty() {
-                    eprintln!(
-                        "{}:{}: not a relation (8 numbers), skipped",
-                        path.display(),
-                        number + 1
-                    );
-                }
+        let references: Vec<(f64, Pose2)> = scans.iter().map(|s| (s.stamp_s, s.pose)).collect();
+        let mapped: Vec<(f64, Pose2)> = scans
+            .iter()
+            .zip(&in_map)
+            .filter(|(_, m)| **m)
+            .map(|(s, _)| (s.stamp_s, s.pose))
+            .collect();
+        // Ours: the relations with at least one localised scan; a mapping scan's pose is its
+        // reference pose (the map's frame is made of them). The reference poses of the same
+        // scans, on the same relations, say how far the reference itself is from the truth.
+        let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+        // The same for the relations from a mapping scan to a localised one: they say how
+        // well a scan is placed in the map's frame, and how consistent the reference poses of
+        // the map's scans and the localised ones are (across laps, on the half split).
+        let (mut ours_to_map, mut theirs_to_map) = (Vec::new(), Vec::new());
+        for relation in &relations {
+            let (a, b) = (relation.from_s, relation.to_s);
+            let localised = |t| at(&estimates, t);
+            let either = |t| localised(t).or_else(|| at(&mapped, t));
+            if localised(a).is_none() && localised(b).is_none() {
                 continue;
             }
-            let (Some(a), Some(b)) = (find(v[0]), find(v[1])) else {
+            let (Some(pa), Some(pb)) = (either(a), either(b)) else {
                 continue;
             };
-            // b in a's frame.
-            let (s, c) = a.yaw_rad.sin_cos();
-            let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
-            let (ex, ey, eyaw) = (
-                c * dx + s * dy,
-                -s * dx + c * dy,
-                wrap(b.yaw_rad - a.yaw_rad),
-            );
-            trans.push((ex - v[2]).hypot(ey - v[3]));
-            rot.push(wrap(eyaw - v[7]).abs().to_degrees());
+            let (Some(ra), Some(rb)) = (at(&references, a), at(&references, b)) else {
+                continue;
+            };
+            ours.push(relation.error(pa, pb));
+            theirs.push(relation.error(ra, rb));
+            if localised(a).is_none() || localised(b).is_none() {
+                ours_to_map.push(relation.error(pa, pb));
+                theirs_to_map.push(relation.error(ra, rb));
+            }
         }
-        if !trans.is_empty() {
-            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        if !ours.is_empty() {
+            let mean = |v: &[(f64, f64)], k: usize| {
+                v.iter()
+                    .map(|e| if k == 0 { e.0 } else { e.1 })
+                    .sum::<f64>()
+                    / v.len() as f64
+            };
             println!(
-                "relations ({}): {} between localised scans, mean error {:.4} m, {:.3} deg",
+                "relations ({}): {} with a localised scan, mean error {:.4} m, {:.3} deg (the reference poses on the same relations: {:.4} m, {:.3} deg)",
                 path.display(),
-                trans.len(),
-                mean(&trans),
-                mean(&rot)
+                ours.len(),
+                mean(&ours, 0),
+                mean(&ours, 1),
+                mean(&theirs, 0),
+                mean(&theirs, 1),
             );
+            if !ours_to_map.is_empty() {
+                println!(
+                    "  of them {} from a mapping scan: {:.4} m, {:.3} deg (the reference poses: {:.4} m, {:.3} deg)",
+                    ours_to_map.len(),
+                    mean(&ours_to_map, 0),
+                    mean(&ours_to_map, 1),
+                    mean(&theirs_to_map, 0),
+                    mean(&theirs_to_map, 1),
+                );
+            }
             if let Some(object) = figures.as_object_mut() {
-                object.insert("relations".into(), trans.len().into());
-                object.insert("relation_trans_m".into(), mean(&trans).into());
-                object.insert("relation_rot_deg".into(), mean(&rot).into());
+                object.insert("map_relations".into(), ours_to_map.len().into());
+                if !ours_to_map.is_empty() {
+                    object.insert("map_relation_trans_m".into(), mean(&ours_to_map, 0).into());
+                    object.insert(
+                        "reference_map_relation_trans_m".into(),
+                        mean(&theirs_to_map, 0).into(),
+                    );
+                }
+                object.insert("relations".into(), ours.len().into());
+                object.insert("relation_trans_m".into(), mean(&ours, 0).into());
+                object.insert("relation_rot_deg".into(), mean(&ours, 1).into());
+                object.insert("reference_relation_trans_m".into(), mean(&theirs, 0).into());
+                object.insert("reference_relation_rot_deg".into(), mean(&theirs, 1).into());
             }
         }
     }
@@ -789,4 +849,57 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         println!("{figures}");
     }
     Ok(())
+}
+
+/// One of Kuemmerle et al.'s ground-truth relations: scan `to_s`'s pose in scan `from_s`'s frame.
+struct Relation {
+    from_s: f64,
+    to_s: f64,
+    dx_m: f64,
+    dy_m: f64,
+    dyaw_rad: f64,
+}
+
+impl Relation {
+    /// The error of two estimated poses against this relation: (translation m, rotation deg).
+    fn error(&self, a: Pose2, b: Pose2) -> (f64, f64) {
+        let (s, c) = a.yaw_rad.sin_cos();
+        let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
+        let (ex, ey) = (c * dx + s * dy, -s * dx + c * dy);
+        let eyaw = wrap(b.yaw_rad - a.yaw_rad);
+        (
+            (ex - self.dx_m).hypot(ey - self.dy_m),
+            wrap(eyaw - self.dyaw_rad).abs().to_degrees(),
+        )
+    }
+}
+
+/// A `.relations` file: `t1 t2 dx dy dz droll dpitch dyaw` per line; other lines are named on
+/// stderr and skipped.
+fn read_relations(path: &Path, text: &str) -> Vec<Relation> {
+    let mut relations = Vec::new();
+    for (number, line) in text.lines().enumerate() {
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .filter_map(|w| w.parse().ok())
+            .collect();
+        if v.len() != 8 {
+            if !line.trim().is_empty() {
+                eprintln!(
+                    "{}:{}: not a relation (8 numbers), skipped",
+                    path.display(),
+                    number + 1
+                );
+            }
+            continue;
+        }
+        relations.push(Relation {
+            from_s: v[0],
+            to_s: v[1],
+            dx_m: v[2],
+            dy_m: v[3],
+            dyaw_rad: v[7],
+        });
+    }
+    relations
 }

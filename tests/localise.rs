@@ -40,6 +40,14 @@ fn scans_of_mapped_places_are_localised_within_3_cm_from_20_cm_and_5_deg_off() {
     assert!(figures["median_m"].as_f64().unwrap() < 0.03, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.5, "{figures}");
     assert!(figures["fail_rate"].as_f64().unwrap() < 0.02, "{figures}");
+    // Against Kuemmerle et al.'s ground-truth relations from mapping scans to localised ones,
+    // our poses are as good as the log's own SLAM poses are (3.5 and 3.6 cm measured).
+    assert!(figures["map_relations"].as_u64().unwrap() > 50, "{figures}");
+    let (ours, reference) = (
+        figures["map_relation_trans_m"].as_f64().unwrap(),
+        figures["reference_map_relation_trans_m"].as_f64().unwrap(),
+    );
+    assert!(ours < 1.1 * reference, "{figures}");
 }
 
 #[test]
