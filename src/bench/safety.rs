@@ -22,6 +22,10 @@ pub struct SafetyBenchArgs {
     /// Leave out the VLP-16 (push-broom scans only).
     #[arg(long)]
     no_lidar3d: bool,
+    /// The simulator's `--lead-ms`: how far ahead of its stamp it casts a measurement (and holds
+    /// it until then); 0 publishes after casting, the ray caster's time counted as latency.
+    #[arg(long, default_value_t = 2.0)]
+    sim_lead_ms: f64,
     #[arg(long)]
     json: bool,
 }
@@ -40,8 +44,8 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     let metrics = Metrics::new("bench", "base");
     let mut states = Subscriber::declare(&session, &topics::safety_state(&id), &metrics).await?;
     // Scans as they reach this host's subscribers (as they reach preprocess), by stamp: what
-    // the simulator itself adds before publishing (its clock tick, casting the rays) is then
-    // told apart from the pipeline's share.
+    // the simulator itself adds before publishing (waking, and casting the rays where it has
+    // not cast them ahead) and the transport are then told apart from the pipeline's share.
     let mut scans = Subscriber::declare(&session, &topics::scan(&id, "front"), &metrics).await?;
     let arrivals = std::sync::Arc::new(std::sync::Mutex::new(
         std::collections::HashMap::<u64, u64>::new(),
@@ -58,8 +62,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     });
     let mut pipeline_ms: Vec<f64> = Vec::new();
     // VLP-16 frames as they reach this host's shared-memory subscribers (as they reach
-    // preprocess): the simulator casts a frame's 28,800 rays after its stamp, which a real
-    // sensor does not.
+    // preprocess).
     let cloud_arrivals = std::sync::Arc::new(std::sync::Mutex::new(std::collections::HashMap::<
         u64,
         u64,
@@ -88,7 +91,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         })
     });
     let mut cloud_pipeline_ms: Vec<f64> = Vec::new();
-    // From the stamp to the frame's arrival beside preprocess: the simulator's casting and the
+    // From the stamp to the frame's arrival beside preprocess: the simulator's share and the
     // transport.
     let (mut delivery_ms, mut cloud_delivery_ms): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     let node = |process: &str| -> Vec<String> {
@@ -99,7 +102,12 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     };
     let mut children = Children(Vec::new());
     let mut sim = node("sim");
-    sim.extend(["--no-camera".to_string(), "--obey-safety".to_string()]);
+    sim.extend([
+        "--no-camera".to_string(),
+        "--obey-safety".to_string(),
+        "--lead-ms".to_string(),
+        args.sim_lead_ms.to_string(),
+    ]);
     let (mut preprocess, mut safety) = (node("preprocess"), node("safety"));
     if args.no_lidar3d {
         sim.push("--no-lidar3d".into());
@@ -199,7 +207,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     }
     for (what, short, values) in [
         (
-            "scan stamped -> received (simulator's ray casting, Zenoh)",
+            "scan stamped -> received (simulator, Zenoh)",
             "front_delivery",
             &mut delivery_ms,
         ),
@@ -209,7 +217,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             &mut pipeline_ms,
         ),
         (
-            "VLP-16 frame stamped -> received (simulator's ray casting, iceoryx2)",
+            "VLP-16 frame stamped -> received (simulator, iceoryx2)",
             "top_delivery",
             &mut cloud_delivery_ms,
         ),

@@ -52,11 +52,30 @@ pub struct SimArgs {
     /// controller failing safe.
     #[arg(long)]
     pub obey_safety: bool,
+    /// Compute each physics step this long before its time and hold its measurements until
+    /// their stamps, so that a measurement leaves when it is taken, not after the simulator's
+    /// ray casting (work a real sensor does not wait for). 0 publishes as soon as cast.
+    #[arg(long, default_value_t = 2.0, value_parser = lead_ms)]
+    pub lead_ms: f64,
     /// Write the world's walls as a ROS map (YAML + PGM) and exit: the reference map for
     /// `lidarfleet localise` in the simulated world.
     #[arg(long)]
     pub write_map: Option<PathBuf>,
 }
+
+fn lead_ms(text: &str) -> Result<f64, String> {
+    let ms: f64 = text.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=MAX_LEAD_MS).contains(&ms) {
+        Ok(ms)
+    } else {
+        Err(format!(
+            "--lead-ms must be 0 to {MAX_LEAD_MS} ms, not {text}"
+        ))
+    }
+}
+
+/// More lead than this would apply the safety's speed limits noticeably late.
+const MAX_LEAD_MS: f64 = 20.0;
 
 impl SimArgs {
     fn sim_config(&self) -> anyhow::Result<SimConfig> {
@@ -171,12 +190,18 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
         None
     };
     let step = Duration::from_nanos((1e9 / config.physics_hz) as u64);
-    // To the tens of microseconds, not tokio's millisecond: a scan is stamped at its step.
-    let mut ticker = lidarfleet_bus::clock::PreciseTicker::new(started.into_std(), step)?;
+    let lead = Duration::from_secs_f64(args.lead_ms / 1e3);
+    // To the tens of microseconds, not tokio's millisecond: a scan is stamped at its step. Each
+    // tick comes `lead` before its step's time.
+    let first = started
+        .into_std()
+        .checked_sub(lead)
+        .unwrap_or(started.into_std());
+    let mut ticker = lidarfleet_bus::clock::PreciseTicker::new(first, step)?;
     let mut applied_limit = f64::NAN;
     loop {
         ticker.tick().await;
-        let target = now_ns().saturating_sub(epoch);
+        let target = (now_ns() + lead.as_nanos() as u64).saturating_sub(epoch);
         if target > sim.time_ns() + MAX_LAG.as_nanos() as u64 {
             let skipped = sim.skip(target - step.as_nanos() as u64);
             metrics
@@ -203,22 +228,33 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
             }
             sim.set_speed_limit(0, allowed);
         }
-        for event in sim.advance(target) {
+        let events = sim.advance(target);
+        // 3D slices go to their caster at once (it holds the frame until its stamp); the rest
+        // wait here for the step's time.
+        let (clouds_due, events): (Vec<_>, Vec<_>) = events
+            .into_iter()
+            .partition(|e| matches!(e, Event::Cloud(_)));
+        for event in clouds_due {
+            if let (Event::Cloud(due), Some((clouds, key))) = (event, &clouds) {
+                if let Err(TrySendError::Full(_)) = clouds.try_send(due) {
+                    // The caster is more than a frame behind: this slice is lost, and with it
+                    // its frame (counted when the frame ends), as a real driver drops a
+                    // revolution nobody read.
+                    metrics.count_drop(key, "renderer_busy");
+                }
+            }
+        }
+        let wait = (epoch + sim.time_ns()).saturating_sub(now_ns());
+        if wait > 0 {
+            tokio::task::block_in_place(|| std::thread::sleep(Duration::from_nanos(wait)));
+        }
+        for event in events {
             match event {
                 Event::Scan(scan) => {
                     scan_rays.inc_by(scan.ranges_m.len() as u64);
                     ports.scan.put(&scan).await?;
                 }
-                Event::Cloud(due) => {
-                    if let Some((clouds, key)) = &clouds {
-                        if let Err(TrySendError::Full(_)) = clouds.try_send(due) {
-                            // The caster is more than a frame behind: this slice is lost, and
-                            // with it its frame (counted when the frame ends), as a real
-                            // driver drops a revolution nobody read.
-                            metrics.count_drop(key, "renderer_busy");
-                        }
-                    }
-                }
+                Event::Cloud(_) => unreachable!("sent to the caster above"),
                 Event::Imu(imu) => ports.imu.put(&imu).await?,
                 Event::Odometry(odometry) => ports.odometry.put(&odometry).await?,
                 Event::Detections(detections) => ports.detections.put(&detections).await?,
@@ -283,6 +319,11 @@ async fn spawn_cloud_thread(
                     Assembled::Pending => {}
                     Assembled::Incomplete => metrics.count_drop(output.key(), "incomplete"),
                     Assembled::Frame(frame) => {
+                        // Not before the frame's stamp (its last slice may be cast ahead).
+                        let early = due.header.stamp_ns.saturating_sub(now_ns());
+                        if early > 0 {
+                            std::thread::sleep(Duration::from_nanos(early));
+                        }
                         let fill = |cloud: &mut ShmCloud| {
                             frame.for_each(|p| {
                                 // The capacity holds any configured sensor (validated), so a
