@@ -266,8 +266,8 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         let (result, confidence) = match &global {
             Some(matcher) => {
                 // This scan and the localised ones just before it, linked by the log's odometry.
-                window.push(matcher, &field, odometry[index], points.clone());
-                let found = window.relocalise(matcher, &field);
+                let found =
+                    window.push_and_relocalise(matcher, &field, odometry[index], points.clone());
                 let near = |a: &lidarfleet_localise::icp::Alignment| {
                     (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 0.3
                         && wrap(a.pose.yaw_rad - truth.yaw_rad).abs() < 5f64.to_radians()
@@ -700,14 +700,16 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     {
                         next_relocalisation_m += args.relocalise_every_m;
                         let t0 = Instant::now();
-                        window.push(
-                            matcher,
-                            &field,
-                            odom_now.unwrap_or(Pose2::IDENTITY),
-                            points.clone(),
-                        );
-                        if window.len() == window_size {
-                            let found = window.relocalise(matcher, &field);
+                        let odometry = odom_now.unwrap_or(Pose2::IDENTITY);
+                        if window.len() + 1 < window_size {
+                            window.push(matcher, &field, odometry, points.clone());
+                        } else {
+                            let found = window.push_and_relocalise(
+                                matcher,
+                                &field,
+                                odometry,
+                                points.clone(),
+                            );
                             let ms = t0.elapsed().as_secs_f64() * 1e3;
                             let truth = sim.true_pose(0);
                             let right = found.best().is_some_and(|b| {

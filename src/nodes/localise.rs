@@ -255,8 +255,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 } else {
                     let (m, f) = (matcher.clone(), field.clone());
                     let (back, found) = tokio::task::spawn_blocking(move || {
-                        window.push(&m, &f, at, points);
-                        let found = window.relocalise(&m, &f);
+                        let found = window.push_and_relocalise(&m, &f, at, points);
                         (window, found)
                     })
                     .await?;

@@ -420,7 +420,57 @@ impl ScanWindow {
     /// walked back through the window, refined at each earlier scan from where odometry puts
     /// it. Places are scored before near ones are merged, so the better of two nearby fits is
     /// kept.
+    /// [`Self::push`] then [`Self::relocalise`], with the new scan's own search and the joined
+    /// window's (the two map-wide searches) on two threads.
+    pub fn push_and_relocalise(
+        &mut self,
+        matcher: &GlobalMatcher,
+        field: &DistanceField,
+        odometry: Pose2,
+        points: Vec<[f64; 2]>,
+    ) -> Relocalisation {
+        if self.scans.len() == self.capacity {
+            self.scans.pop_front();
+        }
+        self.scans.push_back(WindowScan {
+            odometry,
+            points,
+            places: Vec::new(),
+        });
+        let joined = (self.scans.len() > 1).then(|| self.joined());
+        let latest = self
+            .scans
+            .back()
+            .map(|s| s.points.as_slice())
+            .unwrap_or_default();
+        let (own, together) = std::thread::scope(|scope| {
+            let together = joined
+                .as_ref()
+                .map(|joined| scope.spawn(|| matcher.relocalise(field, joined)));
+            let own = matcher.relocalise(field, latest);
+            let together =
+                together.map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)));
+            (own, together)
+        });
+        if let Some(scan) = self.scans.back_mut() {
+            scan.places = own.places.iter().map(|p| p.alignment.pose).collect();
+        }
+        self.combine(matcher, field, together)
+    }
+
     pub fn relocalise(&self, matcher: &GlobalMatcher, field: &DistanceField) -> Relocalisation {
+        let together = (self.scans.len() > 1).then(|| matcher.relocalise(field, &self.joined()));
+        self.combine(matcher, field, together)
+    }
+
+    /// The window's places from the joined window's search (`together`, for two scans or
+    /// more) and the places each scan carries.
+    fn combine(
+        &self,
+        matcher: &GlobalMatcher,
+        field: &DistanceField,
+        together: Option<Relocalisation>,
+    ) -> Relocalisation {
         let Some(latest) = self.scans.back() else {
             return Relocalisation {
                 places: Vec::new(),
@@ -441,9 +491,8 @@ impl ScanWindow {
             }
         };
         let mut evaluated = 0;
-        if self.scans.len() > 1 {
-            // Refined on the joined scans: the latest alone may slide along a corridor.
-            let found = matcher.relocalise(field, &self.joined());
+        // Refined on the joined scans: the latest alone may slide along a corridor.
+        if let Some(found) = together {
             evaluated = found.evaluated;
             for place in found.places {
                 add(place.alignment);
@@ -767,6 +816,9 @@ mod tests {
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
         let mut window = ScanWindow::new(9);
+        // The same scans, the last pushed with both searches on two threads.
+        let mut threaded = ScanWindow::new(9);
+        let mut threaded_found = None;
         let mut odometry = Pose2::IDENTITY;
         let mut last = None;
         for step in 0u32..9 {
@@ -786,12 +838,14 @@ mod tests {
                 odometry = odometry.compose(&step_measured);
             }
             last = Some(truth);
-            window.push(
-                &matcher,
-                &field,
-                odometry,
-                scan(&map, truth, 0.01, u64::from(step)),
-            );
+            let points = scan(&map, truth, 0.01, u64::from(step));
+            window.push(&matcher, &field, odometry, points.clone());
+            if step < 8 {
+                threaded.push(&matcher, &field, odometry, points);
+            } else {
+                threaded_found =
+                    Some(threaded.push_and_relocalise(&matcher, &field, odometry, points));
+            }
         }
         let truth = last.unwrap();
         let alone = matcher.relocalise(&field, &scan(&map, truth, 0.01, 8));
@@ -803,6 +857,9 @@ mod tests {
         assert!((best.x_m - truth.x_m).abs() < 0.3, "{found:?}");
         assert!((best.y_m - truth.y_m).abs() < 0.02, "{found:?}");
         assert!(found.confidence > 0.7, "{found:?}");
+        let threaded = threaded_found.unwrap();
+        assert_eq!(threaded.confidence, found.confidence);
+        assert_eq!(threaded.best().unwrap().pose, best);
     }
 
     #[test]
