@@ -7,8 +7,8 @@
 //! - all core points of a cell are in one cluster, so clusters are a union-find over cells, and
 //!   two neighbouring cells are joined as soon as one pair of their core points is within `eps`;
 //! - each cell's neighbour cells are found once, and each column's (a column: the cells of one
-//!   (x, y)) neighbour columns once for all its cells, in one sweep over the sorted columns with a
-//!   cursor per (dx, dy) offset.
+//!   (x, y)) neighbour columns once for all its cells, from a bitmap of the occupied columns
+//!   (or, for clouds too wide for one, a sweep over the sorted columns).
 //!
 //! The result is exactly DBSCAN's: core points (at least `min_points` neighbours within `eps`,
 //! themselves included), clusters as connected components of core points, border points joined
@@ -145,8 +145,9 @@ impl Dbscan {
                 _ => self.columns.push((xy, c as u32, c as u32 + 1)),
             }
         }
-        let rows = (high[0] - low[0]) as usize + 5;
-        let width = (high[1] - low[1]) as usize + 5;
+        // (No points: low is above high.)
+        let rows = high[0].saturating_sub(low[0]) as usize + 5;
+        let width = high[1].saturating_sub(low[1]) as usize + 5;
         if rows.saturating_mul(width) <= MAX_BITMAP_BITS {
             self.columns_around_by_bitmap([low[0], low[1]], rows, width);
         } else {

@@ -172,6 +172,7 @@ fn dbscan_on_a_cloud_kilometres_wide_clusters_each_part_as_alone() {
         eps_m: 0.25,
         min_points: 5,
     };
+    assert!(Dbscan::default().run(&[], params).is_empty());
     for seed in 0..3 {
         let points = scene(seed);
         let n = points.len();
