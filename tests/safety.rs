@@ -227,7 +227,11 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
         Process::start(&mut command)
     };
     let _sim = node("sim", &["--no-lidar3d", "--no-camera", "--obey-safety"]);
-    let preprocess = node("preprocess", &[]);
+    let preprocess_metrics = free_port();
+    let preprocess = node(
+        "preprocess",
+        &["--metrics-addr", &format!("127.0.0.1:{preprocess_metrics}")],
+    );
     let _safety = node("safety", &[]);
     // Driving: the path has been clear for 50 states in a row.
     let (started, mut clear) = (Instant::now(), 0);
@@ -248,6 +252,29 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
             state.reason
         );
     }
+    // The simulator and preprocess share this host: the scans come through shared memory, and
+    // each is taken once although Zenoh brings it too. Counted over a second of driving (the
+    // first scans can come before the shared-memory subscriber is connected).
+    let taken = || {
+        let body = scrape(preprocess_metrics).expect("preprocess metrics");
+        let count = |channel: &str| {
+            metric(
+                &body,
+                &format!("lidarfleet_scans_taken_total{{channel=\"{channel}\"}}"),
+            )
+            .unwrap_or(0.0)
+        };
+        (count("shm"), count("zenoh"))
+    };
+    let before = taken();
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let after = taken();
+    let (by_shm, by_zenoh) = (after.0 - before.0, after.1 - before.1);
+    assert!(
+        by_shm >= 20.0 && by_shm > 4.0 * by_zenoh,
+        "scans taken in a second: {by_shm} through shared memory, {by_zenoh} through Zenoh"
+    );
+    println!("scans taken in a second: {by_shm} from shared memory, {by_zenoh} from Zenoh");
     // The scan stream stops (preprocess frozen): the state must turn to stop.
     // SAFETY: kill(2) with SIGSTOP on a child we started; no memory involved.
     unsafe { libc::kill(preprocess.pid() as libc::pid_t, libc::SIGSTOP) };

@@ -7,7 +7,8 @@
 //!   topic's delivery class, and count everything in [`Metrics`]. A subscriber that meets a bad
 //!   payload logs its reason once, counts it, and goes on receiving.
 //! - [`shm`] moves point clouds between processes on one host through iceoryx2 shared memory,
-//!   written and read in place.
+//!   written and read in place; [`local`] carries small typed messages (scans) the same way,
+//!   beside Zenoh, for the consumers on the producer's host.
 //! - [`Metrics`] is a Prometheus registry with the families every process shares (latency per
 //!   stream, time per stage, messages in and out, decode errors, drops, memory and CPU) and
 //!   [`metrics::serve`] the `/metrics` endpoint.
@@ -16,6 +17,7 @@
 pub mod access;
 pub mod clock;
 pub mod lifecycle;
+pub mod local;
 pub mod lossless;
 pub mod metrics;
 pub mod options;

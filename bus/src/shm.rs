@@ -115,7 +115,7 @@ pub fn dead_node_names() -> Vec<String> {
     names
 }
 
-fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
+pub(crate) fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
     let data = keys::shm_service(key);
     let event = format!("{data}/ready");
     Ok((
@@ -142,20 +142,20 @@ fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort
 /// How long a restarted producer waits for its dead predecessor's publisher port to go.
 const STALE_PUBLISHER_WAIT: Duration = Duration::from_secs(5);
 
-/// The service's one publisher. A producer restarted after a crash can find its predecessor's
-/// port still registered while another process on the host is part way through removing the
-/// dead node's resources (iceoryx2 lets one cleaner at a time do it, and the others give up):
-/// it removes what it can itself and tries again until the port is gone.
-fn create_publisher(
-    service: &CloudPort,
-) -> Result<ShmPublisher<ShmService, ShmCloud, ()>, BusError> {
+/// Creates a service's one publisher with `create`. A producer restarted after a crash can find
+/// its predecessor's port still registered while another process on the host is part way
+/// through removing the dead node's resources (iceoryx2 lets one cleaner at a time do it, and
+/// the others give up): it removes what it can itself and tries again until the port is gone.
+pub(crate) fn with_stale_publisher_retry<P>(
+    create: impl Fn() -> Result<P, PublisherCreateError>,
+) -> Result<P, BusError> {
     let started = std::time::Instant::now();
     loop {
-        match service.publisher_builder().max_loaned_samples(2).create() {
+        match create() {
             Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
                 if started.elapsed() < STALE_PUBLISHER_WAIT =>
             {
-                tracing::debug!("the cloud service still has a publisher; removing dead nodes");
+                tracing::debug!("the service still has a publisher; removing dead nodes");
                 cleanup_dead_nodes();
                 std::thread::sleep(Duration::from_millis(50));
             }
@@ -176,7 +176,9 @@ impl CloudPublisher {
     pub fn create(node: &Node<ShmService>, key: &str) -> Result<Self, BusError> {
         let (data, event) = service_names(key)?;
         let service = open_service(node, &data)?;
-        let publisher = create_publisher(&service)?;
+        let publisher = with_stale_publisher_retry(|| {
+            service.publisher_builder().max_loaned_samples(2).create()
+        })?;
         let notifier = node
             .service_builder(&event)
             .event()

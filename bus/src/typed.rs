@@ -282,46 +282,62 @@ impl<M: Message> Subscriber<M> {
                 limit: self.max_bytes,
             });
         }
-        let bytes = payload.to_bytes();
-        let message: M = decode_with_limit(&bytes, self.max_bytes)?;
-        let latency_s = age_s(message.header().stamp_ns);
-        let label = StreamLabel {
-            stream: raw.key.clone(),
-        };
-        self.metrics.messages_in.get_or_create(&label).inc();
-        self.metrics
-            .bytes_in
-            .get_or_create(&label)
-            .inc_by(bytes.len() as u64);
-        self.metrics
-            .latency
-            .get_or_create(&label)
-            .observe(latency_s);
-        Ok(Received {
-            message,
-            key: raw.key.clone(),
-            latency_s,
-        })
+        decode_counted(&payload.to_bytes(), &raw.key, self.max_bytes, &self.metrics)
     }
 
     fn count_error(&mut self, key: &str, error: &DecodeError) {
-        let reason = error.reason();
-        self.metrics
-            .decode_errors
-            .get_or_create(&ReasonLabel {
-                stream: key.to_string(),
-                reason: reason.to_string(),
-            })
-            .inc();
-        if self.logged.insert(reason) {
-            tracing::warn!(
-                stream = key,
-                reason,
-                "refused a payload: {error} (further ones with this reason are only counted)"
-            );
-        } else {
-            tracing::debug!(stream = key, reason, "refused a payload: {error}");
-        }
+        count_decode_error(&mut self.logged, key, error, &self.metrics);
+    }
+}
+
+/// Decodes a payload received on `key` and counts it (messages and bytes in, latency).
+pub(crate) fn decode_counted<M: Message>(
+    bytes: &[u8],
+    key: &str,
+    max_bytes: usize,
+    metrics: &Metrics,
+) -> Result<Received<M>, DecodeError> {
+    let message: M = decode_with_limit(bytes, max_bytes)?;
+    let latency_s = age_s(message.header().stamp_ns);
+    let label = StreamLabel {
+        stream: key.to_string(),
+    };
+    metrics.messages_in.get_or_create(&label).inc();
+    metrics
+        .bytes_in
+        .get_or_create(&label)
+        .inc_by(bytes.len() as u64);
+    metrics.latency.get_or_create(&label).observe(latency_s);
+    Ok(Received {
+        message,
+        key: key.to_string(),
+        latency_s,
+    })
+}
+
+/// Counts a refused payload and logs the first one of each reason (`logged` remembers which).
+pub(crate) fn count_decode_error(
+    logged: &mut HashSet<&'static str>,
+    key: &str,
+    error: &DecodeError,
+    metrics: &Metrics,
+) {
+    let reason = error.reason();
+    metrics
+        .decode_errors
+        .get_or_create(&ReasonLabel {
+            stream: key.to_string(),
+            reason: reason.to_string(),
+        })
+        .inc();
+    if logged.insert(reason) {
+        tracing::warn!(
+            stream = key,
+            reason,
+            "refused a payload: {error} (further ones with this reason are only counted)"
+        );
+    } else {
+        tracing::debug!(stream = key, reason, "refused a payload: {error}");
     }
 }
 

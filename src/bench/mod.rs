@@ -87,3 +87,57 @@ fn kitti_frame(
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     lidarfleet_monitor::percentile(sorted, q)
 }
+
+/// How late this machine wakes a thread that asks to sleep 1 ms, sampled on a thread of its own
+/// for as long as the probe lives: the floor under any latency measured in the same run. A
+/// virtual machine whose virtual CPUs the host deschedules (seen here: tens of milliseconds,
+/// more often the busier the guest) shows it in the probe's tail, whatever the code under test.
+struct StallProbe {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Vec<f64>>,
+}
+
+impl StallProbe {
+    fn start() -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let mut late_ms = Vec::new();
+            let asked = std::time::Duration::from_millis(1);
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                let started = std::time::Instant::now();
+                std::thread::sleep(asked);
+                late_ms.push(started.elapsed().saturating_sub(asked).as_secs_f64() * 1e3);
+            }
+            late_ms
+        });
+        Self { stop, thread }
+    }
+
+    /// Stops the probe.
+    fn finish(self) -> Stalls {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let mut late_ms = self.thread.join().unwrap_or_default();
+        late_ms.sort_by(f64::total_cmp);
+        Stalls { late_ms }
+    }
+}
+
+/// What a [`StallProbe`] saw: each wake-up's lateness in ms, sorted.
+struct Stalls {
+    late_ms: Vec<f64>,
+}
+
+impl Stalls {
+    /// The share of the probe's time spent in wake-ups later than `over_ms`: a latency of at
+    /// most `over_ms` at the 99th percentile needs this well under 1 %.
+    fn share_over(&self, over_ms: f64) -> f64 {
+        let total: f64 = self.late_ms.iter().map(|l| l + 1.0).sum();
+        let stalled: f64 = self.late_ms.iter().filter(|&&l| l > over_ms).sum();
+        if total > 0.0 {
+            stalled / total
+        } else {
+            0.0
+        }
+    }
+}

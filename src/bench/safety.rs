@@ -1,7 +1,8 @@
 //! `lidarfleet bench safety --json`: decision latency through the real bus, from a scan's (or a
 //! VLP-16 frame's) acquisition to the safety state published on it. A simulated robot, its
 //! preprocess and its safety process run as separate processes on this host (labelled clouds
-//! over iceoryx2, states over Zenoh); this process subscribes to the states. Each state carries
+//! over iceoryx2, scans over iceoryx2 and Zenoh, states over Zenoh); this process subscribes to
+//! the states. Each state carries
 //! the age of every input when it was published, so the first state after a new frame of an
 //! input carries that frame's decision latency.
 
@@ -43,23 +44,35 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     let id = RobotId::new(&robot).context("robot id")?;
     let metrics = Metrics::new("bench", "base");
     let mut states = Subscriber::declare(&session, &topics::safety_state(&id), &metrics).await?;
-    // Scans as they reach this host's subscribers (as they reach preprocess), by stamp: what
-    // the simulator itself adds before publishing (waking, and casting the rays where it has
-    // not cast them ahead) and the transport are then told apart from the pipeline's share.
-    let mut scans = Subscriber::declare(&session, &topics::scan(&id, "front"), &metrics).await?;
+    // Scans as they reach this host's shared-memory subscribers (as they reach preprocess), by
+    // stamp: what the simulator itself adds before publishing (waking, and casting the rays where
+    // it has not cast them ahead) and the transport are then told apart from the pipeline's share.
     let arrivals = std::sync::Arc::new(std::sync::Mutex::new(
         std::collections::HashMap::<u64, u64>::new(),
     ));
-    let writer = arrivals.clone();
-    tokio::spawn(async move {
-        while let Ok(received) = scans.recv().await {
-            let now = lidarfleet_bus::clock::now_ns();
-            writer
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .insert(received.message.header.stamp_ns, now);
-        }
-    });
+    let stop_scans = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let scan_thread = {
+        let (writer, stop) = (arrivals.clone(), stop_scans.clone());
+        let topic = topics::scan(&id, "front");
+        let metrics = metrics.clone();
+        std::thread::spawn(move || -> anyhow::Result<()> {
+            let node = lidarfleet_bus::shm::open_node(
+                &format!("bench_scans_{}", std::process::id()),
+                &metrics,
+            )?;
+            let mut scans = lidarfleet_bus::local::HostSubscriber::create(&node, &topic, &metrics)?;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Some(received) = scans.recv_timeout(Duration::from_millis(100))? {
+                    let now = lidarfleet_bus::clock::now_ns();
+                    writer
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(received.message.header.stamp_ns, now);
+                }
+            }
+            Ok(())
+        })
+    };
     let mut pipeline_ms: Vec<f64> = Vec::new();
     // VLP-16 frames as they reach this host's shared-memory subscribers (as they reach
     // preprocess).
@@ -123,6 +136,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     let mut names: Vec<String> = Vec::new();
     let warm_up = Duration::from_secs(4);
     let started = Instant::now();
+    let mut probe = None;
     let mut counted = 0usize;
     let deadline = warm_up + Duration::from_secs_f64(args.duration_s);
     while started.elapsed() < deadline {
@@ -136,6 +150,9 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             last_age = vec![None; names.len()];
         }
         let measuring = started.elapsed() >= warm_up;
+        if measuring && probe.is_none() {
+            probe = Some(super::StallProbe::start());
+        }
         counted += usize::from(measuring);
         for (i, age) in state.input_ages.iter().enumerate().take(names.len()) {
             // A younger input than in the previous state: a new frame triggered this state.
@@ -173,13 +190,15 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             last_age[i] = age.age_ms;
         }
     }
+    let stalls = probe.map(super::StallProbe::finish);
     children.stop().await;
     stop_clouds.store(true, std::sync::atomic::Ordering::Relaxed);
-    if let Some(thread) = cloud_thread {
-        match thread.join() {
-            Ok(Err(e)) => tracing::warn!("the cloud subscriber stopped: {e:#}"),
-            Err(_) => tracing::warn!("the cloud subscriber panicked"),
-            Ok(Ok(())) => {}
+    stop_scans.store(true, std::sync::atomic::Ordering::Relaxed);
+    for (what, thread) in [("cloud", cloud_thread), ("scan", Some(scan_thread))] {
+        match thread.map(|t| t.join()) {
+            Some(Ok(Err(e))) => tracing::warn!("the {what} subscriber stopped: {e:#}"),
+            Some(Err(_)) => tracing::warn!("the {what} subscriber panicked"),
+            _ => {}
         }
     }
     let rate = counted as f64 / args.duration_s;
@@ -203,11 +222,15 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             .trim_start_matches("lidar/")
             .trim_end_matches("/labelled");
         figures.insert(format!("{short}_p50_ms"), p50.into());
+        figures.insert(
+            format!("{short}_p90_ms"),
+            super::percentile(values, 0.9).into(),
+        );
         figures.insert(format!("{short}_p99_ms"), p99.into());
     }
     for (what, short, values) in [
         (
-            "scan stamped -> received (simulator, Zenoh)",
+            "scan stamped -> received (simulator, shared memory)",
             "front_delivery",
             &mut delivery_ms,
         ),
@@ -242,6 +265,23 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         );
         figures.insert(format!("{short}_p50_ms"), p50.into());
         figures.insert(format!("{short}_p99_ms"), p99.into());
+    }
+    if let Some(stalls) = stalls.filter(|s| !s.late_ms.is_empty()) {
+        let late = &stalls.late_ms;
+        let (p50, p99) = (super::percentile(late, 0.5), super::percentile(late, 0.99));
+        let max = late.last().copied().unwrap_or(0.0);
+        let share = stalls.share_over(2.0);
+        println!(
+            "| the machine: a 1 ms sleep's lateness, beside the above | {} | {p50:.2} | {p99:.2} | {max:.2} |",
+            late.len()
+        );
+        println!(
+            "the machine froze the probe {:.2} % of the time in stalls over 2 ms (p99 <= 2 ms needs well under 1 %)",
+            share * 100.0
+        );
+        figures.insert("sleep_late_p99_ms".into(), p99.into());
+        figures.insert("sleep_late_max_ms".into(), max.into());
+        figures.insert("stalled_over_2ms_share".into(), share.into());
     }
     println!("safety states: {rate:.1} per second");
     figures.insert("states_per_s".into(), rate.into());

@@ -41,6 +41,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use clap::Args;
 use lidarfleet_bus::clock::now_ns;
+use lidarfleet_bus::local::HostOutput;
 use lidarfleet_bus::metrics::ReasonLabel;
 use lidarfleet_bus::shm::CloudOutput;
 use lidarfleet_bus::{lifecycle, Metrics, Publisher, Subscriber};
@@ -476,8 +477,9 @@ async fn replay(
         &ctx.metrics,
     )
     .await?;
-    let scans = Publisher::declare(
+    let scans = HostOutput::open(
         &ctx.session,
+        &format!("ingest_{robot}_{}_scan", args.sensor),
         &topics::scan(robot, &args.sensor),
         &ctx.metrics,
     )
@@ -749,7 +751,13 @@ async fn hokuyo(
     use tokio::io::AsyncReadExt;
 
     let topic = topics::scan(robot, &args.sensor);
-    let scans = Publisher::declare(&ctx.session, &topic, &ctx.metrics).await?;
+    let scans = HostOutput::open(
+        &ctx.session,
+        &format!("ingest_{robot}_{}_scan", args.sensor),
+        &topic,
+        &ctx.metrics,
+    )
+    .await?;
     let mut bad = BadInput::new(&ctx.metrics, topic.key().to_string());
     let mut health = Health::new(ctx, robot, &args.sensor, args.stale_after_ms);
     let mut seq = 0u64;

@@ -1,9 +1,10 @@
 //! `lidarfleet preprocess`: a robot's raw scans into what localisation and safety consume.
 //!
 //! Now: the push-broom 2D pipeline (`lidarfleet_preprocess::pushbroom`). Each scan of
-//! `lidar/<sensor>/scan` becomes the labelled 3D points on `lidar/<sensor>/labelled` (iceoryx2 on
-//! this host, Zenoh for remote subscribers) and the points kept for localisation, on the floor
-//! plane, on `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
+//! `lidar/<sensor>/scan` (through shared memory from a producer on this host, through Zenoh
+//! from any; each scan once, from the channel that brings it first) becomes the labelled 3D
+//! points on `lidar/<sensor>/labelled` (iceoryx2 on this host, Zenoh for remote subscribers)
+//! and the points kept for localisation, on the floor plane, on `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
 //! `lidarfleet_missing_floor_beams_total{sensor}`, artefacts (ranges under 20 mm) in
 //! `lidarfleet_drops_total{reason="artefact"}`.
 //!
@@ -13,19 +14,23 @@
 //! returns through mirrors counted in `lidarfleet_reflected_points_total`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
+use lidarfleet_bus::local::{HostSubscriber, Recent};
 use lidarfleet_bus::shm::CloudOutput;
 use lidarfleet_bus::shm::{open_node, CloudSubscriber};
 use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_preprocess::cloud3d::{Cloud3d, Cloud3dConfig};
 use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
-use lidarfleet_proto::sensors::PointCloud;
+use lidarfleet_proto::sensors::{LaserScan, PointCloud};
 use lidarfleet_proto::shm::ShmPoint;
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
+use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
 
 use crate::node::{NodeArgs, NodeContext};
 
@@ -59,7 +64,7 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         }
         None => PushBroomConfig::default(),
     };
-    let mut pipeline = PushBroom::new(config)?;
+    let pipeline = PushBroom::new(config)?;
     if let Some(sensor) = args.cloud_sensor.clone() {
         let config = match &args.cloud_config {
             Some(path) => {
@@ -71,12 +76,14 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         };
         spawn_cloud_pipeline(&ctx, &robot, &sensor, Cloud3d::new(config)?).await?;
     }
-    let mut scans = Subscriber::declare(
-        &ctx.session,
-        &topics::scan(&robot, &args.sensor),
+    let scan_topic = topics::scan(&robot, &args.sensor);
+    // Shared memory first: from then on, a producer on this host reaches us through it.
+    let scan_node = open_node(
+        &format!("preprocess_{robot}_{}_scan", args.sensor),
         &ctx.metrics,
-    )
-    .await?;
+    )?;
+    let host_scans = HostSubscriber::create(&scan_node, &scan_topic, &ctx.metrics)?;
+    let mut scans = Subscriber::declare(&ctx.session, &scan_topic, &ctx.metrics).await?;
     let labelled = CloudOutput::open(
         &ctx.session,
         &format!("preprocess_{robot}_{}", args.sensor),
@@ -96,48 +103,141 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         "Beams whose floor return was missing",
         missing.clone(),
     );
-    let source = format!("lidar/{}", args.sensor);
+    let taken: Family<ChannelLabel, Counter> = Family::default();
+    ctx.metrics.register(
+        "lidarfleet_scans_taken",
+        "Scans processed, by the channel that brought them first (shm: this host's shared memory)",
+        taken.clone(),
+    );
+    let stage = Arc::new(tokio::sync::Mutex::new(ScanStage {
+        pipeline,
+        recent: Recent::default(),
+        labelled,
+        projected,
+        missing,
+        taken,
+        metrics: ctx.metrics.clone(),
+        source: format!("lidar/{}", args.sensor),
+        scan_key: scan_topic.key().to_string(),
+        robot: robot.clone(),
+    }));
+    spawn_host_scans(scan_node, host_scans, stage.clone())?;
     loop {
         let scan = scans.recv().await?.message;
+        stage.lock().await.offer(scan, Channel::Zenoh).await?;
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Channel {
+    Shm,
+    Zenoh,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ChannelLabel {
+    channel: &'static str,
+}
+
+/// The push-broom stage. Scans come through shared memory from a producer on this host and
+/// through Zenoh from any producer; each is processed once, from whichever channel brings it
+/// first (on one host, shared memory, by tenths of a millisecond).
+struct ScanStage {
+    pipeline: PushBroom,
+    recent: Recent,
+    labelled: CloudOutput,
+    projected: Publisher<PointCloud>,
+    missing: Counter,
+    taken: Family<ChannelLabel, Counter>,
+    metrics: lidarfleet_bus::Metrics,
+    source: String,
+    scan_key: String,
+    robot: RobotId,
+}
+
+impl ScanStage {
+    async fn offer(&mut self, scan: LaserScan, channel: Channel) -> anyhow::Result<()> {
+        if !self.recent.first_time(&scan.header) {
+            return Ok(());
+        }
+        let channel = match channel {
+            Channel::Shm => "shm",
+            Channel::Zenoh => "zenoh",
+        };
+        self.taken.get_or_create(&ChannelLabel { channel }).inc();
         let started = Instant::now();
-        let out = pipeline.process(&scan);
-        ctx.metrics.observe_stage("pushbroom", started);
-        missing.inc_by(out.missing_floor as u64);
+        let out = self.pipeline.process(&scan);
+        self.metrics.observe_stage("pushbroom", started);
+        self.missing.inc_by(out.missing_floor as u64);
         if out.artefacts > 0 {
-            ctx.metrics
+            self.metrics
                 .drops
                 .get_or_create(&lidarfleet_bus::metrics::ReasonLabel {
-                    stream: scans_key(&robot, &args.sensor),
+                    stream: self.scan_key.clone(),
                     reason: "artefact".into(),
                 })
                 .inc_by(out.artefacts as u64);
         }
         // The outputs keep the scan's acquisition time and sequence number.
         let header = Header::new(
-            robot.as_str(),
-            source.clone(),
+            self.robot.as_str(),
+            self.source.clone(),
             scan.header.seq,
             scan.header.stamp_ns,
         );
-        labelled
+        self.labelled
             .publish(&header, Frame::Base, |cloud| {
                 for p in &out.labelled {
                     let _ = cloud.push(ShmPoint::from(p));
                 }
             })
             .await?;
-        projected
+        self.projected
             .put(&PointCloud {
                 header,
                 frame: Frame::Base,
                 points: out.projected.clone(),
             })
             .await?;
+        Ok(())
     }
 }
 
-fn scans_key(robot: &RobotId, sensor: &str) -> String {
-    lidarfleet_proto::keys::scan(robot, sensor)
+/// Takes the scans a producer on this host writes into shared memory, on a thread of its own
+/// (it sleeps on the iceoryx2 listener, woken by each scan).
+fn spawn_host_scans(
+    node: iceoryx2::node::Node<lidarfleet_bus::shm::ShmService>,
+    mut subscriber: HostSubscriber<LaserScan>,
+    stage: Arc<tokio::sync::Mutex<ScanStage>>,
+) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Handle::current();
+    std::thread::Builder::new()
+        .name("scans".into())
+        .spawn(move || {
+            let _node = node;
+            loop {
+                match subscriber.recv_timeout(std::time::Duration::from_millis(500)) {
+                    Ok(Some(received)) => {
+                        let offered = runtime.block_on(async {
+                            stage
+                                .lock()
+                                .await
+                                .offer(received.message, Channel::Shm)
+                                .await
+                        });
+                        if let Err(e) = offered {
+                            tracing::warn!("scan not processed: {e:#}");
+                        }
+                    }
+                    Ok(None) => {}
+                    Err(e) => {
+                        tracing::warn!("reading scans from shared memory: {e}");
+                        std::thread::sleep(std::time::Duration::from_millis(200));
+                    }
+                }
+            }
+        })?;
+    Ok(())
 }
 
 /// Labels the clouds of `sensor` on a thread of its own: each cloud is read in place from the

@@ -268,6 +268,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
     loop {
         // What woke us: a processed cloud (decide now, for latency), odometry, or the tick.
         let mut trigger: Option<(usize, u64)> = None;
+        let mut hazard_list: Option<HazardList> = None;
         tokio::select! {
             frame = frames.recv() => {
                 let Some(frame) = frame else { anyhow::bail!("every cloud thread has stopped") };
@@ -277,15 +278,14 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                     Ok(hazards) => {
                         input.fault = None;
                         memory.remember(&hazards, &frame.pose, started.elapsed().as_secs_f64());
-                        hazards_out
-                            .put(&HazardList {
-                                // Its own sequence (one per list on this key, whichever
-                                // input it came from), so that receivers see no gaps; the
-                                // stamp is the cloud's.
-                                header: Header::new(robot.as_str(), format!("safety/{}", input.name), hazard_seq, frame.stamp_ns),
-                                hazards: hazards.clone(),
-                            })
-                            .await?;
+                        // Published after the state this cloud decides: the state first.
+                        hazard_list = Some(HazardList {
+                            // Its own sequence (one per list on this key, whichever input it
+                            // came from), so that receivers see no gaps; the stamp is the
+                            // cloud's.
+                            header: Header::new(robot.as_str(), format!("safety/{}", input.name), hazard_seq, frame.stamp_ns),
+                            hazards: hazards.clone(),
+                        });
                         input.hazards = hazards;
                         hazard_seq += 1;
                     }
@@ -392,6 +392,9 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             last_decision = Some(state.decision);
         }
         state_out.put(&state).await?;
+        if let Some(list) = &hazard_list {
+            hazards_out.put(list).await?;
+        }
         decisions
             .get_or_create(&DecisionLabel {
                 decision: format!("{:?}", state.decision).to_lowercase(),

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use lidarfleet_bus::clock::now_ns;
+use lidarfleet_bus::local::HostOutput;
 use lidarfleet_bus::metrics::{ReasonLabel, StreamLabel};
 use lidarfleet_bus::shm::CloudOutput;
 use lidarfleet_bus::Publisher;
@@ -109,7 +110,8 @@ impl SimArgs {
 
 /// The robot's publishers; 3D clouds have their own thread ([`spawn_cloud_thread`]).
 struct Ports {
-    scan: Publisher<LaserScan>,
+    /// Shared memory for preprocess on this host, Zenoh for the rest.
+    scan: HostOutput<LaserScan>,
     imu: Publisher<Imu>,
     odometry: Publisher<WheelOdometry>,
     detections: Publisher<CameraDetections>,
@@ -159,8 +161,9 @@ pub async fn run(ctx: NodeContext, args: SimArgs) -> anyhow::Result<()> {
         _ => None,
     };
     let ports = Ports {
-        scan: Publisher::declare(
+        scan: HostOutput::open(
             &ctx.session,
+            &format!("sim_{robot}_scan"),
             &topics::scan(&robot, config.lidar2d.as_ref().map_or("front", |c| &c.name)),
             metrics,
         )

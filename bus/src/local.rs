@@ -1,0 +1,346 @@
+//! Small typed messages between processes on one host through iceoryx2, beside Zenoh.
+//!
+//! The first hop of the safety path, a scan from its driver (or the simulator) to preprocess, is
+//! short and bound by latency. Through Zenoh on loopback it crosses the producer's and the
+//! consumer's transport tasks and a TCP socket: tenths of a millisecond, and with every process of
+//! a robot on two cores now and then milliseconds. [`HostOutput`] writes each message's encoded
+//! bytes (the very bytes Zenoh carries: preamble, schema version, postcard) into a loaned
+//! iceoryx2 sample, wakes this host's subscribers, and then puts the same bytes on Zenoh for
+//! everyone else (the monitor, recorders, the base station). [`HostSubscriber`] reads them back
+//! with the decoding, checks and counters of [`crate::Subscriber`].
+//!
+//! A consumer that must also take messages from producers elsewhere (a replay on another host, a
+//! producer without shared memory) listens on both channels and keeps each message once,
+//! whichever channel brings it first: [`Recent`].
+
+use std::collections::{HashSet, VecDeque};
+use std::marker::PhantomData;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as ShmPublisher;
+use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
+use iceoryx2::prelude::*;
+use lidarfleet_proto::{encode, DecodeError, Header, Message, Topic, DEFAULT_MAX_MESSAGE_BYTES};
+
+use crate::shm::{open_node, service_names, with_stale_publisher_retry, ShmService};
+use crate::typed::{count_decode_error, decode_counted};
+use crate::{BusError, Metrics, Publisher, Received};
+
+/// Messages a subscriber holds before the oldest is overwritten (a scan every 25 ms: 400 ms).
+const SUBSCRIBER_BUFFER: usize = 16;
+const MAX_SUBSCRIBERS: usize = 8;
+/// The first size of a sample; larger messages make the publisher allocate larger ones.
+const INITIAL_SAMPLE_BYTES: usize = 16 * 1024;
+
+type BytesPort =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, [u8], ()>;
+
+fn open_service(node: &Node<ShmService>, key: &str) -> Result<(BytesPort, ServiceName), BusError> {
+    let (data, event) = service_names(key)?;
+    let port = node
+        .service_builder(&data)
+        .publish_subscribe::<[u8]>()
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .history_size(0)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_publishers(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| BusError::shm("open message service", e))?;
+    Ok((port, event))
+}
+
+/// Publishes messages of type `M` to this host's processes through shared memory and to every
+/// other subscriber through Zenoh.
+pub struct HostOutput<M> {
+    shm: ShmPublisher<ShmService, [u8], ()>,
+    notifier: Notifier<ShmService>,
+    zenoh: Publisher<M>,
+    metrics: Metrics,
+    /// Whether a failed shared-memory send has been logged (later ones are only counted).
+    warned: std::sync::atomic::AtomicBool,
+    _node: Node<ShmService>,
+}
+
+impl<M: Message> std::fmt::Debug for HostOutput<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HostOutput")
+            .field("key", &self.zenoh.key())
+            .finish()
+    }
+}
+
+impl<M: Message> HostOutput<M> {
+    /// Opens both channels for `topic`; the iceoryx2 node is named `node_name`.
+    pub async fn open(
+        session: &zenoh::Session,
+        node_name: &str,
+        topic: &Topic<M>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
+        let node = open_node(node_name, metrics)?;
+        let (port, event) = open_service(&node, topic.key())?;
+        let shm = with_stale_publisher_retry(|| {
+            port.publisher_builder()
+                .initial_max_slice_len(INITIAL_SAMPLE_BYTES)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .create()
+        })?;
+        let notifier = node
+            .service_builder(&event)
+            .event()
+            .open_or_create()
+            .map_err(|e| BusError::shm("open event service", e))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::shm("create notifier", e))?;
+        let zenoh = Publisher::declare(session, topic, metrics).await?;
+        Ok(Self {
+            shm,
+            notifier,
+            zenoh,
+            metrics: metrics.clone(),
+            warned: std::sync::atomic::AtomicBool::new(false),
+            _node: node,
+        })
+    }
+
+    pub fn key(&self) -> &str {
+        self.zenoh.key()
+    }
+
+    /// Encodes `message` and sends it on both channels.
+    pub async fn put(&self, message: &M) -> Result<(), BusError> {
+        self.put_encoded(encode(message)?).await
+    }
+
+    /// Sends bytes that [`encode`] produced for this type: first to this host's subscribers,
+    /// then on Zenoh. A shared-memory failure is counted (`drops_total{reason="shm_send"}`) and
+    /// the message still goes on Zenoh.
+    pub async fn put_encoded(&self, bytes: Vec<u8>) -> Result<(), BusError> {
+        if let Err(e) = self.send_local(&bytes) {
+            self.metrics.count_drop(self.zenoh.key(), "shm_send");
+            if !self.warned.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                tracing::warn!(
+                    stream = self.zenoh.key(),
+                    "{e} (further failures only counted)"
+                );
+            }
+        }
+        self.zenoh.put_encoded(bytes).await
+    }
+
+    /// Returns how many subscribers on this host received `bytes`.
+    fn send_local(&self, bytes: &[u8]) -> Result<usize, BusError> {
+        let sample = self
+            .shm
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| BusError::shm("loan", e))?;
+        let delivered = sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| BusError::shm("send", e))?;
+        if delivered > 0 {
+            self.notifier
+                .notify()
+                .map_err(|e| BusError::shm("notify", e))?;
+        }
+        Ok(delivered)
+    }
+}
+
+/// Receives the messages of type `M` that a [`HostOutput`] on this host sends. Bad payloads are
+/// logged once per reason, counted in `lidarfleet_decode_errors_total{stream, reason}` and
+/// skipped, as on Zenoh.
+pub struct HostSubscriber<M> {
+    subscriber: ShmSubscriber<ShmService, [u8], ()>,
+    listener: Listener<ShmService>,
+    key: String,
+    metrics: Metrics,
+    logged: HashSet<&'static str>,
+    message: PhantomData<fn() -> M>,
+}
+
+impl<M> std::fmt::Debug for HostSubscriber<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HostSubscriber")
+            .field("key", &self.key)
+            .finish()
+    }
+}
+
+impl<M: Message> HostSubscriber<M> {
+    /// Subscribes to `topic`; works whether or not its producer has started yet.
+    pub fn create(
+        node: &Node<ShmService>,
+        topic: &Topic<M>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
+        let (port, event) = open_service(node, topic.key())?;
+        let subscriber = port
+            .subscriber_builder()
+            .create()
+            .map_err(|e| BusError::shm("create subscriber", e))?;
+        let listener = node
+            .service_builder(&event)
+            .event()
+            .open_or_create()
+            .map_err(|e| BusError::shm("open event service", e))?
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::shm("create listener", e))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            key: topic.key().to_string(),
+            metrics: metrics.clone(),
+            logged: HashSet::new(),
+            message: PhantomData,
+        })
+    }
+
+    /// The next valid message, waiting up to `timeout` for one; `None` if none came.
+    pub fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received<M>>, BusError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            while let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(|e| BusError::shm("receive", e))?
+            {
+                let bytes = sample.payload();
+                let decoded = if bytes.len() > DEFAULT_MAX_MESSAGE_BYTES {
+                    Err(DecodeError::TooLarge {
+                        len: bytes.len(),
+                        limit: DEFAULT_MAX_MESSAGE_BYTES,
+                    })
+                } else {
+                    decode_counted(bytes, &self.key, DEFAULT_MAX_MESSAGE_BYTES, &self.metrics)
+                };
+                match decoded {
+                    Ok(received) => return Ok(Some(received)),
+                    Err(error) => {
+                        count_decode_error(&mut self.logged, &self.key, &error, &self.metrics)
+                    }
+                }
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            // Returns at once if a notification came since the last receive.
+            self.listener
+                .timed_wait(|_| {}, left)
+                .map_err(|e| BusError::shm("wait", e))?;
+        }
+    }
+}
+
+/// The messages of one stream a consumer has taken lately, by stamp and sequence number, so that
+/// a message arriving on both channels is taken once. Holds the last [`Recent::LEN`]; a stream
+/// whose copies arrive further apart than that many messages would be taken twice.
+#[derive(Debug, Default)]
+pub struct Recent {
+    taken: VecDeque<(u64, u64)>,
+}
+
+impl Recent {
+    pub const LEN: usize = 32;
+
+    /// True the first time a message with this header is offered (and remembers it).
+    pub fn first_time(&mut self, header: &Header) -> bool {
+        let id = (header.stamp_ns, header.seq);
+        if self.taken.contains(&id) {
+            return false;
+        }
+        if self.taken.len() == Self::LEN {
+            self.taken.pop_front();
+        }
+        self.taken.push_back(id);
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use lidarfleet_proto::sensors::LaserScan;
+
+    use super::*;
+
+    #[test]
+    fn a_message_is_taken_once_whichever_channel_brings_it_first() {
+        let mut recent = Recent::default();
+        let a = Header::new("r1", "lidar/front", 7, 1_000);
+        let b = Header::new("r1", "lidar/front", 8, 26_000);
+        assert!(recent.first_time(&a));
+        assert!(recent.first_time(&b));
+        assert!(!recent.first_time(&a));
+        assert!(!recent.first_time(&b));
+        // A restarted producer's sequence numbers start again, with later stamps: new messages.
+        assert!(recent.first_time(&Header::new("r1", "lidar/front", 7, 90_000)));
+        for i in 0..Recent::LEN as u64 {
+            assert!(recent.first_time(&Header::new("r1", "lidar/front", 100 + i, i)));
+        }
+        assert!(recent.first_time(&a), "forgotten after LEN newer ones");
+    }
+
+    fn scan(seq: u64, ranges: usize) -> LaserScan {
+        LaserScan {
+            header: Header::new("r1", "lidar/front", seq, 1_000 + seq),
+            angle_min_rad: -2.0,
+            angle_increment_rad: 4.0 / ranges as f32,
+            time_increment_s: 1e-5,
+            range_min_m: 0.02,
+            range_max_m: 30.0,
+            ranges_m: (0..ranges).map(|i| 1.0 + i as f32 * 1e-3).collect(),
+            intensities: Vec::new(),
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn messages_cross_shared_memory_and_bad_ones_are_counted_and_skipped() {
+        let metrics = Metrics::new("test", "r1");
+        let session = zenoh::open(zenoh::Config::default()).await.unwrap();
+        let robot = lidarfleet_proto::RobotId::new(format!("local{}", std::process::id())).unwrap();
+        let topic = lidarfleet_proto::topics::scan(&robot, "front");
+        let node = open_node(&format!("local_unit_sub_{}", std::process::id()), &metrics).unwrap();
+        let mut subscriber = HostSubscriber::create(&node, &topic, &metrics).unwrap();
+        let output = HostOutput::open(
+            &session,
+            &format!("local_unit_pub_{}", std::process::id()),
+            &topic,
+            &metrics,
+        )
+        .await
+        .unwrap();
+        // Larger than the first sample size: the publisher allocates a larger segment.
+        let big = scan(1, 16_000);
+        output.put(&scan(0, 1081)).await.unwrap();
+        output
+            .put_encoded(b"LF\x01\x00 not a scan".to_vec())
+            .await
+            .unwrap();
+        output.put(&big).await.unwrap();
+        let first = subscriber
+            .recv_timeout(Duration::from_secs(1))
+            .unwrap()
+            .expect("the first scan");
+        assert_eq!(first.message, scan(0, 1081));
+        let second = subscriber
+            .recv_timeout(Duration::from_secs(1))
+            .unwrap()
+            .expect("the large scan, after the refused payload");
+        assert_eq!(second.message, big);
+        assert!(subscriber
+            .recv_timeout(Duration::from_millis(50))
+            .unwrap()
+            .is_none());
+        let text = metrics.render();
+        assert!(
+            text.contains("lidarfleet_decode_errors_total{stream=\"") && text.contains(topic.key()),
+            "{text}"
+        );
+    }
+}
