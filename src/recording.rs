@@ -346,9 +346,14 @@ pub async fn replay(ctx: NodeContext, args: ReplayArgs) -> anyhow::Result<()> {
             }
         }
         {
+            // A replay is a tool, not a robot's process: it waits for a congested link rather
+            // than drop (Zenoh's default drops a message whose queue stays full for 1 ms, which
+            // a virtual CPU frozen by its host for tens of milliseconds does).
             let publisher = ctx
                 .session
                 .declare_publisher(key.clone())
+                .reliability(zenoh::qos::Reliability::Reliable)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
                 .await
                 .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
             publishers.insert(key.clone(), publisher);
