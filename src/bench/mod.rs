@@ -88,48 +88,87 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     lidarfleet_monitor::percentile(sorted, q)
 }
 
-/// How late this machine wakes a thread that asks to sleep 1 ms, sampled on a thread of its own
-/// for as long as the probe lives: the floor under any latency measured in the same run. A
-/// virtual machine whose virtual CPUs the host deschedules (seen here: tens of milliseconds,
-/// more often the busier the guest) shows it in the probe's tail, whatever the code under test.
+/// How late this machine wakes a thread that asks to sleep 1 ms, sampled by one thread pinned
+/// to each CPU for as long as the probe lives: the floor under any latency measured in the same
+/// run. A virtual machine whose virtual CPUs the host deschedules (seen here: tens of
+/// milliseconds, whatever the guest runs) shows it in the probe's tail and its frozen spans.
 struct StallProbe {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    thread: std::thread::JoinHandle<Vec<f64>>,
+    threads: Vec<std::thread::JoinHandle<Vec<(u64, u64)>>>,
 }
+
+/// A wake-up later than this counts as a stall (its span is kept).
+const STALL_NS: u64 = 1_000_000;
 
 impl StallProbe {
     fn start() -> Self {
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let flag = stop.clone();
-        let thread = std::thread::spawn(move || {
-            let mut late_ms = Vec::new();
-            let asked = std::time::Duration::from_millis(1);
-            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
-                let started = std::time::Instant::now();
-                std::thread::sleep(asked);
-                late_ms.push(started.elapsed().saturating_sub(asked).as_secs_f64() * 1e3);
-            }
-            late_ms
-        });
-        Self { stop, thread }
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = (0..cpus)
+            .map(|cpu| {
+                let flag = stop.clone();
+                std::thread::spawn(move || {
+                    pin_to_cpu(cpu);
+                    // (when the wake-up was due, when it came), ns on the bus clock.
+                    let mut wakes = Vec::new();
+                    let asked = std::time::Duration::from_millis(1);
+                    while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                        let due = lidarfleet_bus::clock::now_ns() + asked.as_nanos() as u64;
+                        std::thread::sleep(asked);
+                        wakes.push((due, lidarfleet_bus::clock::now_ns()));
+                    }
+                    wakes
+                })
+            })
+            .collect();
+        Self { stop, threads }
     }
 
     /// Stops the probe.
     fn finish(self) -> Stalls {
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        let mut late_ms = self.thread.join().unwrap_or_default();
+        let wakes: Vec<(u64, u64)> = self
+            .threads
+            .into_iter()
+            .flat_map(|t| t.join().unwrap_or_default())
+            .collect();
+        let mut late_ms: Vec<f64> = wakes
+            .iter()
+            .map(|(due, woke)| woke.saturating_sub(*due) as f64 / 1e6)
+            .collect();
         late_ms.sort_by(f64::total_cmp);
-        Stalls { late_ms }
+        let frozen = wakes
+            .into_iter()
+            .filter(|(due, woke)| woke.saturating_sub(*due) > STALL_NS)
+            .collect();
+        Stalls { late_ms, frozen }
     }
 }
 
-/// What a [`StallProbe`] saw: each wake-up's lateness in ms, sorted.
+/// Keeps the calling thread on `cpu` (Linux); elsewhere, or if refused, it runs where it is put.
+fn pin_to_cpu(cpu: usize) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it, and
+    // sched_setaffinity(0, ...) only reads it, for the calling thread.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        let _ = libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cpu;
+}
+
+/// What a [`StallProbe`] saw.
 struct Stalls {
+    /// Each wake-up's lateness in ms, sorted.
     late_ms: Vec<f64>,
+    /// The spans (from due to woken, ns) of the wake-ups later than [`STALL_NS`].
+    frozen: Vec<(u64, u64)>,
 }
 
 impl Stalls {
-    /// The share of the probe's time spent in wake-ups later than `over_ms`: a latency of at
+    /// The share of the probes' time spent in wake-ups later than `over_ms`: a latency of at
     /// most `over_ms` at the 99th percentile needs this well under 1 %.
     fn share_over(&self, over_ms: f64) -> f64 {
         let total: f64 = self.late_ms.iter().map(|l| l + 1.0).sum();
@@ -139,5 +178,12 @@ impl Stalls {
         } else {
             0.0
         }
+    }
+
+    /// Whether a probe on any CPU was stalled at some time in `start..end` (ns).
+    fn overlaps(&self, start: u64, end: u64) -> bool {
+        self.frozen
+            .iter()
+            .any(|(due, woke)| *woke > start && *due < end)
     }
 }

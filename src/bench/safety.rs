@@ -133,6 +133,8 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     children.spawn("safety".into(), &safety)?;
 
     let (mut latencies, mut last_age): (Vec<Vec<f64>>, Vec<Option<f32>>) = (Vec::new(), Vec::new());
+    // Per input, each measured frame's (acquisition, state published), ns.
+    let mut spans: Vec<Vec<(u64, u64)>> = Vec::new();
     let mut names: Vec<String> = Vec::new();
     let warm_up = Duration::from_secs(4);
     let started = Instant::now();
@@ -147,6 +149,7 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         if names.is_empty() {
             names = state.input_ages.iter().map(|a| a.input.clone()).collect();
             latencies = vec![Vec::new(); names.len()];
+            spans = vec![Vec::new(); names.len()];
             last_age = vec![None; names.len()];
         }
         let measuring = started.elapsed() >= warm_up;
@@ -159,6 +162,11 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             if let (Some(now), Some(before)) = (age.age_ms, last_age[i]) {
                 if now < before && measuring {
                     latencies[i].push(f64::from(now));
+                    let frame_stamp = state
+                        .header
+                        .stamp_ns
+                        .saturating_sub((f64::from(now) * 1e6) as u64);
+                    spans[i].push((frame_stamp, state.header.stamp_ns));
                     let (table, into, delivery) = match names[i].as_str() {
                         "lidar/front/labelled" => (&arrivals, &mut pipeline_ms, &mut delivery_ms),
                         "lidar/top/labelled" => (
@@ -171,10 +179,6 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
                             continue;
                         }
                     };
-                    let frame_stamp = state
-                        .header
-                        .stamp_ns
-                        .saturating_sub((f64::from(now) * 1e6) as u64);
                     let table = table.lock().unwrap_or_else(|e| e.into_inner());
                     // The age is rounded to f32 milliseconds: match within 20 us per 10 ms.
                     let tolerance = 20_000 + (f64::from(now) * 2e3) as u64;
@@ -276,12 +280,49 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
             late.len()
         );
         println!(
-            "the machine froze the probe {:.2} % of the time in stalls over 2 ms (p99 <= 2 ms needs well under 1 %)",
+            "the machine froze its probes (one per CPU) {:.2} % of the time in stalls over 2 ms (p99 <= 2 ms needs well under 1 %)",
             share * 100.0
         );
         figures.insert("sleep_late_p99_ms".into(), p99.into());
         figures.insert("sleep_late_max_ms".into(), max.into());
         figures.insert("stalled_over_2ms_share".into(), share.into());
+        // A diagnostic, not the figure: the frames during which no CPU stalled, which tell the
+        // code's own tail from the machine's. A frame's span starts when the simulator starts
+        // on it: `--sim-lead-ms` (and a margin) before a scan's stamp, a revolution before a
+        // VLP-16 frame's.
+        for (name, frames) in names.iter().zip(&spans) {
+            let before_ms = args.sim_lead_ms
+                + if name == "lidar/front/labelled" {
+                    3.0
+                } else {
+                    100.0
+                };
+            let before_ns = (before_ms * 1e6) as u64;
+            let mut clear: Vec<f64> = frames
+                .iter()
+                .filter(|(start, end)| !stalls.overlaps(start.saturating_sub(before_ns), *end))
+                .map(|(start, end)| end.saturating_sub(*start) as f64 / 1e6)
+                .collect();
+            if name == "odom" || clear.is_empty() {
+                continue;
+            }
+            clear.sort_by(f64::total_cmp);
+            let (p50, p99) = (
+                super::percentile(&clear, 0.5),
+                super::percentile(&clear, 0.99),
+            );
+            println!(
+                "| {name}, the frames no CPU stalled during (diagnostic) | {} of {} | {p50:.2} | {p99:.2} | {:.2} |",
+                clear.len(),
+                frames.len(),
+                clear.last().copied().unwrap_or(0.0)
+            );
+            let short = name
+                .trim_start_matches("lidar/")
+                .trim_end_matches("/labelled");
+            figures.insert(format!("{short}_unstalled_frames"), clear.len().into());
+            figures.insert(format!("{short}_unstalled_p99_ms"), p99.into());
+        }
     }
     println!("safety states: {rate:.1} per second");
     figures.insert("states_per_s".into(), rate.into());
