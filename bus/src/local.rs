@@ -53,36 +53,28 @@ fn open_service(node: &Node<ShmService>, key: &str) -> Result<(BytesPort, Servic
 }
 
 /// Publishes messages of type `M` to this host's processes through shared memory and to every
-/// other subscriber through Zenoh.
+/// other subscriber through Zenoh. Where the shared memory cannot be had (another process owns
+/// the service, or holds it with other settings), it publishes on Zenoh alone, and says so.
 pub struct HostOutput<M> {
-    shm: ShmPublisher<ShmService, [u8], ()>,
-    notifier: Notifier<ShmService>,
+    shm: Option<LocalPort>,
     zenoh: Publisher<M>,
     metrics: Metrics,
     /// Whether a failed shared-memory send has been logged (later ones are only counted).
     warned: std::sync::atomic::AtomicBool,
+}
+
+/// The shared-memory side of a [`HostOutput`].
+struct LocalPort {
+    publisher: ShmPublisher<ShmService, [u8], ()>,
+    notifier: Notifier<ShmService>,
     _node: Node<ShmService>,
 }
 
-impl<M: Message> std::fmt::Debug for HostOutput<M> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("HostOutput")
-            .field("key", &self.zenoh.key())
-            .finish()
-    }
-}
-
-impl<M: Message> HostOutput<M> {
-    /// Opens both channels for `topic`; the iceoryx2 node is named `node_name`.
-    pub async fn open(
-        session: &zenoh::Session,
-        node_name: &str,
-        topic: &Topic<M>,
-        metrics: &Metrics,
-    ) -> Result<Self, BusError> {
+impl LocalPort {
+    fn open(node_name: &str, key: &str, metrics: &Metrics) -> Result<Self, BusError> {
         let node = open_node(node_name, metrics)?;
-        let (port, event) = open_service(&node, topic.key())?;
-        let shm = with_stale_publisher_retry(|| {
+        let (port, event) = open_service(&node, key)?;
+        let publisher = with_stale_publisher_retry(|| {
             port.publisher_builder()
                 .initial_max_slice_len(INITIAL_SAMPLE_BYTES)
                 .allocation_strategy(AllocationStrategy::PowerOfTwo)
@@ -96,15 +88,70 @@ impl<M: Message> HostOutput<M> {
             .notifier_builder()
             .create()
             .map_err(|e| BusError::shm("create notifier", e))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            _node: node,
+        })
+    }
+
+    /// Returns how many subscribers on this host received `bytes`.
+    fn send(&self, bytes: &[u8]) -> Result<usize, BusError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| BusError::shm("loan", e))?;
+        let delivered = sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| BusError::shm("send", e))?;
+        if delivered > 0 {
+            self.notifier
+                .notify()
+                .map_err(|e| BusError::shm("notify", e))?;
+        }
+        Ok(delivered)
+    }
+}
+
+impl<M: Message> std::fmt::Debug for HostOutput<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HostOutput")
+            .field("key", &self.zenoh.key())
+            .finish()
+    }
+}
+
+impl<M: Message> HostOutput<M> {
+    /// Opens both channels for `topic`; the iceoryx2 node is named `node_name`. Only Zenoh's
+    /// failure is an error.
+    pub async fn open(
+        session: &zenoh::Session,
+        node_name: &str,
+        topic: &Topic<M>,
+        metrics: &Metrics,
+    ) -> Result<Self, BusError> {
+        let shm = LocalPort::open(node_name, topic.key(), metrics)
+            .inspect_err(|e| {
+                metrics.count_drop(topic.key(), "shm_unavailable");
+                tracing::warn!(
+                    stream = topic.key(),
+                    "no shared memory for this host's subscribers ({e}); publishing on Zenoh only"
+                );
+            })
+            .ok();
         let zenoh = Publisher::declare(session, topic, metrics).await?;
         Ok(Self {
             shm,
-            notifier,
             zenoh,
             metrics: metrics.clone(),
             warned: std::sync::atomic::AtomicBool::new(false),
-            _node: node,
         })
+    }
+
+    /// Whether this host's subscribers get the messages through shared memory.
+    pub fn has_shared_memory(&self) -> bool {
+        self.shm.is_some()
     }
 
     pub fn key(&self) -> &str {
@@ -120,7 +167,7 @@ impl<M: Message> HostOutput<M> {
     /// then on Zenoh. A shared-memory failure is counted (`drops_total{reason="shm_send"}`) and
     /// the message still goes on Zenoh.
     pub async fn put_encoded(&self, bytes: Vec<u8>) -> Result<(), BusError> {
-        if let Err(e) = self.send_local(&bytes) {
+        if let Some(Err(e)) = self.shm.as_ref().map(|shm| shm.send(&bytes)) {
             self.metrics.count_drop(self.zenoh.key(), "shm_send");
             if !self.warned.swap(true, std::sync::atomic::Ordering::Relaxed) {
                 tracing::warn!(
@@ -130,24 +177,6 @@ impl<M: Message> HostOutput<M> {
             }
         }
         self.zenoh.put_encoded(bytes).await
-    }
-
-    /// Returns how many subscribers on this host received `bytes`.
-    fn send_local(&self, bytes: &[u8]) -> Result<usize, BusError> {
-        let sample = self
-            .shm
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| BusError::shm("loan", e))?;
-        let delivered = sample
-            .write_from_slice(bytes)
-            .send()
-            .map_err(|e| BusError::shm("send", e))?;
-        if delivered > 0 {
-            self.notifier
-                .notify()
-                .map_err(|e| BusError::shm("notify", e))?;
-        }
-        Ok(delivered)
     }
 }
 
@@ -297,6 +326,35 @@ mod tests {
             ranges_m: (0..ranges).map(|i| 1.0 + i as f32 * 1e-3).collect(),
             intensities: Vec::new(),
         }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_second_producer_of_a_key_publishes_on_zenoh_alone() {
+        let metrics = Metrics::new("test", "r1");
+        let session = zenoh::open(zenoh::Config::default()).await.unwrap();
+        let robot =
+            lidarfleet_proto::RobotId::new(format!("second{}", std::process::id())).unwrap();
+        let topic = lidarfleet_proto::topics::scan(&robot, "front");
+        let mut zenoh_scans = crate::Subscriber::declare(&session, &topic, &metrics)
+            .await
+            .unwrap();
+        let name = |n: &str| format!("local_unit_{n}_{}", std::process::id());
+        let first = HostOutput::open(&session, &name("first"), &topic, &metrics)
+            .await
+            .unwrap();
+        // The service takes one publisher: the second waits for it to go, then does without.
+        let second = HostOutput::open(&session, &name("second"), &topic, &metrics)
+            .await
+            .unwrap();
+        assert!(first.has_shared_memory() && !second.has_shared_memory());
+        second.put(&scan(5, 1081)).await.unwrap();
+        let received = tokio::time::timeout(Duration::from_secs(5), zenoh_scans.recv())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(received.message, scan(5, 1081));
+        let text = metrics.render();
+        assert!(text.contains("shm_unavailable"), "{text}");
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

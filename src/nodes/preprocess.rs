@@ -77,12 +77,21 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         spawn_cloud_pipeline(&ctx, &robot, &sensor, Cloud3d::new(config)?).await?;
     }
     let scan_topic = topics::scan(&robot, &args.sensor);
-    // Shared memory first: from then on, a producer on this host reaches us through it.
-    let scan_node = open_node(
+    // Shared memory first: from then on, a producer on this host reaches us through it. Without
+    // it (refused by iceoryx2), scans still come through Zenoh.
+    let host_scans = open_node(
         &format!("preprocess_{robot}_{}_scan", args.sensor),
         &ctx.metrics,
-    )?;
-    let host_scans = HostSubscriber::create(&scan_node, &scan_topic, &ctx.metrics)?;
+    )
+    .and_then(|node| {
+        let subscriber = HostSubscriber::create(&node, &scan_topic, &ctx.metrics)?;
+        Ok((node, subscriber))
+    })
+    .inspect_err(|e| {
+        ctx.metrics.count_drop(scan_topic.key(), "shm_unavailable");
+        tracing::warn!("no shared memory for scans ({e}); taking them through Zenoh only");
+    })
+    .ok();
     let mut scans = Subscriber::declare(&ctx.session, &scan_topic, &ctx.metrics).await?;
     let labelled = CloudOutput::open(
         &ctx.session,
@@ -121,7 +130,9 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
         scan_key: scan_topic.key().to_string(),
         robot: robot.clone(),
     }));
-    spawn_host_scans(scan_node, host_scans, stage.clone())?;
+    if let Some((node, subscriber)) = host_scans {
+        spawn_host_scans(node, subscriber, stage.clone())?;
+    }
     loop {
         let scan = scans.recv().await?.message;
         stage.lock().await.offer(scan, Channel::Zenoh).await?;
