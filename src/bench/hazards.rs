@@ -46,15 +46,18 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
     let corridor = Corridor::new(1.0, 30.0, 5.0, 0.0);
     let mut hazards = 0;
     let mut times = Vec::with_capacity(args.runs);
-    for _ in 0..=args.runs {
-        let started = Instant::now();
-        let out = pipeline.process(points.iter().copied(), None);
-        hazards = std::hint::black_box(detector.detect(&out.labelled, &corridor, 2.0)).len();
-        times.push(started.elapsed().as_secs_f64() * 1e3);
-    }
-    times.remove(0); // the first run grows the buffers
-    times.sort_by(f64::total_cmp);
-    let ours_ms = super::percentile(&times, 0.5);
+    // Half the runs before Open3D's and half after, so that a slow spell of a shared machine
+    // weighs on both sides alike rather than on ours alone.
+    let mut measure = |runs: usize, times: &mut Vec<f64>| {
+        for _ in 0..runs {
+            let started = Instant::now();
+            let out = pipeline.process(points.iter().copied(), None);
+            hazards = std::hint::black_box(detector.detect(&out.labelled, &corridor, 2.0)).len();
+            times.push(started.elapsed().as_secs_f64() * 1e3);
+        }
+    };
+    measure(1, &mut Vec::new()); // the first run grows the buffers
+    measure(args.runs.div_ceil(2), &mut times);
 
     let python = args
         .python
@@ -76,6 +79,10 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
         "Open3D's benchmark failed (LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh installs it): {}",
         String::from_utf8_lossy(&output.stderr)
     );
+    measure(args.runs / 2, &mut times);
+    times.sort_by(f64::total_cmp);
+    let ours_ms = super::percentile(&times, 0.5);
+    let ours_min_ms = times.first().copied().unwrap_or(f64::NAN);
     let text = String::from_utf8_lossy(&output.stdout);
     let peer: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or(""))
         .context("reading Open3D's figures")?;
@@ -94,11 +101,11 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
     println!(
         "| Open3D: voxel_down_sample + segment_plane + cluster_dbscan | {open3d_ms:.1} | {open3d_clusters} |"
     );
-    println!("Open3D / lidarfleet: {ratio:.1}x");
+    println!("Open3D / lidarfleet: {ratio:.1}x (our fastest run: {ours_min_ms:.1} ms)");
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
+            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "ms_min": ours_min_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
         );
     }
     Ok(())
