@@ -470,12 +470,14 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
             lists > 10.0 * seconds * 0.8,
             "{lists} hazard lists in {seconds:.0} s"
         );
-        // Its inputs are all on the robot: a stale one is at most a rare late frame on this
-        // machine's two cores (which the robot answers with a stop, as it should).
+        // Its inputs are all on the robot: a stale one is at most a rare late frame (which the
+        // robot answers with a stop, as it should). An input that came over the cut network
+        // would stop nearly every decision; what this bound allows is the machines here, whose
+        // hosts freeze a virtual CPU for up to 150 ms at a time (1.7 % of decisions seen once).
         let input_stops = during.input_decisions - before.input_decisions;
         let decisions = during.states - before.states;
         assert!(
-            input_stops <= 0.01 * decisions,
+            input_stops <= 0.05 * decisions,
             "{input_stops} of {decisions} decisions stopped for a missing input while only the network was gone"
         );
         assert!(hazard_decisions > 0.0, "r1 met no hazard while cut off");
