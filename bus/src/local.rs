@@ -24,7 +24,9 @@ use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
 use iceoryx2::prelude::*;
 use lidarfleet_proto::{encode, DecodeError, Header, Message, Topic, DEFAULT_MAX_MESSAGE_BYTES};
 
-use crate::shm::{open_node, service_names, with_stale_publisher_retry, ShmService};
+use crate::shm::{
+    open_listener, open_node, open_notifier, service_names, with_stale_publisher_retry, ShmService,
+};
 use crate::typed::{count_decode_error, decode_counted};
 use crate::{BusError, Metrics, Publisher, Received};
 
@@ -80,17 +82,9 @@ impl LocalPort {
                 .allocation_strategy(AllocationStrategy::PowerOfTwo)
                 .create()
         })?;
-        let notifier = node
-            .service_builder(&event)
-            .event()
-            .open_or_create()
-            .map_err(|e| BusError::shm("open event service", e))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::shm("create notifier", e))?;
         Ok(Self {
             publisher,
-            notifier,
+            notifier: open_notifier(&node, &event)?,
             _node: node,
         })
     }
@@ -212,17 +206,9 @@ impl<M: Message> HostSubscriber<M> {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::shm("create subscriber", e))?;
-        let listener = node
-            .service_builder(&event)
-            .event()
-            .open_or_create()
-            .map_err(|e| BusError::shm("open event service", e))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::shm("create listener", e))?;
         Ok(Self {
             subscriber,
-            listener,
+            listener: open_listener(node, &event)?,
             key: topic.key().to_string(),
             metrics: metrics.clone(),
             logged: HashSet::new(),

@@ -139,6 +139,35 @@ fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort
         .map_err(|e| BusError::shm("open cloud service", e))
 }
 
+/// The notifier with which a producer wakes the subscribers of a data service (its event service
+/// is named `event`).
+pub(crate) fn open_notifier(
+    node: &Node<ShmService>,
+    event: &ServiceName,
+) -> Result<Notifier<ShmService>, BusError> {
+    node.service_builder(event)
+        .event()
+        .open_or_create()
+        .map_err(|e| BusError::shm("open event service", e))?
+        .notifier_builder()
+        .create()
+        .map_err(|e| BusError::shm("create notifier", e))
+}
+
+/// The listener on which a subscriber of a data service sleeps until its producer notifies.
+pub(crate) fn open_listener(
+    node: &Node<ShmService>,
+    event: &ServiceName,
+) -> Result<Listener<ShmService>, BusError> {
+    node.service_builder(event)
+        .event()
+        .open_or_create()
+        .map_err(|e| BusError::shm("open event service", e))?
+        .listener_builder()
+        .create()
+        .map_err(|e| BusError::shm("create listener", e))
+}
+
 /// How long a restarted producer waits for its dead predecessor's publisher port to go.
 const STALE_PUBLISHER_WAIT: Duration = Duration::from_secs(5);
 
@@ -179,17 +208,9 @@ impl CloudPublisher {
         let publisher = with_stale_publisher_retry(|| {
             service.publisher_builder().max_loaned_samples(2).create()
         })?;
-        let notifier = node
-            .service_builder(&event)
-            .event()
-            .open_or_create()
-            .map_err(|e| BusError::shm("open event service", e))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| BusError::shm("create notifier", e))?;
         Ok(Self {
             publisher,
-            notifier,
+            notifier: open_notifier(node, &event)?,
         })
     }
 
@@ -295,17 +316,9 @@ impl CloudSubscriber {
             .subscriber_builder()
             .create()
             .map_err(|e| BusError::shm("create subscriber", e))?;
-        let listener = node
-            .service_builder(&event)
-            .event()
-            .open_or_create()
-            .map_err(|e| BusError::shm("open event service", e))?
-            .listener_builder()
-            .create()
-            .map_err(|e| BusError::shm("create listener", e))?;
         Ok(Self {
             subscriber,
-            listener,
+            listener: open_listener(node, &event)?,
         })
     }
 
