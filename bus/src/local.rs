@@ -10,10 +10,10 @@
 //! with the decoding, checks and counters of [`crate::Subscriber`].
 //!
 //! A consumer that must also take messages from producers elsewhere (a replay on another host, a
-//! producer without shared memory) listens on both channels and keeps each message once,
-//! whichever channel brings it first: [`Recent`].
+//! producer without shared memory) listens on both channels and takes each message once and in
+//! order, whichever channel brings it first: [`Newest`].
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::HashSet;
 use std::marker::PhantomData;
 use std::time::{Duration, Instant};
 
@@ -253,28 +253,44 @@ impl<M: Message> HostSubscriber<M> {
     }
 }
 
-/// The messages of one stream a consumer has taken lately, by stamp and sequence number, so that
-/// a message arriving on both channels is taken once. Holds the last [`Recent::LEN`]; a stream
-/// whose copies arrive further apart than that many messages would be taken twice.
+/// The newest message of one stream a consumer has taken, for a consumer that listens on both
+/// channels: a copy of it from the other channel is not taken again, nor is an older message
+/// that a slower channel delivers after a newer one (after a stall, Zenoh's queue still holds
+/// messages that shared memory has already brought newer ones of): a stream is taken in order.
 #[derive(Debug, Default)]
-pub struct Recent {
-    taken: VecDeque<(u64, u64)>,
+pub struct Newest {
+    stamp_ns: Option<u64>,
 }
 
-impl Recent {
-    pub const LEN: usize = 32;
+/// What [`Newest::offer`] says of a message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Offered {
+    /// Newer than any taken: take it.
+    Take,
+    /// The one taken last, again (from the other channel).
+    Duplicate,
+    /// Older than one already taken.
+    Superseded,
+}
 
-    /// True the first time a message with this header is offered (and remembers it).
-    pub fn first_time(&mut self, header: &Header) -> bool {
-        let id = (header.stamp_ns, header.seq);
-        if self.taken.contains(&id) {
-            return false;
+impl Newest {
+    /// If the newest taken lies this far ahead of the clock, the clock went back: start afresh.
+    const CLOCK_BACK_NS: u64 = 1_000_000_000;
+
+    /// Whether to take the message with `header`, at `now_ns` (remembered if taken).
+    pub fn offer(&mut self, header: &Header, now_ns: u64) -> Offered {
+        let newest = self
+            .stamp_ns
+            .filter(|&n| n <= now_ns.saturating_add(Self::CLOCK_BACK_NS));
+        let offered = match newest {
+            Some(n) if header.stamp_ns == n => Offered::Duplicate,
+            Some(n) if header.stamp_ns < n => Offered::Superseded,
+            _ => Offered::Take,
+        };
+        if offered == Offered::Take {
+            self.stamp_ns = Some(header.stamp_ns);
         }
-        if self.taken.len() == Self::LEN {
-            self.taken.pop_front();
-        }
-        self.taken.push_back(id);
-        true
+        offered
     }
 }
 
@@ -285,20 +301,23 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_message_is_taken_once_whichever_channel_brings_it_first() {
-        let mut recent = Recent::default();
-        let a = Header::new("r1", "lidar/front", 7, 1_000);
-        let b = Header::new("r1", "lidar/front", 8, 26_000);
-        assert!(recent.first_time(&a));
-        assert!(recent.first_time(&b));
-        assert!(!recent.first_time(&a));
-        assert!(!recent.first_time(&b));
-        // A restarted producer's sequence numbers start again, with later stamps: new messages.
-        assert!(recent.first_time(&Header::new("r1", "lidar/front", 7, 90_000)));
-        for i in 0..Recent::LEN as u64 {
-            assert!(recent.first_time(&Header::new("r1", "lidar/front", 100 + i, i)));
-        }
-        assert!(recent.first_time(&a), "forgotten after LEN newer ones");
+    fn a_stream_is_taken_once_and_in_order_whichever_channel_brings_it() {
+        let mut newest = Newest::default();
+        let at = |seq, stamp_ns| Header::new("r1", "lidar/front", seq, stamp_ns);
+        let now = 10_000_000_000;
+        assert_eq!(newest.offer(&at(7, 1_000), now), Offered::Take);
+        assert_eq!(newest.offer(&at(7, 1_000), now), Offered::Duplicate);
+        assert_eq!(newest.offer(&at(8, 26_000), now), Offered::Take);
+        // Zenoh's copy of 7 comes after shared memory brought 8.
+        assert_eq!(newest.offer(&at(7, 1_000), now), Offered::Superseded);
+        // A restarted producer's sequence numbers start again, its stamps later: taken.
+        assert_eq!(newest.offer(&at(0, 90_000), now), Offered::Take);
+        // The clock went back by an hour: the next message is taken, and order holds from it.
+        let hour = 3_600_000_000_000;
+        let mut ahead = Newest::default();
+        assert_eq!(ahead.offer(&at(1, now + hour), now + hour), Offered::Take);
+        assert_eq!(ahead.offer(&at(2, now), now), Offered::Take);
+        assert_eq!(ahead.offer(&at(1, now - 5), now), Offered::Superseded);
     }
 
     fn scan(seq: u64, ranges: usize) -> LaserScan {

@@ -2,9 +2,10 @@
 //!
 //! Now: the push-broom 2D pipeline (`lidarfleet_preprocess::pushbroom`). Each scan of
 //! `lidar/<sensor>/scan` (through shared memory from a producer on this host, through Zenoh
-//! from any; each scan once, from the channel that brings it first) becomes the labelled 3D
-//! points on `lidar/<sensor>/labelled` (iceoryx2 on this host, Zenoh for remote subscribers)
-//! and the points kept for localisation, on the floor plane, on `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
+//! from any; each scan once and in order, from the channel that brings it first) becomes the
+//! labelled 3D points on `lidar/<sensor>/labelled` (iceoryx2 on this host, Zenoh for remote
+//! subscribers) and the points kept for localisation, on the floor plane, on
+//! `lidar/<sensor>/projected`. Beams whose floor is missing are counted in
 //! `lidarfleet_missing_floor_beams_total{sensor}`, artefacts (ranges under 20 mm) in
 //! `lidarfleet_drops_total{reason="artefact"}`.
 //!
@@ -19,7 +20,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use lidarfleet_bus::local::{HostSubscriber, Recent};
+use lidarfleet_bus::local::{HostSubscriber, Newest, Offered};
 use lidarfleet_bus::shm::CloudOutput;
 use lidarfleet_bus::shm::{open_node, CloudSubscriber};
 use lidarfleet_bus::{Publisher, Subscriber};
@@ -120,7 +121,7 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
     );
     let stage = Arc::new(tokio::sync::Mutex::new(ScanStage {
         pipeline,
-        recent: Recent::default(),
+        newest: Newest::default(),
         labelled,
         projected,
         missing,
@@ -151,11 +152,12 @@ struct ChannelLabel {
 }
 
 /// The push-broom stage. Scans come through shared memory from a producer on this host and
-/// through Zenoh from any producer; each is processed once, from whichever channel brings it
-/// first (on one host, shared memory, by tenths of a millisecond).
+/// through Zenoh from any producer; each is processed once and in order, from whichever channel
+/// brings it first (on one host, shared memory, by tenths of a millisecond); one older than a
+/// scan already processed is dropped and counted (`reason="superseded"`).
 struct ScanStage {
     pipeline: PushBroom,
-    recent: Recent,
+    newest: Newest,
     labelled: CloudOutput,
     projected: Publisher<PointCloud>,
     missing: Counter,
@@ -168,8 +170,17 @@ struct ScanStage {
 
 impl ScanStage {
     async fn offer(&mut self, scan: LaserScan, channel: Channel) -> anyhow::Result<()> {
-        if !self.recent.first_time(&scan.header) {
-            return Ok(());
+        match self
+            .newest
+            .offer(&scan.header, lidarfleet_bus::clock::now_ns())
+        {
+            Offered::Take => {}
+            Offered::Duplicate => return Ok(()),
+            // Its hazards would replace a newer scan's in safety's view.
+            Offered::Superseded => {
+                self.metrics.count_drop(&self.scan_key, "superseded");
+                return Ok(());
+            }
         }
         let channel = match channel {
             Channel::Shm => "shm",
