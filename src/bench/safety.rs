@@ -288,14 +288,15 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         figures.insert("stalled_over_2ms_share".into(), share.into());
         // A diagnostic, not the figure: the frames during which no CPU stalled, which tell the
         // code's own tail from the machine's. A frame's span starts when the simulator starts
-        // on it: `--sim-lead-ms` (and a margin) before a scan's stamp, a revolution before a
-        // VLP-16 frame's.
+        // on its last part: `--sim-lead-ms` (and a margin) before a scan's stamp, and for a
+        // VLP-16 frame, whose slices are cast as the sensor turns (a late one caught up with the
+        // next), 10 ms more: the last slices.
         for (name, frames) in names.iter().zip(&spans) {
             let before_ms = args.sim_lead_ms
                 + if name == "lidar/front/labelled" {
                     3.0
                 } else {
-                    100.0
+                    13.0
                 };
             let before_ns = (before_ms * 1e6) as u64;
             let mut clear: Vec<f64> = frames
