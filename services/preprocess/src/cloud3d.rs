@@ -267,40 +267,58 @@ pub fn radix_sort_by_key<T: Copy + Default>(
     }
 }
 
-/// Whether at least `needed` of the 26 voxels around the voxel of compact key `key` are
-/// occupied; `occupied` holds the frame's occupied voxels' compact keys, sorted, this one's
-/// among them. z is the keys' lowest field, so the three voxels of a neighbouring column around
-/// this z are one run of keys: one binary search per column, nine in all (a hash set of the
-/// voxels cost 7 of a VLP-16 frame's 9 ms; a search per neighbour, 26, about half of what is
-/// left).
-fn has_neighbours(occupied: &[u64], compact: &CompactKeys, key: u64, needed: u32) -> bool {
-    let [bits_x, bits_y, bits_z] = compact.bits;
-    let mask = |bits: u32| (1u64 << bits) - 1;
-    let (x, y, z) = (
-        (key >> (bits_y + bits_z)) as i64,
-        ((key >> bits_z) & mask(bits_y)) as i64,
-        key & mask(bits_z),
-    );
-    let (z_low, z_high) = (z.saturating_sub(1), (z + 1).min(mask(bits_z)));
-    let mut found = 0;
-    for dx in -1..=1 {
-        for dy in -1..=1 {
+/// Counts the occupied voxels around each voxel of a frame, the voxels asked about in ascending
+/// key order (as the voxel grid walks them). z is the keys' lowest field, so the three voxels of
+/// a neighbouring column around a voxel's z are one run of keys, nine runs in all; and shifting
+/// every voxel by the same offset keeps their order, so the start of each of the nine runs only
+/// ever moves forward: one cursor per run, advanced in place, instead of a binary search per run
+/// and voxel (a hash set of the voxels cost 7 of a VLP-16 frame's 9 ms, nine binary searches
+/// about a quarter of what was left).
+#[derive(Debug, Default)]
+struct NeighbourCount {
+    cursors: [usize; 9],
+}
+
+impl NeighbourCount {
+    /// Whether at least `needed` of the 26 voxels around the voxel of compact key `key` are
+    /// occupied; `occupied` holds the frame's occupied voxels' compact keys, sorted, this one's
+    /// among them. `key` is not below any key asked about before.
+    fn at_least(&mut self, occupied: &[u64], compact: &CompactKeys, key: u64, needed: u32) -> bool {
+        let [bits_x, bits_y, bits_z] = compact.bits;
+        let mask = |bits: u32| (1u64 << bits) - 1;
+        let (x, y, z) = (
+            (key >> (bits_y + bits_z)) as i64,
+            ((key >> bits_z) & mask(bits_y)) as i64,
+            key & mask(bits_z),
+        );
+        let (z_low, z_high) = (z.saturating_sub(1), (z + 1).min(mask(bits_z)));
+        let mut found = 0;
+        for (cursor, (dx, dy)) in self
+            .cursors
+            .iter_mut()
+            .zip((-1..=1).flat_map(|dx| (-1..=1).map(move |dy| (dx, dy))))
+        {
             let (nx, ny) = (x + dx, y + dy);
             if nx < 0 || ny < 0 || nx >= 1 << bits_x || ny >= 1 << bits_y {
                 continue;
             }
             let column = ((nx as u64) << (bits_y + bits_z)) | ((ny as u64) << bits_z);
             let (low, high) = (column | z_low, column | z_high);
-            let start = occupied.partition_point(|&k| k < low);
-            let run = occupied[start..].iter().take_while(|&&k| k <= high).count() as u32;
+            while *cursor < occupied.len() && occupied[*cursor] < low {
+                *cursor += 1;
+            }
+            let run = occupied[*cursor..]
+                .iter()
+                .take_while(|&&k| k <= high)
+                .count() as u32;
             // This voxel is in its own column's run.
             found += run - u32::from(dx == 0 && dy == 0);
             if found >= needed {
                 return true;
             }
         }
+        false
     }
-    false
 }
 
 /// One occupied voxel's centroid and what is kept of its points.
@@ -482,6 +500,7 @@ impl Cloud3d {
             self.occupied.dedup();
         }
         self.centroids.clear();
+        let mut neighbours = NeighbourCount::default();
         let mut start = 0;
         while start < self.keyed.len() {
             let key = self.keyed[start].key;
@@ -492,7 +511,7 @@ impl Cloud3d {
                     .unwrap_or(self.keyed.len() - start);
             let voxel = compact.voxel(key);
             if c.min_neighbours > 0
-                && !has_neighbours(&self.occupied, &compact, key, c.min_neighbours)
+                && !neighbours.at_least(&self.occupied, &compact, key, c.min_neighbours)
             {
                 out.dropped_outliers += 1;
                 start = end;
@@ -808,15 +827,17 @@ mod tests {
         );
         let mut occupied: Vec<u64> = packed.iter().map(|&k| compact.compact(k)).collect();
         occupied.sort_unstable();
+        // One count per `needed`, each asked about every voxel in key order.
+        let mut counts: Vec<NeighbourCount> = (1..=4).map(|_| NeighbourCount::default()).collect();
         for &(x, y, z) in &voxels {
             let around = (-1..=1)
                 .flat_map(|dx| (-1..=1).flat_map(move |dy| (-1..=1).map(move |dz| (dx, dy, dz))))
                 .filter(|&d| d != (0, 0, 0) && voxels.contains(&(x + d.0, y + d.1, z + d.2)))
                 .count() as u32;
             let key = compact.compact(pack((x, y, z)));
-            for needed in 1..=4 {
+            for (needed, count) in (1..=4).zip(&mut counts) {
                 assert_eq!(
-                    has_neighbours(&occupied, &compact, key, needed),
+                    count.at_least(&occupied, &compact, key, needed),
                     around >= needed,
                     "voxel ({x}, {y}, {z}), {around} neighbours, needed {needed}"
                 );
