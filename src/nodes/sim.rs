@@ -322,17 +322,19 @@ async fn spawn_cloud_thread(
                     Assembled::Pending => {}
                     Assembled::Incomplete => metrics.count_drop(output.key(), "incomplete"),
                     Assembled::Frame(frame) => {
-                        // Not before the frame's stamp (its last slice may be cast ahead).
-                        let early = due.header.stamp_ns.saturating_sub(now_ns());
-                        if early > 0 {
-                            std::thread::sleep(Duration::from_nanos(early));
-                        }
                         let fill = |cloud: &mut ShmCloud| {
                             frame.for_each(|p| {
                                 // The capacity holds any configured sensor (validated), so a
                                 // push cannot fail.
                                 let _ = cloud.push(ShmPoint::from(&p));
-                            })
+                            });
+                            // Sent not before the frame's stamp (its last slice may be cast
+                            // ahead), and written before it: at the stamp a real sensor's
+                            // last packet is out, not its points still being motion-compensated.
+                            let early = due.header.stamp_ns.saturating_sub(now_ns());
+                            if early > 0 {
+                                std::thread::sleep(Duration::from_nanos(early));
+                            }
                         };
                         let published = output.publish(&due.header, Frame::Sensor, fill);
                         if let Err(e) = runtime.block_on(published) {
