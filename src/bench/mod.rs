@@ -95,6 +95,39 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 struct StallProbe {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     threads: Vec<std::thread::JoinHandle<Vec<(u64, u64)>>>,
+    cpu_times: Option<CpuTimes>,
+}
+
+/// The machine's CPU time by kind since boot, from the first line of `/proc/stat` (Linux), in
+/// clock ticks: what a virtual machine's host took away ("steal") beside what ran.
+#[derive(Debug, Clone, Copy)]
+struct CpuTimes {
+    steal: u64,
+    total: u64,
+}
+
+impl CpuTimes {
+    fn read() -> Option<Self> {
+        let stat = std::fs::read_to_string("/proc/stat").ok()?;
+        let fields: Vec<u64> = stat
+            .lines()
+            .next()?
+            .strip_prefix("cpu ")?
+            .split_whitespace()
+            .map(|f| f.parse().ok())
+            .collect::<Option<_>>()?;
+        // user nice system idle iowait irq softirq steal (guest times are within user's).
+        Some(Self {
+            steal: *fields.get(7)?,
+            total: fields.iter().take(8).sum(),
+        })
+    }
+
+    /// The share of all CPUs' time from `self` to `later` that the host took.
+    fn steal_share_until(&self, later: &Self) -> Option<f64> {
+        let total = later.total.checked_sub(self.total)?;
+        (total > 0).then(|| later.steal.saturating_sub(self.steal) as f64 / total as f64)
+    }
 }
 
 /// A wake-up later than this counts as a stall (its span is kept).
@@ -121,7 +154,11 @@ impl StallProbe {
                 })
             })
             .collect();
-        Self { stop, threads }
+        Self {
+            stop,
+            threads,
+            cpu_times: CpuTimes::read(),
+        }
     }
 
     /// Stops the probe.
@@ -141,7 +178,15 @@ impl StallProbe {
             .into_iter()
             .filter(|(due, woke)| woke.saturating_sub(*due) > STALL_NS)
             .collect();
-        Stalls { late_ms, frozen }
+        let steal_share = self
+            .cpu_times
+            .zip(CpuTimes::read())
+            .and_then(|(before, after)| before.steal_share_until(&after));
+        Stalls {
+            late_ms,
+            frozen,
+            steal_share,
+        }
     }
 }
 
@@ -165,6 +210,8 @@ struct Stalls {
     late_ms: Vec<f64>,
     /// The spans (from due to woken, ns) of the wake-ups later than [`STALL_NS`].
     frozen: Vec<(u64, u64)>,
+    /// The share of the CPUs' time the host took meanwhile, where the system tells.
+    steal_share: Option<f64>,
 }
 
 impl Stalls {
@@ -174,7 +221,8 @@ impl Stalls {
         let total: f64 = self.late_ms.iter().map(|l| l + 1.0).sum();
         let stalled: f64 = self.late_ms.iter().filter(|&&l| l > over_ms).sum();
         if total > 0.0 {
-            stalled / total
+            // (An empty sum is -0.0.)
+            (stalled / total).max(0.0)
         } else {
             0.0
         }

@@ -286,6 +286,13 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         figures.insert("sleep_late_p99_ms".into(), p99.into());
         figures.insert("sleep_late_max_ms".into(), max.into());
         figures.insert("stalled_over_2ms_share".into(), share.into());
+        if let Some(steal) = stalls.steal_share {
+            println!(
+                "the host took {:.1} % of the CPUs' time meanwhile (steal time, /proc/stat)",
+                steal * 100.0
+            );
+            figures.insert("cpu_steal_share".into(), steal.into());
+        }
         // A diagnostic, not the figure: the frames during which no CPU stalled, which tell the
         // code's own tail from the machine's. A frame's span starts when the simulator starts
         // on its last part: `--sim-lead-ms` (and a margin) before a scan's stamp, and for a
