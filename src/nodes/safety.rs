@@ -459,6 +459,7 @@ fn spawn_cloud_thread(
 ) -> anyhow::Result<()> {
     let node = open_node(&format!("safety_{robot}_{sensor}"), &ctx.metrics)?;
     let metrics = ctx.metrics.clone();
+    let stage = format!("hazards_{sensor}");
     std::thread::Builder::new()
         .name(format!("safety-{sensor}"))
         .spawn(move || {
@@ -505,7 +506,6 @@ fn spawn_cloud_thread(
                     );
                     Ok(detector.detect(&points, &corridor, config.front_m))
                 };
-                metrics.observe_stage("hazards", started);
                 let pose = velocity.lock().unwrap_or_else(|e| e.into_inner()).pose;
                 // Stairs need several lasers' lines: only 3D clouds (rings), not push-broom scans.
                 let stair = if is_cloud && hazards.is_ok() {
@@ -533,6 +533,8 @@ fn spawn_cloud_thread(
                     }
                     (other, _) => other,
                 };
+                // The hazards and the stair: this cloud's work on this thread.
+                metrics.observe_stage(&stage, started);
                 let frame = Frame {
                     input,
                     stamp_ns,
