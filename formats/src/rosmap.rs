@@ -240,8 +240,11 @@ pub fn cell_index(
     x_m: f64,
     y_m: f64,
 ) -> Option<(usize, usize)> {
-    let i = ((x_m - origin_x_m) / resolution_m).floor();
-    let j = ((y_m - origin_y_m) / resolution_m).floor();
+    // Only non-negative (and not NaN) coordinates are in the grid, and for them truncation is
+    // the floor: no `f64::floor`, a libm call on baseline x86-64 that the simulator's ray
+    // marching made a tenth of its time.
+    let i = (x_m - origin_x_m) / resolution_m;
+    let j = (y_m - origin_y_m) / resolution_m;
     (i >= 0.0 && j >= 0.0 && (i as usize) < width && (j as usize) < height)
         .then_some((i as usize, j as usize))
 }
