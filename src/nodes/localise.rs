@@ -22,6 +22,8 @@
 //! takes the odometry at its own stamp: read in one loop with the scans, a scan handled after a
 //! long search would have been linked to whatever odometry had been read by then (once the
 //! odometry queue overflowed during the search, seconds old), metres from where it was taken.
+//! Where the history does not reach a scan's stamp yet but the stream is alive, the scan waits
+//! up to 50 ms for it ([`odometry_at`]).
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -215,7 +217,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             return odometry_task.await?.context("odometry");
         }
         let scan = scans.recv().await?.message;
-        let odom_now = lock(&history)?.at(scan.header.stamp_ns);
+        let odom_now = odometry_at(&history, scan.header.stamp_ns).await?;
         if odom_now.is_none() {
             without_odometry.inc();
         }
@@ -367,6 +369,37 @@ async fn follow_odometry(
         if !lock(&history)?.push(o.header.stamp_ns, pose) {
             reorders.inc();
         }
+    }
+}
+
+/// How long a scan waits for odometry that is late, not missing.
+const ODOMETRY_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// The odometry at `stamp_ns`, waiting up to [`ODOMETRY_WAIT`] for it while the stream is alive
+/// but not there yet. A step's odometry comes just after its scan; after a stall (the simulator
+/// skipping measurements to catch up, a loaded machine) the newest reading can be older than
+/// the history extrapolates, and a scan taken without its step loses the motion along a
+/// corridor, which the scan cannot see (a CI run here: 0.8 m behind within 50 scans, then lost).
+async fn odometry_at(
+    history: &Mutex<OdometryHistory>,
+    stamp_ns: u64,
+) -> anyhow::Result<Option<Pose2>> {
+    let started = Instant::now();
+    loop {
+        let (pose, late) = {
+            let history = lock(history)?;
+            let pose = history.at(stamp_ns);
+            // Late: nothing yet at or after this stamp, and a reading within the last second.
+            let late = history.newest().is_some_and(|(newest, _)| {
+                newest < stamp_ns
+                    && lidarfleet_bus::clock::now_ns().saturating_sub(newest) < 1_000_000_000
+            });
+            (pose, late)
+        };
+        if pose.is_some() || !late || started.elapsed() >= ODOMETRY_WAIT {
+            return Ok(pose);
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
     }
 }
 
