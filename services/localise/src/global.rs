@@ -108,10 +108,16 @@ pub struct GlobalMatcher {
     params: GlobalParams,
     width: i32,
     height: i32,
-    /// Windows may start up to `pad` cells before the map's low edges.
-    pad: i32,
+    /// Every level extends `margin` cells beyond the map on each side: the coarsest window's
+    /// width plus the scan's reach (`max_range_m`), so that every cell a scan point can fall
+    /// in, from any window the search scores, is in the grid, and scoring needs no bounds
+    /// test (cells outside the map match nothing).
+    margin: i32,
+    /// Cells per row of every level: `width + 2 margin`.
+    stride: usize,
     origin: [f64; 2],
-    /// Per level, `(width + pad) x (height + pad)` match values, 0..255.
+    /// Per level, `(width + 2 margin) x (height + 2 margin)` match values, 0..255: at each
+    /// cell the best level-0 value of the window that starts there.
     levels: Vec<Vec<u8>>,
     /// Per level, whether the window holds a free cell.
     free: Vec<Vec<bool>>,
@@ -127,18 +133,21 @@ struct Candidate {
 
 impl GlobalMatcher {
     /// # Panics
-    /// If `params` asks for no levels or a non-positive resolution.
+    /// If `params` asks for no levels, a non-positive resolution or a range that is not
+    /// positive and finite.
     pub fn new(map: &OccupancyMap, field: &DistanceField, params: GlobalParams) -> Self {
         assert!(
             params.levels >= 1 && params.levels <= 12,
             "levels in 1..=12"
         );
         assert!(params.resolution_m > 0.0 && params.sigma_m > 0.0);
+        assert!(params.max_range_m > 0.0 && params.max_range_m.is_finite());
         let pool = (params.resolution_m / map.resolution_m).round().max(1.0) as usize;
         let resolution = pool as f64 * map.resolution_m;
         let (width, height) = (map.width.div_ceil(pool), map.height.div_ceil(pool));
-        let pad = (1i32 << (params.levels - 1)) - 1;
-        let (stride, rows) = (width + pad as usize, height + pad as usize);
+        let reach = (params.max_range_m / resolution).ceil() as usize + 1;
+        let margin = (1usize << (params.levels - 1)) + reach;
+        let (stride, rows) = (width + 2 * margin, height + 2 * margin);
         let mut match0 = vec![0u8; stride * rows];
         let mut free0 = vec![false; stride * rows];
         let inverse = -0.5 / (params.sigma_m * params.sigma_m);
@@ -146,7 +155,7 @@ impl GlobalMatcher {
             for column in 0..map.width {
                 let d = field.at_cell(column, row);
                 let value = (255.0 * (d * d * inverse).exp()).round() as u8;
-                let k = (row / pool + pad as usize) * stride + column / pool + pad as usize;
+                let k = (row / pool + margin) * stride + column / pool + margin;
                 match0[k] = match0[k].max(value);
                 free0[k] |= map.get(column, row) == Cell::Free;
             }
@@ -183,7 +192,8 @@ impl GlobalMatcher {
             },
             width: width as i32,
             height: height as i32,
-            pad,
+            margin: margin as i32,
+            stride,
             origin: [map.origin_x_m, map.origin_y_m],
             levels,
             free,
@@ -194,23 +204,24 @@ impl GlobalMatcher {
         &self.params
     }
 
-    fn index(&self, i: i32, j: i32) -> Option<usize> {
-        (i >= -self.pad && i < self.width && j >= -self.pad && j < self.height).then(|| {
-            (j + self.pad) as usize * (self.width + self.pad) as usize + (i + self.pad) as usize
-        })
+    /// Where cell (i, j) of the map (either may be negative, down to `-margin`) is in a level.
+    fn index(&self, i: i32, j: i32) -> usize {
+        (j + self.margin) as usize * self.stride + (i + self.margin) as usize
     }
 
-    fn score(&self, level: usize, offsets: &[(i32, i32)], i: i32, j: i32) -> u32 {
-        let grid = &self.levels[level];
+    /// The sum of the level's values over the scan's points (`offsets`: their cells from the
+    /// window's, as index steps) for the window starting at map cell (i, j), which lies in the
+    /// map.
+    fn score(&self, level: usize, offsets: &[isize], i: i32, j: i32) -> u32 {
+        let (grid, base) = (&self.levels[level], self.index(i, j));
         offsets
             .iter()
-            .filter_map(|&(di, dj)| self.index(i + di, j + dj))
-            .map(|k| u32::from(grid[k]))
+            .map(|&k| u32::from(grid[base.wrapping_add_signed(k)]))
             .sum()
     }
 
     fn is_free(&self, level: usize, i: i32, j: i32) -> bool {
-        self.index(i, j).is_some_and(|k| self.free[level][k])
+        self.free[level][self.index(i, j)]
     }
 
     fn pose_of(&self, c: &Candidate, headings: usize) -> Pose2 {
@@ -233,16 +244,17 @@ impl GlobalMatcher {
         let stride = usable.len().div_ceil(p.max_points.max(1)).max(1);
         let thinned: Vec<[f64; 2]> = usable.iter().step_by(stride).copied().collect();
         let headings = (360.0 / p.angular_step_deg).round().max(1.0) as usize;
-        let offsets: Vec<Vec<(i32, i32)>> = (0..headings)
+        // Per heading, each point's cell from the robot's as a step in the levels' index (the
+        // points lie within max_range_m, inside the margin).
+        let offsets: Vec<Vec<isize>> = (0..headings)
             .map(|h| {
                 let (s, c) = (h as f64 * std::f64::consts::TAU / headings as f64).sin_cos();
                 thinned
                     .iter()
                     .map(|q| {
-                        (
-                            ((c * q[0] - s * q[1]) / p.resolution_m).round() as i32,
-                            ((s * q[0] + c * q[1]) / p.resolution_m).round() as i32,
-                        )
+                        let di = ((c * q[0] - s * q[1]) / p.resolution_m).round() as isize;
+                        let dj = ((s * q[0] + c * q[1]) / p.resolution_m).round() as isize;
+                        dj * self.stride as isize + di
                     })
                     .collect()
             })
@@ -559,7 +571,7 @@ fn rank(mut places: Vec<(Alignment, f64)>, tempering: f64, evaluated: usize) -> 
 /// The state of one branch-and-bound search.
 struct Search<'a> {
     matcher: &'a GlobalMatcher,
-    offsets: &'a [Vec<(i32, i32)>],
+    offsets: &'a [Vec<isize>],
     headings: usize,
     /// Scores at or under this cannot be kept.
     floor: u32,
