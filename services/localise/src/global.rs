@@ -510,33 +510,53 @@ impl ScanWindow {
                 add(place.alignment);
             }
         }
-        for scan in &self.scans {
-            let carried = scan.odometry.between(&latest.odometry);
-            for place in &scan.places {
-                add(align_multi_start(
-                    field,
-                    &latest.points,
-                    place.compose(&carried),
-                ));
-            }
-        }
-        let places = starts
-            .into_iter()
-            .map(|a| {
-                let mut total = log_likelihood(field, &latest.points, a.pose);
-                let mut pose = a.pose;
-                for pair in (0..self.scans.len() - 1).rev() {
-                    let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
-                    let back = later.odometry.between(&earlier.odometry);
-                    let b = align_multi_start(field, &earlier.points, pose.compose(&back));
-                    total += log_likelihood(field, &earlier.points, b.pose);
-                    pose = b.pose;
-                }
-                (a, total)
+        let carried: Vec<Pose2> = self
+            .scans
+            .iter()
+            .flat_map(|scan| {
+                let carried = scan.odometry.between(&latest.odometry);
+                scan.places.iter().map(move |place| place.compose(&carried))
             })
             .collect();
+        for a in map_in_parallel(&carried, |start| {
+            align_multi_start(field, &latest.points, *start)
+        }) {
+            add(a);
+        }
+        let places = map_in_parallel(&starts, |a| {
+            let mut total = log_likelihood(field, &latest.points, a.pose);
+            let mut pose = a.pose;
+            for pair in (0..self.scans.len() - 1).rev() {
+                let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
+                let back = later.odometry.between(&earlier.odometry);
+                let b = align_multi_start(field, &earlier.points, pose.compose(&back));
+                total += log_likelihood(field, &earlier.points, b.pose);
+                pose = b.pose;
+            }
+            (*a, total)
+        });
         rank(matcher.merge_near(places), tempering, evaluated)
     }
+}
+
+/// `f` over `items`, in order, on as many threads as the machine has cores: the ICP runs of
+/// a window's places are independent of each other.
+fn map_in_parallel<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = items.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        let f = &f;
+        let mut chunks = items.chunks(chunk);
+        let first = chunks.next().unwrap_or_default();
+        let others: Vec<_> = chunks
+            .map(|c| scope.spawn(move || c.iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        let mut out: Vec<R> = first.iter().map(f).collect();
+        for other in others {
+            out.extend(other.join().unwrap_or_else(|e| std::panic::resume_unwind(e)));
+        }
+        out
+    })
 }
 
 /// Places ranked by log-likelihood, with posteriors from the tempered likelihoods and the
