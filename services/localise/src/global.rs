@@ -220,6 +220,24 @@ impl GlobalMatcher {
             .sum()
     }
 
+    /// [`Self::score`] of the four windows starting at (i, j), (i + half, j), (i, j + half) and
+    /// (i + half, j + half), in one pass over the points (a window's four children). Those
+    /// past the map's high edges are scored too (on the margin), for the caller to drop.
+    fn score_quad(&self, level: usize, offsets: &[isize], i: i32, j: i32, half: i32) -> [u32; 4] {
+        let grid = &self.levels[level];
+        let base = self.index(i, j);
+        let (right, up) = (half as usize, half as usize * self.stride);
+        let mut sums = [0u32; 4];
+        for &k in offsets {
+            let at = base.wrapping_add_signed(k);
+            sums[0] += u32::from(grid[at]);
+            sums[1] += u32::from(grid[at + right]);
+            sums[2] += u32::from(grid[at + up]);
+            sums[3] += u32::from(grid[at + up + right]);
+        }
+        sums
+    }
+
     fn is_free(&self, level: usize, i: i32, j: i32) -> bool {
         self.free[level][self.index(i, j)]
     }
@@ -621,16 +639,17 @@ impl Search<'_> {
             }
             let half = 1i32 << (level - 1);
             let m = self.matcher;
+            let scores = m.score_quad(level - 1, &self.offsets[c.heading], c.i, c.j, half);
             let mut children: Vec<Candidate> = [(0, 0), (half, 0), (0, half), (half, half)]
                 .into_iter()
-                .map(|(di, dj)| (c.i + di, c.j + dj))
-                .filter(|&(i, j)| i < m.width && j < m.height && m.is_free(level - 1, i, j))
-                .map(|(i, j)| Candidate {
+                .zip(scores)
+                .map(|((di, dj), score)| Candidate {
                     heading: c.heading,
-                    i,
-                    j,
-                    score: m.score(level - 1, &self.offsets[c.heading], i, j),
+                    i: c.i + di,
+                    j: c.j + dj,
+                    score,
                 })
+                .filter(|k| k.i < m.width && k.j < m.height && m.is_free(level - 1, k.i, k.j))
                 .collect();
             self.evaluated += children.len();
             children.sort_unstable_by_key(|c| std::cmp::Reverse(c.score));
