@@ -109,28 +109,23 @@ impl Dbscan {
             self.order.push((key, i as u32));
         }
         // Sorted by the keys narrowed to the bits the cloud's extent needs (the same order):
-        // a radix sort of three passes instead of a comparison sort. The keys are narrowed
-        // before and widened after, once each, not at each of the sort's six reads a pass.
+        // a radix sort of three passes instead of a comparison sort.
         let bits: [u32; 3] =
             std::array::from_fn(|a| u64::BITS - high[a].saturating_sub(low[a]).leading_zeros());
-        let (shift_x, shift_y) = (bits[1] + bits[2], bits[2]);
-        let mask = |bits: u32| (1u64 << bits) - 1;
-        for (key, _) in &mut self.order {
-            *key = ((((*key >> 42) & MASK) - low[0]) << shift_x)
-                | ((((*key >> 21) & MASK) - low[1]) << shift_y)
-                | ((*key & MASK) - low[2]);
-        }
+        let narrow = |key: u64| {
+            [42, 21, 0]
+                .into_iter()
+                .enumerate()
+                .fold(0u64, |narrowed, (a, shift)| {
+                    (narrowed << bits[a]) | (((key >> shift) & MASK) - low[a])
+                })
+        };
         lidarfleet_preprocess::cloud3d::radix_sort_by_key(
             &mut self.order,
             &mut self.order_scratch,
             bits.iter().sum(),
-            |&(key, _)| key,
+            |&(key, _)| narrow(key),
         );
-        for (key, _) in &mut self.order {
-            *key = (((*key >> shift_x) + low[0]) << 42)
-                | ((((*key >> shift_y) & mask(bits[1])) + low[1]) << 21)
-                | ((*key & mask(bits[2])) + low[2]);
-        }
         self.cells.clear();
         for (slot, &(key, _)) in self.order.iter().enumerate() {
             match self.cells.last_mut() {
