@@ -42,8 +42,7 @@ fn the_vlp16_driver_assembles_the_emulators_revolutions_and_reports_silence() {
     wait_for("the ingest process", Duration::from_secs(30), || {
         scrape(metrics_port)
     });
-    let metrics = Metrics::new("test", "i1");
-    let node = open_node("e2e_vlp16_reader", &metrics).unwrap();
+    let node = open_node("e2e_vlp16_reader").unwrap();
     let key = keys::cloud(&RobotId::new("i1").unwrap(), "top");
     let clouds = wait_for("the cloud service", Duration::from_secs(30), || {
         CloudSubscriber::create(&node, &key).ok()
@@ -331,7 +330,7 @@ async fn a_servo_sweep_becomes_one_cloud_with_the_floor_flat_at_zero() {
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let node = open_node("e2e_sweep_reader", &metrics).unwrap();
+    let node = open_node("e2e_sweep_reader").unwrap();
     let key = keys::cloud(&robot, "servo-sweep");
     let clouds = wait_for("the sweep's cloud service", Duration::from_secs(30), || {
         CloudSubscriber::create(&node, &key).ok()

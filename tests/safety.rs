@@ -38,7 +38,7 @@ async fn stand_in(robot: &str, node_name: &str) -> StandIn {
     let states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
         .await
         .unwrap();
-    let node = lidarfleet_bus::shm::open_node(node_name, &metrics).unwrap();
+    let node = lidarfleet_bus::shm::open_node(node_name).unwrap();
     let clouds = lidarfleet_bus::shm::CloudPublisher::create(
         &node,
         &lidarfleet_proto::keys::labelled(&robot, "front"),

@@ -76,8 +76,7 @@ async fn scans_from_the_simulator_process_arrive_typed_and_see_the_floor() {
 async fn a_cloud_is_read_in_place_from_the_simulators_shared_memory() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let _sim = sim("t2", ["--listen", &endpoint], free_port(), &["--no-camera"]);
-    let metrics = Metrics::new("test", "t2");
-    let node = open_node("e2e_cloud_reader", &metrics).unwrap();
+    let node = open_node("e2e_cloud_reader").unwrap();
     let key = keys::cloud(&RobotId::new("t2").unwrap(), "top");
     let subscriber = wait_for("the cloud service", Duration::from_secs(30), || {
         CloudSubscriber::create(&node, &key).ok()

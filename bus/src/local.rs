@@ -24,6 +24,7 @@ use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
 use iceoryx2::prelude::*;
 use lidarfleet_proto::{encode, DecodeError, Header, Message, Topic, DEFAULT_MAX_MESSAGE_BYTES};
 
+use crate::shm::cleanup::{open_past_unfinished, publish_subscribe_hangs};
 use crate::shm::{
     open_listener, open_node, open_notifier, service_names, with_stale_publisher_retry, ShmService,
 };
@@ -41,16 +42,20 @@ type BytesPort =
 
 fn open_service(node: &Node<ShmService>, key: &str) -> Result<(BytesPort, ServiceName), BusError> {
     let (data, event) = service_names(key)?;
-    let port = node
-        .service_builder(&data)
-        .publish_subscribe::<[u8]>()
-        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
-        .history_size(0)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .max_publishers(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| BusError::shm("open message service", e))?;
+    let port = open_past_unfinished(
+        "open message service",
+        || {
+            node.service_builder(&data)
+                .publish_subscribe::<[u8]>()
+                .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+                .history_size(0)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .max_publishers(1)
+                .enable_safe_overflow(true)
+                .open_or_create()
+        },
+        publish_subscribe_hangs,
+    )?;
     Ok((port, event))
 }
 
@@ -73,8 +78,8 @@ struct LocalPort {
 }
 
 impl LocalPort {
-    fn open(node_name: &str, key: &str, metrics: &Metrics) -> Result<Self, BusError> {
-        let node = open_node(node_name, metrics)?;
+    fn open(node_name: &str, key: &str) -> Result<Self, BusError> {
+        let node = open_node(node_name)?;
         let (port, event) = open_service(&node, key)?;
         let publisher = with_stale_publisher_retry(|| {
             port.publisher_builder()
@@ -125,7 +130,7 @@ impl<M: Message> HostOutput<M> {
         topic: &Topic<M>,
         metrics: &Metrics,
     ) -> Result<Self, BusError> {
-        let shm = LocalPort::open(node_name, topic.key(), metrics)
+        let shm = LocalPort::open(node_name, topic.key())
             .inspect_err(|e| {
                 metrics.count_drop(topic.key(), "shm_unavailable");
                 tracing::warn!(
@@ -368,7 +373,7 @@ mod tests {
         let session = zenoh::open(zenoh::Config::default()).await.unwrap();
         let robot = lidarfleet_proto::RobotId::new(format!("local{}", std::process::id())).unwrap();
         let topic = lidarfleet_proto::topics::scan(&robot, "front");
-        let node = open_node(&format!("local_unit_sub_{}", std::process::id()), &metrics).unwrap();
+        let node = open_node(&format!("local_unit_sub_{}", std::process::id())).unwrap();
         let mut subscriber = HostSubscriber::create(&node, &topic, &metrics).unwrap();
         let output = HostOutput::open(
             &session,

@@ -13,6 +13,7 @@
 //! | `lidarfleet_drops_total` | `stream`, `reason` | messages dropped (queue full, no consumer, ...; `unrecovered`: lost by a lossless stream for good) |
 //! | `lidarfleet_recovered_total` | `stream` | messages of a lossless stream fetched again from its publisher's history after a gap |
 //! | `lidarfleet_shm_stale_nodes_cleaned_total` | | iceoryx2 resources of dead processes removed |
+//! | `lidarfleet_shm_unfinished_files_removed_total` | | iceoryx2 files left unfinished by processes killed while creating them, removed |
 //! | `lidarfleet_process_resident_memory_bytes` | | resident set size, shared memory included |
 //! | `lidarfleet_process_resident_shared_memory_bytes` | | resident shared-memory pages (iceoryx2) |
 //! | `lidarfleet_process_cpu_seconds` | | user + system CPU time (a gauge, read at each scrape) |
@@ -73,7 +74,6 @@ pub struct Metrics {
     pub decode_errors: Family<ReasonLabel, Counter>,
     pub drops: Family<ReasonLabel, Counter>,
     pub recovered: Family<StreamLabel, Counter>,
-    pub shm_stale_nodes_cleaned: Counter,
     resident_memory: Gauge,
     shared_memory: Gauge,
     cpu_seconds: Gauge<f64, AtomicU64>,
@@ -94,7 +94,6 @@ impl Metrics {
             decode_errors: Family::default(),
             drops: Family::default(),
             recovered: Family::default(),
-            shm_stale_nodes_cleaned: Counter::default(),
             resident_memory: Gauge::default(),
             shared_memory: Gauge::default(),
             cpu_seconds: Gauge::default(),
@@ -146,8 +145,13 @@ impl Metrics {
         );
         registry.register(
             "lidarfleet_shm_stale_nodes_cleaned",
-            "iceoryx2 resources of dead processes removed at start",
-            metrics.shm_stale_nodes_cleaned.clone(),
+            "Dead processes' iceoryx2 nodes whose resources this process removed",
+            crate::shm::cleanup::NODES_CLEANED.clone(),
+        );
+        registry.register(
+            "lidarfleet_shm_unfinished_files_removed",
+            "iceoryx2 files that processes killed part way through creating them left, removed by this process",
+            crate::shm::cleanup::UNFINISHED_REMOVED.clone(),
         );
         registry.register(
             "lidarfleet_process_resident_memory_bytes",

@@ -37,7 +37,7 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
 
     // iceoryx2.
     let key = lidarfleet_proto::keys::cloud(&robot, "kitti");
-    let node = open_node("bench_handoff", &metrics)?;
+    let node = open_node("bench_handoff")?;
     let publisher = CloudPublisher::create(&node, &key)?;
     let subscriber = CloudSubscriber::create(&node, &key)?;
     let (to_main, from_reader) = std::sync::mpsc::channel::<f64>();

@@ -56,10 +56,8 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
         let topic = topics::scan(&id, "front");
         let metrics = metrics.clone();
         std::thread::spawn(move || -> anyhow::Result<()> {
-            let node = lidarfleet_bus::shm::open_node(
-                &format!("bench_scans_{}", std::process::id()),
-                &metrics,
-            )?;
+            let node =
+                lidarfleet_bus::shm::open_node(&format!("bench_scans_{}", std::process::id()))?;
             let mut scans = lidarfleet_bus::local::HostSubscriber::create(&node, &topic, &metrics)?;
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                 if let Some(received) = scans.recv_timeout(Duration::from_millis(100))? {
@@ -84,12 +82,9 @@ pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
     let cloud_thread = (!args.no_lidar3d).then(|| {
         let (writer, stop) = (cloud_arrivals.clone(), stop_clouds.clone());
         let key = topics::cloud(&id, "top").key().to_string();
-        let metrics = metrics.clone();
         std::thread::spawn(move || -> anyhow::Result<()> {
-            let node = lidarfleet_bus::shm::open_node(
-                &format!("bench_clouds_{}", std::process::id()),
-                &metrics,
-            )?;
+            let node =
+                lidarfleet_bus::shm::open_node(&format!("bench_clouds_{}", std::process::id()))?;
             let clouds = lidarfleet_bus::shm::CloudSubscriber::create(&node, &key)?;
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                 if let Some(sample) = clouds.recv_timeout(Duration::from_millis(100))? {

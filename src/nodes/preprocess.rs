@@ -80,19 +80,16 @@ pub async fn run(ctx: NodeContext, args: PreprocessArgs) -> anyhow::Result<()> {
     let scan_topic = topics::scan(&robot, &args.sensor);
     // Shared memory first: from then on, a producer on this host reaches us through it. Without
     // it (refused by iceoryx2), scans still come through Zenoh.
-    let host_scans = open_node(
-        &format!("preprocess_{robot}_{}_scan", args.sensor),
-        &ctx.metrics,
-    )
-    .and_then(|node| {
-        let subscriber = HostSubscriber::create(&node, &scan_topic, &ctx.metrics)?;
-        Ok((node, subscriber))
-    })
-    .inspect_err(|e| {
-        ctx.metrics.count_drop(scan_topic.key(), "shm_unavailable");
-        tracing::warn!("no shared memory for scans ({e}); taking them through Zenoh only");
-    })
-    .ok();
+    let host_scans = open_node(&format!("preprocess_{robot}_{}_scan", args.sensor))
+        .and_then(|node| {
+            let subscriber = HostSubscriber::create(&node, &scan_topic, &ctx.metrics)?;
+            Ok((node, subscriber))
+        })
+        .inspect_err(|e| {
+            ctx.metrics.count_drop(scan_topic.key(), "shm_unavailable");
+            tracing::warn!("no shared memory for scans ({e}); taking them through Zenoh only");
+        })
+        .ok();
     let mut scans = Subscriber::declare(&ctx.session, &scan_topic, &ctx.metrics).await?;
     let labelled = CloudOutput::open(
         &ctx.session,
@@ -272,7 +269,7 @@ async fn spawn_cloud_pipeline(
     mut pipeline: Cloud3d,
 ) -> anyhow::Result<()> {
     let input_key = lidarfleet_proto::keys::cloud(robot, sensor);
-    let node = open_node(&format!("preprocess_{robot}_{sensor}_in"), &ctx.metrics)?;
+    let node = open_node(&format!("preprocess_{robot}_{sensor}_in"))?;
     let output = CloudOutput::open(
         &ctx.session,
         &format!("preprocess_{robot}_{sensor}_out"),

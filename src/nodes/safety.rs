@@ -457,7 +457,7 @@ fn spawn_cloud_thread(
     frames: mpsc::Sender<Frame>,
     is_cloud: bool,
 ) -> anyhow::Result<()> {
-    let node = open_node(&format!("safety_{robot}_{sensor}"), &ctx.metrics)?;
+    let node = open_node(&format!("safety_{robot}_{sensor}"))?;
     let metrics = ctx.metrics.clone();
     let stage = format!("hazards_{sensor}");
     std::thread::Builder::new()

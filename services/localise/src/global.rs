@@ -571,7 +571,11 @@ fn map_in_parallel<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) ->
             .collect();
         let mut out: Vec<R> = first.iter().map(f).collect();
         for other in others {
-            out.extend(other.join().unwrap_or_else(|e| std::panic::resume_unwind(e)));
+            out.extend(
+                other
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e)),
+            );
         }
         out
     })

@@ -12,15 +12,16 @@
 //! key. The producer always writes to shared memory, and serialises a copy for Zenoh only while
 //! Zenoh reports a matching subscriber.
 //!
-//! A process that crashes leaves its ports and segments behind; [`open_node`] removes the
-//! resources of every dead node before creating its own, so a restarted process starts clean.
+//! A process that crashes leaves its ports and segments behind, and, killed part way through
+//! creating something, files iceoryx2 would wait on forever; [`open_node`] removes both before
+//! creating its node, and an opener that finds a service hanging in creation removes them and
+//! tries again ([`cleanup`]), so a restarted process starts clean.
 
 use std::time::Duration;
 
-use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::{Publisher as ShmPublisher, PublisherCreateError};
+use iceoryx2::port::publisher::Publisher as ShmPublisher;
 use iceoryx2::port::subscriber::Subscriber as ShmSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -30,6 +31,12 @@ use lidarfleet_proto::{Frame, Header};
 
 use crate::{BusError, Metrics};
 
+pub mod cleanup;
+
+pub(crate) use cleanup::with_stale_publisher_retry;
+pub use cleanup::{cleanup_dead_nodes, dead_node_names, Cleaned};
+use cleanup::{event_hangs, open_past_unfinished, publish_subscribe_hangs};
+
 /// The iceoryx2 service flavour: inter-process, ports usable from any thread.
 pub type ShmService = ipc_threadsafe::Service;
 
@@ -38,11 +45,13 @@ const SUBSCRIBER_BUFFER: usize = 2;
 const MAX_SUBSCRIBERS: usize = 4;
 
 /// Creates this process's iceoryx2 node named `name`, after removing what dead processes left.
-pub fn open_node(name: &str, metrics: &Metrics) -> Result<Node<ShmService>, BusError> {
+pub fn open_node(name: &str) -> Result<Node<ShmService>, BusError> {
     let cleaned = cleanup_dead_nodes();
-    if cleaned > 0 {
-        tracing::info!(cleaned, "removed shared-memory resources of dead processes");
-        metrics.shm_stale_nodes_cleaned.inc_by(cleaned);
+    if cleaned.nodes > 0 {
+        tracing::info!(
+            cleaned = cleaned.nodes,
+            "removed shared-memory resources of dead processes"
+        );
     }
     let node_name = NodeName::new(name).map_err(|e| BusError::shm("node name", e))?;
     NodeBuilder::new()
@@ -65,56 +74,6 @@ fn node_config() -> Config {
     config
 }
 
-/// Removes the resources of every dead iceoryx2 node; returns how many nodes were cleaned.
-///
-/// A node another process is creating can look dead for an instant, and iceoryx2 then panics
-/// in the clean-up instead of returning an error: that panic is caught here, and the node,
-/// alive after all, is left alone.
-pub fn cleanup_dead_nodes() -> u64 {
-    let mut cleaned = 0;
-    let _ = Node::<ShmService>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            let id = format!("{:?}", view.id());
-            let removal = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                view.try_remove_stale_resources()
-            }));
-            match removal {
-                Ok(Ok(())) => cleaned += 1,
-                Ok(Err(e)) => {
-                    tracing::warn!(
-                        node = id,
-                        "could not remove stale shared-memory resources: {e:?}"
-                    )
-                }
-                Err(_) => tracing::warn!(
-                    node = id,
-                    "a node that looked dead was starting; left alone"
-                ),
-            }
-        }
-        CallbackProgression::Continue
-    });
-    cleaned
-}
-
-/// Names of the iceoryx2 nodes on this host whose processes are dead and whose resources nobody
-/// has removed yet.
-pub fn dead_node_names() -> Vec<String> {
-    let mut names = Vec::new();
-    let _ = Node::<ShmService>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            let name = view
-                .details()
-                .as_ref()
-                .map(|d| d.name().to_string())
-                .unwrap_or_default();
-            names.push(name);
-        }
-        CallbackProgression::Continue
-    });
-    names
-}
-
 pub(crate) fn service_names(key: &str) -> Result<(ServiceName, ServiceName), BusError> {
     let data = keys::shm_service(key);
     let event = format!("{data}/ready");
@@ -128,15 +87,32 @@ type CloudPort =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, ShmCloud, ()>;
 
 fn open_service(node: &Node<ShmService>, name: &ServiceName) -> Result<CloudPort, BusError> {
-    node.service_builder(name)
-        .publish_subscribe::<ShmCloud>()
-        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
-        .history_size(0)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .max_publishers(1)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| BusError::shm("open cloud service", e))
+    open_past_unfinished(
+        "open cloud service",
+        || {
+            node.service_builder(name)
+                .publish_subscribe::<ShmCloud>()
+                .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+                .history_size(0)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .max_publishers(1)
+                .enable_safe_overflow(true)
+                .open_or_create()
+        },
+        publish_subscribe_hangs,
+    )
+}
+
+/// The event service named `event` with which a data service's producer wakes its subscribers.
+fn open_event_service(
+    node: &Node<ShmService>,
+    event: &ServiceName,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ShmService>, BusError> {
+    open_past_unfinished(
+        "open event service",
+        || node.service_builder(event).event().open_or_create(),
+        event_hangs,
+    )
 }
 
 /// The notifier with which a producer wakes the subscribers of a data service (its event service
@@ -145,10 +121,7 @@ pub(crate) fn open_notifier(
     node: &Node<ShmService>,
     event: &ServiceName,
 ) -> Result<Notifier<ShmService>, BusError> {
-    node.service_builder(event)
-        .event()
-        .open_or_create()
-        .map_err(|e| BusError::shm("open event service", e))?
+    open_event_service(node, event)?
         .notifier_builder()
         .create()
         .map_err(|e| BusError::shm("create notifier", e))
@@ -159,38 +132,10 @@ pub(crate) fn open_listener(
     node: &Node<ShmService>,
     event: &ServiceName,
 ) -> Result<Listener<ShmService>, BusError> {
-    node.service_builder(event)
-        .event()
-        .open_or_create()
-        .map_err(|e| BusError::shm("open event service", e))?
+    open_event_service(node, event)?
         .listener_builder()
         .create()
         .map_err(|e| BusError::shm("create listener", e))
-}
-
-/// How long a restarted producer waits for its dead predecessor's publisher port to go.
-const STALE_PUBLISHER_WAIT: Duration = Duration::from_secs(5);
-
-/// Creates a service's one publisher with `create`. A producer restarted after a crash can find
-/// its predecessor's port still registered while another process on the host is part way
-/// through removing the dead node's resources (iceoryx2 lets one cleaner at a time do it, and
-/// the others give up): it removes what it can itself and tries again until the port is gone.
-pub(crate) fn with_stale_publisher_retry<P>(
-    create: impl Fn() -> Result<P, PublisherCreateError>,
-) -> Result<P, BusError> {
-    let started = std::time::Instant::now();
-    loop {
-        match create() {
-            Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
-                if started.elapsed() < STALE_PUBLISHER_WAIT =>
-            {
-                tracing::debug!("the service still has a publisher; removing dead nodes");
-                cleanup_dead_nodes();
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            result => return result.map_err(|e| BusError::shm("create publisher", e)),
-        }
-    }
 }
 
 /// Writes clouds into shared memory for subscribers on this host.
@@ -260,7 +205,7 @@ impl CloudOutput {
         topic: &lidarfleet_proto::Topic<lidarfleet_proto::sensors::PointCloud>,
         metrics: &Metrics,
     ) -> Result<Self, BusError> {
-        let node = open_node(node_name, metrics)?;
+        let node = open_node(node_name)?;
         let shm = CloudPublisher::create(&node, topic.key())?;
         let zenoh = crate::Publisher::declare(session, topic, metrics).await?;
         Ok(Self {
@@ -348,8 +293,7 @@ mod tests {
 
     #[test]
     fn a_cloud_written_in_place_is_read_in_place() {
-        let metrics = Metrics::new("test", "r1");
-        let node = open_node("shm_unit_test", &metrics).unwrap();
+        let node = open_node("shm_unit_test").unwrap();
         let key = format!("fleet/test{}/lidar/top/cloud", std::process::id());
         let publisher = CloudPublisher::create(&node, &key).unwrap();
         let subscriber = CloudSubscriber::create(&node, &key).unwrap();
