@@ -1,6 +1,6 @@
 //! Real processes over the real transports: typed Zenoh messages between processes, a cloud
-//! read from another process's shared memory in place, a monitor that survives garbage, and a
-//! restart after a crash that left shared memory behind.
+//! read from another process's shared memory in place, a monitor that survives garbage, and
+//! restarts after crashes that left shared memory behind, some of it half made.
 
 #![allow(clippy::unwrap_used)]
 
@@ -224,4 +224,28 @@ fn a_simulator_killed_with_sigkill_restarts_over_its_stale_shared_memory() {
         !dead.iter().any(|n| n == "sim_t4"),
         "dead nodes left: {dead:?}"
     );
+}
+
+/// Simulators killed with SIGKILL at every moment of their start, some while they create their
+/// iceoryx2 node, services or ports: what they leave does not stop the next one from serving
+/// clouds through shared memory (before `bus::shm::cleanup`, a service whose creator died part
+/// way hung in creation forever).
+#[test]
+fn simulators_killed_while_they_start_leave_nothing_that_stops_the_next() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    for delay_ms in (0..=600).step_by(15) {
+        let mut killed = sim("t5", ["--listen", &endpoint], free_port(), &["--no-camera"]);
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        killed.kill_hard();
+    }
+    let _sim = sim("t5", ["--listen", &endpoint], free_port(), &["--no-camera"]);
+    let node = open_node(&format!("e2e_after_kills_{}", std::process::id())).unwrap();
+    let key = keys::cloud(&RobotId::new("t5").unwrap(), "top");
+    let subscriber = wait_for("the cloud service", Duration::from_secs(30), || {
+        CloudSubscriber::create(&node, &key).ok()
+    });
+    let sample = wait_for("a cloud", Duration::from_secs(30), || {
+        subscriber.recv_timeout(Duration::from_millis(200)).unwrap()
+    });
+    assert!(sample.payload().len() > 20_000);
 }
