@@ -8,7 +8,9 @@
 //!    to their true positions (`crate::mirror`), before anything else looks at where they are.
 //! 4. Robot-body removal: other points within `body_radius_m` of the sensor are labelled `Body`.
 //! 5. Voxel grid: one point per occupied voxel, the centroid of its points (voxels found by
-//!    sorting packed 64-bit keys, which is cache-friendly and leaves them in a fixed order).
+//!    sorting packed 64-bit keys, which is cache-friendly and leaves them in a fixed order;
+//!    consecutive points of one voxel are summed as they come, so that what is sorted is runs,
+//!    about half as many as the points of a spinning sensor's frame).
 //! 6. Outliers: a voxel with fewer than `min_neighbours` occupied voxels among its 26 neighbours
 //!    is dropped (radius outlier removal at voxel resolution; neighbours by binary search in the
 //!    sorted voxels, O(n log n)).
@@ -160,13 +162,36 @@ const SECTORS: [usize; 4] = [8, 16, 32, 32];
 /// The first zone of each ring.
 const SECTOR_OFFSETS: [usize; 4] = [0, 8, 24, 56];
 
-/// A point in the base frame with its voxel's packed key, for voxelising by sorting.
+/// A run of consecutive points of one voxel in the base frame (often several: a spinning
+/// sensor's neighbouring returns of one beam share a voxel, so KITTI's 124,668 points make 66,159
+/// runs and 60,214 voxels at 0.1 m), with the voxel's packed key, for voxelising by sorting.
 #[derive(Debug, Clone, Copy, Default)]
 struct Keyed {
     key: u64,
+    /// The mean of the run's points.
     position: [f32; 3],
     intensity: f32,
+    /// The run's last point's ring.
     ring: u16,
+    points: u16,
+}
+
+/// The run of points being gathered into the last `Keyed`: their sum in full precision.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    sum: [f64; 3],
+    points: u16,
+}
+
+impl Run {
+    /// Writes the run's mean into its `Keyed`.
+    fn close(&self, keyed: &mut [Keyed]) {
+        if let Some(last) = keyed.last_mut() {
+            let n = f64::from(self.points);
+            last.position = self.sum.map(|s| (s / n) as f32);
+            last.points = self.points;
+        }
+    }
 }
 
 const KEY_OFFSET: i64 = 1 << 20;
@@ -429,6 +454,10 @@ impl Cloud3d {
         let (min_range_squared, max_range_squared) = (c.min_range_m.powi(2), c.max_range_m.powi(2));
         let body_squared = c.body_radius_m.powi(2);
         let (mut voxel_min, mut voxel_max) = ([i32::MAX; 3], [i32::MIN; 3]);
+        let mut run = Run {
+            sum: [0.0; 3],
+            points: 0,
+        };
         for p in points {
             let local = Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
             if !local.iter().all(|v| v.is_finite()) {
@@ -461,17 +490,36 @@ impl Cloud3d {
             }
             let voxel = voxel_of(&b, inverse_voxel);
             let key = pack(voxel);
-            for (axis, v) in [voxel.0, voxel.1, voxel.2].into_iter().enumerate() {
-                voxel_min[axis] = voxel_min[axis].min(v);
-                voxel_max[axis] = voxel_max[axis].max(v);
+            let position = [b.x, b.y, b.z];
+            match self.keyed.last_mut() {
+                Some(last) if last.key == key && run.points < u16::MAX => {
+                    for (total, v) in run.sum.iter_mut().zip(position) {
+                        *total += v;
+                    }
+                    run.points += 1;
+                    last.intensity = last.intensity.max(p.intensity);
+                    last.ring = p.ring;
+                }
+                _ => {
+                    run.close(&mut self.keyed);
+                    run = Run {
+                        sum: position,
+                        points: 1,
+                    };
+                    for (axis, v) in [voxel.0, voxel.1, voxel.2].into_iter().enumerate() {
+                        voxel_min[axis] = voxel_min[axis].min(v);
+                        voxel_max[axis] = voxel_max[axis].max(v);
+                    }
+                    self.keyed.push(Keyed {
+                        key,
+                        intensity: p.intensity,
+                        ring: p.ring,
+                        ..Keyed::default()
+                    });
+                }
             }
-            self.keyed.push(Keyed {
-                key,
-                position: [b.x as f32, b.y as f32, b.z as f32],
-                intensity: p.intensity,
-                ring: p.ring,
-            });
         }
+        run.close(&mut self.keyed);
         // Voxels by sorting keys: cache-friendly, and the centroids come out in (x, y, z) order.
         // Keys are first narrowed to the bits this frame's extent needs, so that a radix sort
         // takes three passes instead of six.
@@ -517,14 +565,15 @@ impl Cloud3d {
                 start = end;
                 continue;
             }
-            let (mut sum, mut intensity) = ([0.0f64; 3], f32::MIN);
+            let (mut sum, mut intensity, mut n) = ([0.0f64; 3], f32::MIN, 0.0);
             for k in &self.keyed[start..end] {
+                let weight = f64::from(k.points);
                 for (total, coordinate) in sum.iter_mut().zip(k.position) {
-                    *total += f64::from(coordinate);
+                    *total += weight * f64::from(coordinate);
                 }
                 intensity = intensity.max(k.intensity);
+                n += weight;
             }
-            let n = (end - start) as f64;
             self.centroids.push(Centroid {
                 position: [sum[0] / n, sum[1] / n, sum[2] / n],
                 intensity,
@@ -547,8 +596,20 @@ impl Cloud3d {
                 .position(|&limit| squared < limit)
                 .unwrap_or(SECTORS.len() - 1);
             let sectors = SECTORS[ring];
-            let azimuth = fast_atan2(dy, dx).rem_euclid(std::f64::consts::TAU);
-            let sector = ((azimuth / std::f64::consts::TAU) * sectors as f64) as usize % sectors;
+            // The turn in [0, 2 pi), as `rem_euclid` would give it but without its `fmod` (a
+            // libm call), and the sector without an integer division.
+            let azimuth = fast_atan2(dy, dx);
+            let azimuth = if azimuth < 0.0 {
+                azimuth + std::f64::consts::TAU
+            } else {
+                azimuth
+            };
+            let sector = (azimuth * (sectors as f64 / std::f64::consts::TAU)) as usize;
+            let sector = if sector >= sectors {
+                sector - sectors
+            } else {
+                sector
+            };
             let zone = SECTOR_OFFSETS[ring] + sector;
             self.zone_of.push(zone as u16);
             self.zone_start[zone + 1] += 1;
@@ -1038,6 +1099,82 @@ mod tests {
                     > kerb.len(),
             "the kerb stands out"
         );
+    }
+
+    #[test]
+    fn voxels_are_the_means_of_their_points_however_the_points_come() {
+        // Points in a 1 m cube ahead, in runs of one voxel (as a spinning sensor's returns
+        // come) that stop and start again further on, with a NaN and a body point inside runs.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut points = Vec::new();
+        for i in 0..3000 {
+            let base: [f32; 3] =
+                std::array::from_fn(|_| rand::Rng::random_range(&mut rng, 0.0..1.0f32));
+            for k in 0..(i % 5 + 1) {
+                let jitter = |v: f32| v + 0.003 * k as f32;
+                points.push(Point {
+                    x_m: 3.0 + jitter(base[0]),
+                    y_m: jitter(base[1]),
+                    z_m: jitter(base[2]),
+                    intensity: (i * 7 + k) as f32 % 13.0,
+                    ring: (i + k) as u16,
+                    label: PointLabel::Unlabelled,
+                });
+                if i == 104 && k == 2 {
+                    points.push(Point {
+                        x_m: f32::NAN,
+                        ..points[points.len() - 1]
+                    });
+                    points.push(Point {
+                        x_m: 0.2,
+                        y_m: 0.0,
+                        z_m: 0.1,
+                        ..points[points.len() - 1]
+                    });
+                }
+            }
+        }
+        let config = Cloud3dConfig {
+            z_m: 0.0,
+            body_radius_m: 0.5,
+            min_neighbours: 0,
+            ..Cloud3dConfig::default()
+        };
+        let mut pipeline = Cloud3d::new(config.clone()).unwrap();
+        let out = pipeline.process(points.iter().copied(), None).clone();
+        // The brute force: every point's voxel, and per voxel the sum, the count, the largest
+        // intensity and the last point's ring.
+        let mut voxels: std::collections::BTreeMap<(i32, i32, i32), ([f64; 3], f64, f32, u16)> =
+            Default::default();
+        for p in points.iter().filter(|p| p.x_m.is_finite() && p.x_m > 1.0) {
+            let b = Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+            let entry = voxels.entry(voxel_of(&b, 1.0 / config.voxel_m)).or_insert((
+                [0.0; 3],
+                0.0,
+                f32::MIN,
+                0,
+            ));
+            for a in 0..3 {
+                entry.0[a] += b[a];
+            }
+            entry.1 += 1.0;
+            entry.2 = entry.2.max(p.intensity);
+            entry.3 = p.ring;
+        }
+        let ours: Vec<&Point> = out
+            .labelled
+            .iter()
+            .filter(|p| p.label != PointLabel::Body)
+            .collect();
+        assert_eq!(out.body, 1);
+        assert_eq!(ours.len(), voxels.len());
+        // Both in (x, y, z) voxel order.
+        for (p, (_, (sum, n, intensity, ring))) in ours.iter().zip(&voxels) {
+            for (ours, sum) in [p.x_m, p.y_m, p.z_m].into_iter().zip(sum) {
+                assert!((f64::from(ours) - sum / n).abs() < 1e-6, "{p:?}");
+            }
+            assert_eq!((p.intensity, p.ring), (*intensity, *ring), "{p:?}");
+        }
     }
 
     #[test]
