@@ -5,7 +5,9 @@
 //! 5 x 5 x 5 cells around its own. That gives three shortcuts over point-by-point DBSCAN:
 //! - a cell holding at least `min_points` points is all core points, with no distance computed;
 //! - all core points of a cell are in one cluster, so clusters are a union-find over cells, and
-//!   two neighbouring cells are joined as soon as one pair of their core points is within `eps`;
+//!   two neighbouring cells are joined as soon as one pair of their core points is within `eps`
+//!   (or at once, when the bounding boxes of their core points are within `eps` at their
+//!   farthest; never, with no distance computed, when the boxes are more than `eps` apart);
 //! - each cell's neighbour cells are found once, and each column's (a column: the cells of one
 //!   (x, y)) neighbour columns once for all its cells, from a bitmap of the occupied columns
 //!   (or, for clouds too wide for one, a sweep over the sorted columns).
@@ -49,6 +51,7 @@ pub struct Dbscan {
     /// Per slot: a core point?
     core: Vec<bool>,
     cell_has_core: Vec<bool>,
+    core_box: Vec<([f64; 3], [f64; 3])>,
     parent: Vec<u32>,
     /// Per slot: its cell.
     cell_of: Vec<u32>,
@@ -233,9 +236,38 @@ impl Dbscan {
         let has_core_within = |p: &[f64; 3], cell: u32| {
             slots(cell).any(|j| core[j] && squared(p, &sorted[j]) <= eps_squared)
         };
+        // Per cell, the bounding box of its core points: two cells whose boxes are more than eps
+        // apart have no core pair within eps, whatever their points (most of the neighbouring
+        // cells that end up unjoined), and two whose boxes are within eps at their farthest
+        // have every pair within it.
+        self.core_box.clear();
+        self.core_box.extend((0..cells.len() as u32).map(|c| {
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for j in slots(c).filter(|&j| core[j]) {
+                for a in 0..3 {
+                    (lo[a], hi[a]) = (lo[a].min(sorted[j][a]), hi[a].max(sorted[j][a]));
+                }
+            }
+            (lo, hi)
+        }));
         self.cell_has_core.clear();
         self.cell_has_core
-            .extend((0..cells.len() as u32).map(|c| slots(c).any(|i| core[i])));
+            .extend(self.core_box.iter().map(|(lo, hi)| lo[0] <= hi[0]));
+        let boxes = &self.core_box;
+        let (box_gap, box_span) = (
+            |a: u32, b: u32| {
+                let ((la, ha), (lb, hb)) = (boxes[a as usize], boxes[b as usize]);
+                (0..3)
+                    .map(|k| (lb[k] - ha[k]).max(la[k] - hb[k]).max(0.0).powi(2))
+                    .sum::<f64>()
+            },
+            |a: u32, b: u32| {
+                let ((la, ha), (lb, hb)) = (boxes[a as usize], boxes[b as usize]);
+                (0..3)
+                    .map(|k| (hb[k] - la[k]).max(ha[k] - lb[k]).powi(2))
+                    .sum::<f64>()
+            },
+        );
         self.parent.clear();
         self.parent.extend(0..cells.len() as u32);
         for a in 0..cells.len() {
@@ -253,7 +285,12 @@ impl Dbscan {
                 if ra == rb {
                     continue;
                 }
-                if slots(a as u32).any(|i| core[i] && has_core_within(&sorted[i], b)) {
+                if box_gap(a as u32, b) > eps_squared {
+                    continue;
+                }
+                if box_span(a as u32, b) <= eps_squared
+                    || slots(a as u32).any(|i| core[i] && has_core_within(&sorted[i], b))
+                {
                     self.parent[ra.max(rb) as usize] = ra.min(rb);
                     ra = ra.min(rb);
                 }
