@@ -185,6 +185,7 @@ struct Run {
 
 impl Run {
     /// Writes the run's mean into its `Keyed`.
+    #[inline]
     fn close(&self, keyed: &mut [Keyed]) {
         if let Some(last) = keyed.last_mut() {
             let n = f64::from(self.points);
@@ -209,6 +210,7 @@ fn voxel_of(p: &Vector3<f64>, inverse_voxel: f64) -> (i32, i32, i32) {
 }
 
 /// A voxel index as one integer whose order is the order of (x, y, z).
+#[inline]
 fn pack((x, y, z): (i32, i32, i32)) -> u64 {
     let field = |v: i32| (i64::from(v).clamp(-KEY_OFFSET, KEY_OFFSET - 1) + KEY_OFFSET) as u64;
     (field(x) << 42) | (field(y) << 21) | field(z)

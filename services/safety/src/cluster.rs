@@ -36,6 +36,8 @@ pub struct Dbscan {
     /// Per cell, its neighbour cells (itself included) as a range of `neighbours`.
     neighbour_ranges: Vec<(u32, u32)>,
     neighbours: Vec<u32>,
+    /// Per cell, its z index, read apart from the keys by the neighbour sweep.
+    cell_z: Vec<u32>,
     /// Per occupied (x, y) column: its key (z bits zero), and its cells as a range of `cells`.
     columns: Vec<(u64, u32, u32)>,
     /// Per column, its neighbour columns (itself included) as a range of `around`.
@@ -69,6 +71,26 @@ const NEAREST_FIRST: [u32; 25] = [
     12, 7, 11, 13, 17, 6, 8, 16, 18, 2, 10, 14, 22, 1, 3, 5, 9, 15, 19, 21, 23, 0, 4, 20, 24,
 ];
 const MASK: u64 = (1 << 21) - 1;
+
+/// Per row `dx + 2` of the 5 x 5 columns and its five occupied bits (bit `dy + 2`), those
+/// columns as bits of their rank in `NEAREST_FIRST`: OR-ing the five rows' entries gives the
+/// occupied columns nearest first, to be read lowest bit first without a branch per column.
+const NEAREST_FIRST_BITS: [[u32; 32]; 5] = {
+    let mut table = [[0u32; 32]; 5];
+    let mut rank = 0;
+    while rank < 25 {
+        let (row, column) = (NEAREST_FIRST[rank] / 5, NEAREST_FIRST[rank] % 5);
+        let mut pattern = 0;
+        while pattern < 32 {
+            if pattern >> column & 1 == 1 {
+                table[row as usize][pattern] |= 1 << rank;
+            }
+            pattern += 1;
+        }
+        rank += 1;
+    }
+    table
+};
 
 fn cell_key(c: [i64; 3]) -> u64 {
     let f = |v: i64| (v.clamp(-OFFSET, OFFSET - 1) + OFFSET) as u64;
@@ -158,7 +180,10 @@ impl Dbscan {
         }
         self.neighbours.clear();
         self.neighbour_ranges.clear();
-        let z_of = |key: u64| key & MASK;
+        self.cell_z.clear();
+        self.cell_z
+            .extend(self.cells.iter().map(|&(key, _, _)| (key & MASK) as u32));
+        let cell_z = &self.cell_z;
         for (column, &(_, first, last)) in self.columns.iter().enumerate() {
             // Per neighbour column: the first of its cells not below the current cell's z - 2
             // (cells come z ascending), and its end.
@@ -171,13 +196,13 @@ impl Dbscan {
             );
             for c in first..last {
                 let start = self.neighbours.len() as u32;
-                let z = z_of(self.cells[c as usize].0);
+                let z = cell_z[c as usize];
                 for (lo, end) in self.near.iter_mut() {
-                    while *lo < *end && z_of(self.cells[*lo as usize].0) + 2 < z {
+                    while *lo < *end && cell_z[*lo as usize] + 2 < z {
                         *lo += 1;
                     }
                     for k in *lo..*end {
-                        if z_of(self.cells[k as usize].0) > z + 2 {
+                        if cell_z[k as usize] > z + 2 {
                             break;
                         }
                         self.neighbours.push(k);
@@ -371,18 +396,18 @@ impl Dbscan {
         self.around_ranges.clear();
         for &(xy, _, _) in &self.columns {
             let b = bit(xy);
-            // Bit 5 * (dx + 2) + (dy + 2): is column (x + dx, y + dy) occupied?
-            let mut grid = 0u32;
-            for dx in 0..5 {
-                grid |= five(b + dx * width - 2 * width - 2) << (5 * dx);
+            // Bit r: is the column at NEAREST_FIRST[r] occupied?
+            let mut occupied = 0u32;
+            for (dx, row) in NEAREST_FIRST_BITS.iter().enumerate() {
+                occupied |= row[five(b + dx * width - 2 * width - 2) as usize];
             }
             let start = self.around.len() as u32;
-            for &k in &NEAREST_FIRST {
-                if grid >> k & 1 == 1 {
-                    let (dx, dy) = (k / 5, k % 5);
-                    self.around
-                        .push(rank(b + dx as usize * width + dy as usize - 2 * width - 2));
-                }
+            while occupied != 0 {
+                let k = NEAREST_FIRST[occupied.trailing_zeros() as usize];
+                occupied &= occupied - 1;
+                let (dx, dy) = (k / 5, k % 5);
+                self.around
+                    .push(rank(b + dx as usize * width + dy as usize - 2 * width - 2));
             }
             self.around_ranges.push((start, self.around.len() as u32));
         }
