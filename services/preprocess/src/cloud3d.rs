@@ -1146,22 +1146,29 @@ mod tests {
         let out = pipeline.process(points.iter().copied(), None).clone();
         // The brute force: every point's voxel, and per voxel the sum, the count, the largest
         // intensity and the last point's ring.
-        let mut voxels: std::collections::BTreeMap<(i32, i32, i32), ([f64; 3], f64, f32, u16)> =
-            Default::default();
+        struct Voxel {
+            sum: [f64; 3],
+            points: f64,
+            intensity: f32,
+            ring: u16,
+        }
+        let mut voxels = std::collections::BTreeMap::new();
         for p in points.iter().filter(|p| p.x_m.is_finite() && p.x_m > 1.0) {
             let b = Vector3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
-            let entry = voxels.entry(voxel_of(&b, 1.0 / config.voxel_m)).or_insert((
-                [0.0; 3],
-                0.0,
-                f32::MIN,
-                0,
-            ));
+            let voxel = voxels
+                .entry(voxel_of(&b, 1.0 / config.voxel_m))
+                .or_insert(Voxel {
+                    sum: [0.0; 3],
+                    points: 0.0,
+                    intensity: f32::MIN,
+                    ring: 0,
+                });
             for a in 0..3 {
-                entry.0[a] += b[a];
+                voxel.sum[a] += b[a];
             }
-            entry.1 += 1.0;
-            entry.2 = entry.2.max(p.intensity);
-            entry.3 = p.ring;
+            voxel.points += 1.0;
+            voxel.intensity = voxel.intensity.max(p.intensity);
+            voxel.ring = p.ring;
         }
         let ours: Vec<&Point> = out
             .labelled
@@ -1171,11 +1178,15 @@ mod tests {
         assert_eq!(out.body, 1);
         assert_eq!(ours.len(), voxels.len());
         // Both in (x, y, z) voxel order.
-        for (p, (_, (sum, n, intensity, ring))) in ours.iter().zip(&voxels) {
-            for (ours, sum) in [p.x_m, p.y_m, p.z_m].into_iter().zip(sum) {
-                assert!((f64::from(ours) - sum / n).abs() < 1e-6, "{p:?}");
+        for (p, voxel) in ours.iter().zip(voxels.values()) {
+            for (ours, sum) in [p.x_m, p.y_m, p.z_m].into_iter().zip(voxel.sum) {
+                assert!((f64::from(ours) - sum / voxel.points).abs() < 1e-6, "{p:?}");
             }
-            assert_eq!((p.intensity, p.ring), (*intensity, *ring), "{p:?}");
+            assert_eq!(
+                (p.intensity, p.ring),
+                (voxel.intensity, voxel.ring),
+                "{p:?}"
+            );
         }
     }
 
