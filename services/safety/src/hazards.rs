@@ -48,21 +48,27 @@ impl Default for HazardParams {
 pub struct Detector {
     params: HazardParams,
     dbscan: Dbscan,
-    positions: Vec<[f64; 3]>,
+    /// The points of each kind in `KINDS`, gathered in one pass over the cloud.
+    positions: [Vec<[f64; 3]>; 3],
     members: Vec<Vec<usize>>,
     footprint: Vec<[f64; 2]>,
 }
 
-/// Which group a labelled point belongs to, if any. Missing-floor marks are the `Hole` points
-/// the push-broom pipeline puts exactly on the floor (z = 0) where a beam's floor return was
-/// missing.
-fn group_of(p: &Point, params: &HazardParams) -> Option<HazardKind> {
+/// The kinds clustered, in the order they are reported.
+const KINDS: [HazardKind; 3] = [
+    HazardKind::Obstacle,
+    HazardKind::Hole,
+    HazardKind::StairDown,
+];
+
+/// Which group a labelled point belongs to, if any, as its kind's index in `KINDS`.
+/// Missing-floor marks are the `Hole` points the push-broom pipeline puts exactly on the floor
+/// (z = 0) where a beam's floor return was missing.
+fn group_of(p: &Point, params: &HazardParams) -> Option<usize> {
     match p.label {
-        PointLabel::Obstacle if f64::from(p.z_m) <= params.max_height_m => {
-            Some(HazardKind::Obstacle)
-        }
-        PointLabel::Hole if p.z_m == 0.0 => Some(HazardKind::StairDown),
-        PointLabel::Hole => Some(HazardKind::Hole),
+        PointLabel::Obstacle if f64::from(p.z_m) <= params.max_height_m => Some(0),
+        PointLabel::Hole if p.z_m == 0.0 => Some(2),
+        PointLabel::Hole => Some(1),
         _ => None,
     }
 }
@@ -79,23 +85,20 @@ impl Detector {
     /// of the base origin; distances are measured from it.
     pub fn detect(&mut self, points: &[Point], corridor: &Corridor, front_m: f64) -> Vec<Hazard> {
         let mut hazards = Vec::new();
-        for kind in [
-            HazardKind::Obstacle,
-            HazardKind::Hole,
-            HazardKind::StairDown,
-        ] {
-            self.positions.clear();
-            self.positions.extend(
-                points
-                    .iter()
-                    .filter(|p| group_of(p, &self.params) == Some(kind))
-                    .map(|p| [f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m)]),
-            );
-            if self.positions.len() < self.params.min_points {
+        self.positions.iter_mut().for_each(Vec::clear);
+        for p in points {
+            if let Some(slot) = group_of(p, &self.params) {
+                self.positions[slot].push([f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m)]);
+            }
+        }
+        for (slot, kind) in KINDS.into_iter().enumerate() {
+            let positions = std::mem::take(&mut self.positions[slot]);
+            if positions.len() < self.params.min_points {
+                self.positions[slot] = positions;
                 continue;
             }
             let labels = self.dbscan.run(
-                &self.positions,
+                &positions,
                 DbscanParams {
                     eps_m: self.params.eps_m,
                     min_points: self.params.min_points,
@@ -113,11 +116,12 @@ impl Detector {
             }
             let groups = std::mem::take(&mut self.members);
             for members in &groups[..clusters] {
-                if let Some(h) = self.hazard(kind, members, corridor, front_m) {
+                if let Some(h) = self.hazard(kind, &positions, members, corridor, front_m) {
                     hazards.push(h);
                 }
             }
             self.members = groups;
+            self.positions[slot] = positions;
         }
         if let Some(step) = self.floor_step(points, corridor, front_m) {
             // The same step's noisiest returns may poke above the band as a low obstacle
@@ -190,6 +194,7 @@ impl Detector {
     fn hazard(
         &mut self,
         kind: HazardKind,
+        positions: &[[f64; 3]],
         members: &[usize],
         corridor: &Corridor,
         front_m: f64,
@@ -198,7 +203,7 @@ impl Detector {
         let (mut z_min, mut z_max) = (f64::INFINITY, f64::NEG_INFINITY);
         let (mut in_path, mut nearest_in, mut nearest_any) = (false, f64::INFINITY, f64::INFINITY);
         for &i in members {
-            let p = self.positions[i];
+            let p = positions[i];
             self.footprint.push([p[0], p[1]]);
             z_min = z_min.min(p[2]);
             z_max = z_max.max(p[2]);

@@ -39,11 +39,14 @@ pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
             octagon.push(p);
         }
     }
-    let inside = |p: &[f64; 2]| {
-        octagon.len() >= 3
-            && (0..octagon.len())
-                .all(|k| cross(octagon[k], octagon[(k + 1) % octagon.len()], *p) > 0.0)
-    };
+    // Its edges, each from a vertex to the next (no modulo in the per-point test below).
+    let mut edges = [([0.0; 2], [0.0; 2]); 8];
+    for (k, edge) in edges.iter_mut().enumerate().take(octagon.len()) {
+        *edge = (octagon[k], octagon[(k + 1) % octagon.len()]);
+    }
+    let edges = &edges[..octagon.len()];
+    let inside =
+        |p: &[f64; 2]| edges.len() >= 3 && edges.iter().all(|&(o, a)| cross(o, a, *p) > 0.0);
     let mut sorted: Vec<[f64; 2]> = points
         .iter()
         .filter(finite)
