@@ -7,45 +7,63 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use common::{free_port, keep_putting, lidarfleet, received, wait_for, Process};
+use common::{free_port, keep_putting, lidarfleet, received, Process};
 use lidarfleet_bus::{Mode, TransportOptions};
 
 /// Certificates for r1, r2 and the base station, and a router enforcing the fleet's rules.
 struct Fleet {
     certs: PathBuf,
     endpoint: String,
-    _router: Process,
+    router: Process,
 }
 
 impl Fleet {
     /// With `acl` false, the router checks certificates but lets everyone use every key.
-    fn start(name: &str, acl: bool) -> Self {
+    ///
+    /// Ready means a session with the base station's certificate has opened, not that the port
+    /// accepts TCP: a port taken between choosing it and the router binding it (by another test's
+    /// router or client) would otherwise pass for this router, and a router that has bound its port
+    /// may not yet have TLS ready.
+    async fn start(name: &str, acl: bool) -> Self {
         let certs = std::env::temp_dir().join(format!("lidarfleet-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&certs);
         make_certs(&certs, &["--robots", "r1,r2"]);
-        let port = free_port();
-        let mut router = lidarfleet();
-        router.args([
-            "router",
-            "--listen",
-            &format!("tls/127.0.0.1:{port}"),
-            "--tls-dir",
-            certs.join("router").to_str().unwrap(),
-        ]);
-        if acl {
-            router.args(["--acl-robots", "r1,r2", "--acl-base", "base"]);
-        }
-        let router = Process::start(&mut router);
-        wait_for("the router", Duration::from_secs(30), || {
-            std::net::TcpStream::connect(("127.0.0.1", port)).ok()
-        });
-        Self {
-            certs,
-            // The name the router's certificate carries, as a robot's endpoint names it.
-            endpoint: format!("tls/localhost:{port}"),
-            _router: router,
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let port = free_port();
+            let mut router = lidarfleet();
+            router.args([
+                "router",
+                "--listen",
+                &format!("tls/127.0.0.1:{port}"),
+                "--tls-dir",
+                certs.join("router").to_str().unwrap(),
+            ]);
+            if acl {
+                router.args(["--acl-robots", "r1,r2", "--acl-base", "base"]);
+            }
+            let mut fleet = Self {
+                certs: certs.clone(),
+                // The name the router's certificate carries, as a robot's endpoint names it.
+                endpoint: format!("tls/localhost:{port}"),
+                router: Process::start(&mut router),
+            };
+            while fleet.router.is_running() {
+                if let Ok(session) = lidarfleet_bus::open_session(&fleet.client(Some("base"))).await
+                {
+                    session.close().await.unwrap();
+                    return fleet;
+                }
+                assert!(
+                    Instant::now() < deadline,
+                    "the {name} router never took a session"
+                );
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            // It exited, most likely because the port was taken meanwhile: another port.
+            assert!(Instant::now() < deadline, "the {name} router keeps exiting");
         }
     }
 
@@ -83,7 +101,7 @@ fn make_certs(out: &Path, extra: &[&str]) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_client_without_the_fleets_certificate_cannot_connect() {
-    let fleet = Fleet::start("no-cert", true);
+    let fleet = Fleet::start("no-cert", true).await;
     // TLS that trusts the router, but offers no certificate of its own.
     let mut config = fleet.client(None).to_config().unwrap();
     let ca = fleet.certs.join("base/ca.pem");
@@ -119,14 +137,14 @@ async fn a_client_without_the_fleets_certificate_cannot_connect() {
 async fn a_robot_can_neither_publish_nor_read_under_another_robots_keys() {
     // Without access control, r2 could speak for r1: what the test below checks is the rules.
     {
-        let open = Fleet::start("no-acl", false);
+        let open = Fleet::start("no-acl", false).await;
         let base = open.open("base").await;
         let r2 = open.open("r2").await;
         let forged = base.declare_subscriber("fleet/r1/intruder").await.unwrap();
         keep_putting(&r2, "fleet/r1/intruder", Duration::from_secs(2)).await;
         assert!(received(&forged, Duration::from_secs(2)).await.is_some());
     }
-    let fleet = Fleet::start("acl", true);
+    let fleet = Fleet::start("acl", true).await;
     let base = fleet.open("base").await;
     let r1 = fleet.open("r1").await;
     let r2 = fleet.open("r2").await;
