@@ -240,6 +240,14 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
         println!("skipped: LIDARFLEET_COMPOSE=1 is not set (.ci/run sets it where Docker runs)");
         return;
     }
+    // Compose would bind-mount empty folders in their place, and every robot would restart
+    // without its identity: say what is missing instead.
+    let certs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/certs");
+    assert!(
+        certs.join("router/cert.pem").is_file(),
+        "no fleet certificates in {}: run `bash deploy/build-image.sh` in this checkout first",
+        certs.display()
+    );
     let mut up = compose().expect("neither `docker compose` nor `docker-compose` runs");
     let _down = Down;
     let status = up.args(["up", "-d"]).status().unwrap();
