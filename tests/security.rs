@@ -16,7 +16,7 @@ use lidarfleet_bus::{Mode, TransportOptions};
 struct Fleet {
     certs: PathBuf,
     endpoint: String,
-    router: Process,
+    _router: Process,
 }
 
 impl Fleet {
@@ -44,17 +44,18 @@ impl Fleet {
             if acl {
                 router.args(["--acl-robots", "r1,r2", "--acl-base", "base"]);
             }
-            let mut fleet = Self {
-                certs: certs.clone(),
-                // The name the router's certificate carries, as a robot's endpoint names it.
-                endpoint: format!("tls/localhost:{port}"),
-                router: Process::start(&mut router),
-            };
-            while fleet.router.is_running() {
-                if let Ok(session) = lidarfleet_bus::open_session(&fleet.client(Some("base"))).await
-                {
+            // The name the router's certificate carries, as a robot's endpoint names it.
+            let endpoint = format!("tls/localhost:{port}");
+            let mut router = Process::start(&mut router);
+            while router.is_running() {
+                let base = client_at(&endpoint, Some(certs.join("base")));
+                if let Ok(session) = lidarfleet_bus::open_session(&base).await {
                     session.close().await.unwrap();
-                    return fleet;
+                    return Self {
+                        certs,
+                        endpoint,
+                        _router: router,
+                    };
                 }
                 assert!(
                     Instant::now() < deadline,
@@ -62,24 +63,30 @@ impl Fleet {
                 );
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
-            // It exited, most likely because the port was taken meanwhile: another port.
+            // It exited, most likely because the port was taken meanwhile: another port. (No
+            // `Fleet` was made for it, whose drop would remove the certificates.)
             assert!(Instant::now() < deadline, "the {name} router keeps exiting");
         }
     }
 
     fn client(&self, identity: Option<&str>) -> TransportOptions {
-        TransportOptions {
-            mode: Mode::Client,
-            connect: vec![self.endpoint.clone()],
-            tls_dir: identity.map(|name| self.certs.join(name)),
-            ..Default::default()
-        }
+        client_at(&self.endpoint, identity.map(|name| self.certs.join(name)))
     }
 
     async fn open(&self, identity: &str) -> zenoh::Session {
         lidarfleet_bus::open_session(&self.client(Some(identity)))
             .await
             .unwrap()
+    }
+}
+
+/// A client of the router at `endpoint` holding the identity in `tls_dir`, if any.
+fn client_at(endpoint: &str, tls_dir: Option<PathBuf>) -> TransportOptions {
+    TransportOptions {
+        mode: Mode::Client,
+        connect: vec![endpoint.to_string()],
+        tls_dir,
+        ..Default::default()
     }
 }
 
