@@ -45,15 +45,21 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
     });
     let corridor = Corridor::new(1.0, 30.0, 5.0, 0.0);
     let mut hazards = 0;
-    let mut times = Vec::with_capacity(args.runs);
+    // Per run: the whole (ms), and of it the preprocessing (the rest is the hazards: DBSCAN,
+    // boxes, the floor step), so that a machine's figure says where its time went.
+    let mut times: Vec<(f64, f64)> = Vec::with_capacity(args.runs);
     // Half the runs before Open3D's and half after, so that a slow spell of a shared machine
     // weighs on both sides alike rather than on ours alone.
-    let mut measure = |runs: usize, times: &mut Vec<f64>| {
+    let mut measure = |runs: usize, times: &mut Vec<(f64, f64)>| {
         for _ in 0..runs {
             let started = Instant::now();
             let out = pipeline.process(points.iter().copied(), None);
+            let preprocessed = started.elapsed();
             hazards = std::hint::black_box(detector.detect(&out.labelled, &corridor, 2.0)).len();
-            times.push(started.elapsed().as_secs_f64() * 1e3);
+            times.push((
+                started.elapsed().as_secs_f64() * 1e3,
+                preprocessed.as_secs_f64() * 1e3,
+            ));
         }
     };
     measure(1, &mut Vec::new()); // the first run grows the buffers
@@ -80,9 +86,19 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
         String::from_utf8_lossy(&output.stderr)
     );
     measure(args.runs / 2, &mut times);
-    times.sort_by(f64::total_cmp);
-    let ours_ms = super::percentile(&times, 0.5);
-    let ours_min_ms = times.first().copied().unwrap_or(f64::NAN);
+    let sorted = |stage: fn(&(f64, f64)) -> f64| {
+        let mut v: Vec<f64> = times.iter().map(stage).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let (totals, preprocessing) = (sorted(|t| t.0), sorted(|t| t.1));
+    let hazards_only = sorted(|t| t.0 - t.1);
+    let ours_ms = super::percentile(&totals, 0.5);
+    let ours_min_ms = totals.first().copied().unwrap_or(f64::NAN);
+    let (preprocess_ms, detect_ms) = (
+        super::percentile(&preprocessing, 0.5),
+        super::percentile(&hazards_only, 0.5),
+    );
     let text = String::from_utf8_lossy(&output.stdout);
     let peer: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or(""))
         .context("reading Open3D's figures")?;
@@ -101,11 +117,13 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
     println!(
         "| Open3D: voxel_down_sample + segment_plane + cluster_dbscan | {open3d_ms:.1} | {open3d_clusters} |"
     );
-    println!("Open3D / lidarfleet: {ratio:.1}x (our fastest run: {ours_min_ms:.1} ms)");
+    println!(
+        "Open3D / lidarfleet: {ratio:.1}x (our fastest run: {ours_min_ms:.1} ms; medians: preprocessing {preprocess_ms:.1} ms, hazards {detect_ms:.1} ms)"
+    );
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "ms_min": ours_min_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
+            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "ms_min": ours_min_ms, "preprocess_ms_median": preprocess_ms, "hazards_ms_median": detect_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
         );
     }
     Ok(())
