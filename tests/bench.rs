@@ -46,12 +46,10 @@ fn the_hazards_bench_ends_with_one_json_line_of_its_figures() {
     let ratio = last["ratio"].as_f64().unwrap();
     assert!((ratio - 100.0 / ours).abs() < 1e-9 * ratio, "{last}");
     assert!(last["hazards"].as_u64().unwrap() > 0, "{last}");
-    // The two stages' medians, each part of the whole.
+    // The two stages' medians: both measured, neither beyond what the whole could hold (the
+    // medians of the parts of two runs need not add up to the whole's).
     for stage in ["preprocess_ms_median", "hazards_ms_median"] {
         let ms = last[stage].as_f64().unwrap();
-        assert!(
-            ms > 0.0 && ms <= last["ms_median"].as_f64().unwrap() * 2.0,
-            "{last}"
-        );
+        assert!(ms > 0.0 && ms <= 2.0 * ours, "{last}");
     }
 }

@@ -95,7 +95,7 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
     let hazards_only = sorted(|t| t.0 - t.1);
     let ours_ms = super::percentile(&totals, 0.5);
     let ours_min_ms = totals.first().copied().unwrap_or(f64::NAN);
-    let (preprocess_ms, detect_ms) = (
+    let (preprocess_ms, hazards_ms) = (
         super::percentile(&preprocessing, 0.5),
         super::percentile(&hazards_only, 0.5),
     );
@@ -118,12 +118,12 @@ pub fn run(args: HazardsBenchArgs) -> anyhow::Result<()> {
         "| Open3D: voxel_down_sample + segment_plane + cluster_dbscan | {open3d_ms:.1} | {open3d_clusters} |"
     );
     println!(
-        "Open3D / lidarfleet: {ratio:.1}x (our fastest run: {ours_min_ms:.1} ms; medians: preprocessing {preprocess_ms:.1} ms, hazards {detect_ms:.1} ms)"
+        "Open3D / lidarfleet: {ratio:.1}x (our fastest run: {ours_min_ms:.1} ms; medians: preprocessing {preprocess_ms:.1} ms, hazards {hazards_ms:.1} ms)"
     );
     if args.json {
         println!(
             "{}",
-            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "ms_min": ours_min_ms, "preprocess_ms_median": preprocess_ms, "hazards_ms_median": detect_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
+            serde_json::json!({"points": points.len(), "ms_median": ours_ms, "ms_min": ours_min_ms, "preprocess_ms_median": preprocess_ms, "hazards_ms_median": hazards_ms, "open3d_ms": open3d_ms, "ratio": ratio, "hazards": hazards})
         );
     }
     Ok(())
