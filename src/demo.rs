@@ -38,11 +38,6 @@ pub struct DemoArgs {
     pub no_lidar3d: bool,
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
-    Ok(listener.local_addr()?.port())
-}
-
 pub(crate) struct Children(pub(crate) Vec<(String, Child)>);
 
 /// What a child used while the demo ran.
@@ -175,7 +170,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut shutdown =
         lidarfleet_bus::lifecycle::Shutdown::install().context("installing signal handlers")?;
     let port = if args.zenoh_port == 0 {
-        free_port()?
+        lidarfleet_bus::ports::free_loopback_port()?
     } else {
         args.zenoh_port
     };

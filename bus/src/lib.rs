@@ -21,6 +21,7 @@ pub mod local;
 pub mod lossless;
 pub mod metrics;
 pub mod options;
+pub mod ports;
 pub mod shm;
 pub mod typed;
 

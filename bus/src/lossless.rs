@@ -265,11 +265,7 @@ mod tests {
     }
 
     async fn pair() -> (Session, Session) {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = crate::ports::free_loopback_port().unwrap();
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let a = open_session(&TransportOptions::peer(&[&endpoint], &[]))
             .await

@@ -361,11 +361,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_subscriber_fed_garbage_counts_it_and_keeps_receiving() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = crate::ports::free_loopback_port().unwrap();
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let a = open_session(&TransportOptions::peer(&[&endpoint], &[]))
             .await
@@ -427,11 +423,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn two_clients_exchange_messages_through_a_router() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = crate::ports::free_loopback_port().unwrap();
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let router = TransportOptions {
             mode: crate::Mode::Router,

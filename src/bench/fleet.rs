@@ -74,8 +74,11 @@ pub async fn run(args: FleetBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(!args.robots.is_empty(), "--robots: no fleet size");
     anyhow::ensure!(args.duration_s > 0.0, "--duration-s must be positive");
     let exe = std::env::current_exe().context("locating the lidarfleet binary")?;
-    let port = free_port()?;
-    let (router_metrics, monitor_metrics) = (free_port()?, free_port()?);
+    let port = lidarfleet_bus::ports::free_loopback_port()?;
+    let (router_metrics, monitor_metrics) = (
+        lidarfleet_bus::ports::free_loopback_port()?,
+        lidarfleet_bus::ports::free_loopback_port()?,
+    );
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let _router = KillOnDrop(
         Command::new(&exe)
@@ -406,12 +409,6 @@ fn safety_state(header: Header) -> SafetyState {
             })
             .collect(),
     }
-}
-
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
 }
 
 /// `lidarfleet_process_cpu_seconds` of the process serving metrics on `port`.

@@ -74,9 +74,7 @@ pub async fn run(args: HandoffBenchArgs) -> anyhow::Result<()> {
     // Zenoh, peer to peer.
     let endpoint = format!(
         "tcp/127.0.0.1:{}",
-        std::net::TcpListener::bind("127.0.0.1:0")?
-            .local_addr()?
-            .port()
+        lidarfleet_bus::ports::free_loopback_port()?
     );
     let a = open_session(&TransportOptions::peer(&[&endpoint], &[])).await?;
     let b = open_session(&TransportOptions::peer(&["tcp/127.0.0.1:0"], &[&endpoint])).await?;

@@ -31,14 +31,11 @@ pub struct SafetyBenchArgs {
     json: bool,
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
-}
-
 pub async fn run(args: SafetyBenchArgs) -> anyhow::Result<()> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = format!(
+        "tcp/127.0.0.1:{}",
+        lidarfleet_bus::ports::free_loopback_port()?
+    );
     let session = open_session(&TransportOptions::peer(&[&endpoint], &[])).await?;
     let robot = format!("bench{}", std::process::id());
     let id = RobotId::new(&robot).context("robot id")?;

@@ -217,18 +217,15 @@ fn iceoryx2_row(size: usize, samples: usize, throughput_s: f64) -> anyhow::Resul
     })
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
-}
-
 async fn zenoh_row(
     transport: &'static str,
     size: usize,
     args: &TransportBenchArgs,
 ) -> anyhow::Result<Row> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = format!(
+        "tcp/127.0.0.1:{}",
+        lidarfleet_bus::ports::free_loopback_port()?
+    );
     let mut keep_alive = Vec::new();
     let (publisher_options, subscriber_options) = if transport == "zenoh-router" {
         let router = TransportOptions {

@@ -12,24 +12,14 @@ pub fn lidarfleet() -> Command {
     command
 }
 
+/// A free loopback port outside the ephemeral range (see `lidarfleet_bus::ports`).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    lidarfleet_bus::ports::free_loopback_port().unwrap()
 }
 
 /// A port `p` such that `p..p + n` are all free now (for the demo's consecutive metrics ports).
 pub fn free_port_range(n: u16) -> u16 {
-    loop {
-        let base = free_port();
-        if base.checked_add(n).is_some()
-            && (0..n).all(|k| std::net::TcpListener::bind(("127.0.0.1", base + k)).is_ok())
-        {
-            return base;
-        }
-    }
+    lidarfleet_bus::ports::free_loopback_ports(n).unwrap()
 }
 
 /// A child process killed when the test ends, pass or fail.
