@@ -24,6 +24,7 @@ pub struct DistanceField {
     width: usize,
     height: usize,
     resolution_m: f64,
+    inverse_resolution: f64,
     origin: [f64; 2],
     /// Metres from each cell centre to the nearest occupied cell's face, capped; occupied
     /// cells hold minus half a cell, so that between cell centres the field crosses zero at the
@@ -47,6 +48,7 @@ impl DistanceField {
             width: map.width,
             height: map.height,
             resolution_m: map.resolution_m,
+            inverse_resolution: 1.0 / map.resolution_m,
             origin: [map.origin_x_m, map.origin_y_m],
             // From a cell centre to the nearest occupied cell's near face, not its centre: a scan
             // hits a wall's face, so this removes a half-cell bias along every wall's normal.
@@ -80,16 +82,17 @@ impl DistanceField {
     }
 
     fn bilinear(&self, x_m: f64, y_m: f64, value: impl Fn(f64) -> f64) -> Option<(f64, [f64; 2])> {
-        let r = self.resolution_m;
+        let inverse = self.inverse_resolution;
         let (u, v) = (
-            (x_m - self.origin[0]) / r - 0.5,
-            (y_m - self.origin[1]) / r - 0.5,
+            (x_m - self.origin[0]) * inverse - 0.5,
+            (y_m - self.origin[1]) * inverse - 0.5,
         );
         if !(u >= 0.0 && v >= 0.0) {
             return None;
         }
-        let (i, j) = (u.floor() as usize, v.floor() as usize);
-        if i + 1 >= self.width || j + 1 >= self.height {
+        // Truncation is the floor here (u, v >= 0), without `f64::floor`'s libm call.
+        let (i, j) = (u as usize, v as usize);
+        if i >= self.width.saturating_sub(1) || j >= self.height.saturating_sub(1) {
             return None;
         }
         let (fu, fv) = (u - i as f64, v - j as f64);
@@ -99,8 +102,8 @@ impl DistanceField {
             + d10 * fu * (1.0 - fv)
             + d01 * (1.0 - fu) * fv
             + d11 * fu * fv;
-        let gx = ((d10 - d00) * (1.0 - fv) + (d11 - d01) * fv) / r;
-        let gy = ((d01 - d00) * (1.0 - fu) + (d11 - d10) * fu) / r;
+        let gx = ((d10 - d00) * (1.0 - fv) + (d11 - d01) * fv) * inverse;
+        let gy = ((d01 - d00) * (1.0 - fu) + (d11 - d10) * fu) * inverse;
         Some((d, [gx, gy]))
     }
 

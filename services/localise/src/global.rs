@@ -644,20 +644,24 @@ impl Search<'_> {
             let half = 1i32 << (level - 1);
             let m = self.matcher;
             let scores = m.score_quad(level - 1, &self.offsets[c.heading], c.i, c.j, half);
-            let mut children: Vec<Candidate> = [(0, 0), (half, 0), (0, half), (half, half)]
+            // The four children, on the stack (a search splits hundreds of thousands of
+            // windows), best first.
+            let mut children = [*c; 4];
+            let mut count = 0;
+            for ((di, dj), score) in [(0, 0), (half, 0), (0, half), (half, half)]
                 .into_iter()
                 .zip(scores)
-                .map(|((di, dj), score)| Candidate {
-                    heading: c.heading,
-                    i: c.i + di,
-                    j: c.j + dj,
-                    score,
-                })
-                .filter(|k| k.i < m.width && k.j < m.height && m.is_free(level - 1, k.i, k.j))
-                .collect();
+            {
+                let (i, j) = (c.i + di, c.j + dj);
+                if i < m.width && j < m.height && m.is_free(level - 1, i, j) {
+                    children[count] = Candidate { i, j, score, ..*c };
+                    count += 1;
+                }
+            }
+            let children = &mut children[..count];
             self.evaluated += children.len();
             children.sort_unstable_by_key(|c| std::cmp::Reverse(c.score));
-            self.branch(level - 1, &children);
+            self.branch(level - 1, children);
         }
     }
 
