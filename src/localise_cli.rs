@@ -226,6 +226,10 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "--peer compares tracking from perturbed poses; it does not apply with --global"
     );
     let (mut claimed, mut confident_wrong, mut truth_not_first) = (0usize, 0usize, 0usize);
+    // As the localise service takes a fix: a window at confidence 0.6 or more, confirmed by
+    // the next such window (its place carried there by odometry within 0.3 m and 5 deg).
+    let (mut confirm, mut confirmed, mut confirmed_wrong) =
+        (Confirmation::new(0.3, 5.0), 0usize, 0usize);
     let mut window = ScanWindow::new(args.window);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
@@ -274,6 +278,15 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                 };
                 if found.places.iter().skip(1).any(|p| near(&p.alignment)) {
                     truth_not_first += 1;
+                }
+                match found.best() {
+                    Some(best) if found.confidence >= 0.6 => {
+                        if confirm.offer(best.pose, odometry[index]) {
+                            confirmed += 1;
+                            confirmed_wrong += usize::from(!near(best));
+                        }
+                    }
+                    _ => confirm.reset(),
                 }
                 match found.best() {
                     Some(best) => (*best, found.confidence),
@@ -400,6 +413,9 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             (1.0 - fail_rate) * 100.0,
             args.confidence
         );
+        println!(
+            "confirmed by the next window at confidence >= 0.6 (as the service takes a fix): {confirmed}, {confirmed_wrong} of them wrong"
+        );
         println!("| confidence | relocalisations | right |\n|---|---:|---:|");
         for (k, (count, right)) in calibration.iter().enumerate() {
             let width = 1.0 / CONFIDENCE_BINS as f64;
@@ -426,6 +442,8 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             object.insert("success_rate".into(), (1.0 - fail_rate).into());
             object.insert("claimed_rate".into(), (claimed as f64 / n).into());
             object.insert("confident_wrong".into(), confident_wrong.into());
+            object.insert("confirmed".into(), confirmed.into());
+            object.insert("confirmed_wrong".into(), confirmed_wrong.into());
         }
     }
     // Kuemmerle et al.'s relations, where a `.relations` file sits beside the log: the mean
