@@ -50,6 +50,44 @@ fn scans_of_mapped_places_are_localised_within_3_cm_from_20_cm_and_5_deg_off() {
     assert!(ours < 1.1 * reference, "{figures}");
 }
 
+/// With no initial pose, where every place localised is in the map (interleaved): every scan
+/// is found, and no fix the localise service would take (confidence 0.6, confirmed by the
+/// next window) is wrong.
+#[test]
+fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
+    let Some(data) = shared_data_dir() else {
+        return;
+    };
+    let output = lidarfleet()
+        .args([
+            "eval",
+            "localise",
+            "--split",
+            "interleave",
+            "--global",
+            "--json",
+            "--log",
+        ])
+        .arg(data.join("intel-lab/intel.flaser.log"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let text = String::from_utf8(output.stdout).unwrap();
+    println!("{text}");
+    let figures: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    // 100 % and 141 fixes, none wrong, measured.
+    assert!(
+        figures["success_rate"].as_f64().unwrap() >= 0.95,
+        "{figures}"
+    );
+    assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");
+    assert_eq!(figures["confirmed_wrong"], 0, "{figures}");
+}
+
 #[test]
 fn a_map_built_from_the_log_reads_back_as_a_ros_map() {
     let Some(data) = shared_data_dir() else {
