@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::lidarfleet;
+use common::{last_json, lidarfleet, stdout_of};
 use lidarfleet_formats::shared_data_dir;
 
 #[test]
@@ -23,21 +23,15 @@ fn the_hazards_bench_ends_with_one_json_line_of_its_figures() {
     )
     .unwrap();
     std::fs::set_permissions(&peer, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
-    let output = lidarfleet()
-        .args(["bench", "hazards", "--json", "--runs", "2", "--kitti"])
-        .arg(data.join("kitti/000000.bin"))
-        .arg("--python")
-        .arg(&peer)
-        .output()
-        .unwrap();
-    std::fs::remove_dir_all(&dir).unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    let stdout = stdout_of(
+        lidarfleet()
+            .args(["bench", "hazards", "--json", "--runs", "2", "--kitti"])
+            .arg(data.join("kitti/000000.bin"))
+            .arg("--python")
+            .arg(&peer),
     );
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    let last: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    let last = last_json(&stdout);
     // The frame's points (KITTI's 000000.bin: 124,668), the peer's figure passed through, and a
     // ratio that is the two medians'.
     assert_eq!(last["points"], 124_668, "{stdout}");

@@ -5,20 +5,11 @@
 
 mod common;
 
-use common::lidarfleet;
+use common::{last_json, lidarfleet, stdout_of};
 
 #[test]
 fn the_tilt_sweep_prints_every_cell_and_picks_25_deg_for_the_default_robot() {
-    let output = lidarfleet()
-        .args(["experiment", "tilt-sweep", "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let text = String::from_utf8(output.stdout).unwrap();
+    let text = stdout_of(lidarfleet().args(["experiment", "tilt-sweep", "--json"]));
     let lines: Vec<serde_json::Value> = text
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
@@ -46,18 +37,8 @@ fn the_tilt_sweep_prints_every_cell_and_picks_25_deg_for_the_default_robot() {
     // A level beam at 380 mm passes over the 155 mm box.
     assert_eq!(cell("box", 1000, 0), "none");
     // A faster robot needs to look further: a shallower tilt.
-    let fast = lidarfleet()
-        .args(["experiment", "tilt-sweep", "--json", "--speed-mps", "1.5"])
-        .output()
-        .unwrap();
-    let last = String::from_utf8(fast.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string();
-    let tilt = serde_json::from_str::<serde_json::Value>(&last).unwrap()["optimal_tilt_deg"]
-        .as_u64()
-        .unwrap();
+    let fast =
+        stdout_of(lidarfleet().args(["experiment", "tilt-sweep", "--json", "--speed-mps", "1.5"]));
+    let tilt = last_json(&fast)["optimal_tilt_deg"].as_u64().unwrap();
     assert!(tilt < 25, "{tilt}");
 }

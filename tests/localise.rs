@@ -6,36 +6,15 @@
 
 mod common;
 
-use common::lidarfleet;
+use common::{last_json, lidarfleet, stdout_of};
 use lidarfleet_formats::shared_data_dir;
 
 #[test]
 fn scans_of_mapped_places_are_localised_within_3_cm_from_20_cm_and_5_deg_off() {
-    let Some(data) = shared_data_dir() else {
+    // Interleaved: every place localised is in the map.
+    let Some(figures) = intel_interleaved(&[]) else {
         return;
     };
-    let log = data.join("intel-lab/intel.flaser.log");
-    // Interleaved: every place localised is in the map.
-    let output = lidarfleet()
-        .args([
-            "eval",
-            "localise",
-            "--split",
-            "interleave",
-            "--json",
-            "--log",
-        ])
-        .arg(&log)
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let text = String::from_utf8(output.stdout).unwrap();
-    let figures: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
-    println!("{text}");
     assert!(figures["scans"].as_u64().unwrap() > 400);
     assert!(figures["median_m"].as_f64().unwrap() < 0.03, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.5, "{figures}");
@@ -55,30 +34,9 @@ fn scans_of_mapped_places_are_localised_within_3_cm_from_20_cm_and_5_deg_off() {
 /// next window) is wrong.
 #[test]
 fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
-    let Some(data) = shared_data_dir() else {
+    let Some(figures) = intel_interleaved(&["--global"]) else {
         return;
     };
-    let output = lidarfleet()
-        .args([
-            "eval",
-            "localise",
-            "--split",
-            "interleave",
-            "--global",
-            "--json",
-            "--log",
-        ])
-        .arg(data.join("intel-lab/intel.flaser.log"))
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let text = String::from_utf8(output.stdout).unwrap();
-    println!("{text}");
-    let figures: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
     // 100 % and 141 fixes, none wrong, measured.
     assert!(
         figures["success_rate"].as_f64().unwrap() >= 0.95,
@@ -86,6 +44,21 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
     );
     assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");
     assert_eq!(figures["confirmed_wrong"], 0, "{figures}");
+}
+
+/// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
+/// ones are localised), with `extra` arguments; `None` without the shared data.
+fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {
+    let data = shared_data_dir()?;
+    let text = stdout_of(
+        lidarfleet()
+            .args(["eval", "localise", "--split", "interleave", "--json"])
+            .args(extra)
+            .arg("--log")
+            .arg(data.join("intel-lab/intel.flaser.log")),
+    );
+    println!("{text}");
+    Some(last_json(&text))
 }
 
 #[test]
@@ -272,19 +245,13 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
 
 /// `eval localise-sim`'s JSON figures for a drive of `distance` metres.
 fn simulated_drive(extra: &[&str], distance: &str) -> serde_json::Value {
-    let output = lidarfleet()
-        .args(["eval", "localise-sim", "--json", "--distance-m", distance])
-        .args(extra)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&output.stderr)
+    let text = stdout_of(
+        lidarfleet()
+            .args(["eval", "localise-sim", "--json", "--distance-m", distance])
+            .args(extra),
     );
     println!("{text}");
-    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+    last_json(&text)
 }
 
 #[test]

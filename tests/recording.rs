@@ -8,7 +8,7 @@ mod common;
 use std::collections::HashMap;
 use std::time::Duration;
 
-use common::{free_port, lidarfleet, Process};
+use common::{free_port, last_json, lidarfleet, stdout_of, Process};
 use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
 use lidarfleet_proto::sensors::LaserScan;
 use lidarfleet_proto::{decode, topics, RobotId};
@@ -47,20 +47,14 @@ async fn a_recording_reads_with_the_mcap_package_and_replays_exactly() {
     sim.kill_hard();
 
     // The standard reader.
-    let output = std::process::Command::new(&python)
-        .arg(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/tests/reference/mcap_summary.py"
-        ))
-        .arg(&file)
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let summary = last_json(&stdout_of(
+        std::process::Command::new(&python)
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tests/reference/mcap_summary.py"
+            ))
+            .arg(&file),
+    ));
     let topics_seen = summary["topics"].as_object().unwrap();
     let count = |topic: &str| {
         topics_seen

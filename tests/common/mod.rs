@@ -12,6 +12,24 @@ pub fn lidarfleet() -> Command {
     command
 }
 
+/// Runs `command` to its end and returns what it printed, failing the test with its standard
+/// error (and output) if it did not succeed.
+pub fn stdout_of(command: &mut Command) -> String {
+    let output = command.output().expect("run the command");
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    assert!(
+        output.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    text
+}
+
+/// The JSON object a `--json` command prints as its last line.
+pub fn last_json(text: &str) -> serde_json::Value {
+    serde_json::from_str(text.lines().last().unwrap_or_default()).expect("a JSON last line")
+}
+
 /// A free loopback port outside the ephemeral range (see `lidarfleet_bus::ports`).
 pub fn free_port() -> u16 {
     lidarfleet_bus::ports::free_loopback_port().unwrap()
