@@ -149,6 +149,7 @@ fn the_camera_boxes_a_person_standing_ahead() {
     world.people.push(Person {
         path_m: vec![[4.0, 0.0]],
         speed_mps: 0.0,
+        start_m: 0.0,
     });
     let scene = world.scene(0.0, Vec::new());
     let people: Vec<_> = world.people.iter().map(|p| p.body_at(0.0)).collect();

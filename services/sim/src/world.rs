@@ -59,6 +59,8 @@ pub struct Pit {
 pub struct Person {
     pub path_m: Vec<[f64; 2]>,
     pub speed_mps: f64,
+    /// How far along its walk (there and back) the person is at time zero.
+    pub start_m: f64,
 }
 
 impl Person {
@@ -69,7 +71,7 @@ impl Person {
         if self.path_m.len() < 2 || total <= 0.0 {
             return (self.path_m.first().copied().unwrap_or([0.0, 0.0]), 0.0, 0.0);
         }
-        let walked = t_s * self.speed_mps;
+        let walked = self.start_m + t_s * self.speed_mps;
         let lap = walked.rem_euclid(2.0 * total);
         let (mut along, backwards) = if lap <= total {
             (lap, false)
@@ -209,6 +211,7 @@ impl World {
                 .map(|p| Person {
                     path_m: p.path_m.clone(),
                     speed_mps: p.speed_mps,
+                    start_m: p.start_m,
                 })
                 .collect(),
             routes: config
@@ -332,6 +335,9 @@ pub struct PersonConfig {
     pub path_m: Vec<[f64; 2]>,
     #[serde(default = "default_walking_speed")]
     pub speed_mps: f64,
+    /// How far along its walk (there and back) the person is at time zero, metres.
+    #[serde(default)]
+    pub start_m: f64,
 }
 
 fn default_walking_speed() -> f64 {
@@ -405,14 +411,15 @@ impl WorldConfig {
                 );
             }
         }
-        if let Some(p) = self
-            .people
-            .iter()
-            .find(|p| p.path_m.is_empty() || p.speed_mps.is_nan() || p.speed_mps < 0.0)
-        {
+        if let Some(p) = self.people.iter().find(|p| {
+            p.path_m.is_empty()
+                || p.speed_mps.is_nan()
+                || p.speed_mps < 0.0
+                || !p.start_m.is_finite()
+        }) {
             return bad(
                 "world.people",
-                format!("{p:?}: needs a path and a non-negative speed"),
+                format!("{p:?}: needs a path, a non-negative speed and a finite start"),
             );
         }
         if self.routes.is_empty() || self.routes.iter().any(|r| r.waypoints_m.len() < 2) {
@@ -459,14 +466,17 @@ impl WorldConfig {
                 PersonConfig {
                     path_m: vec![[4.0, 7.35], [22.0, 7.35]],
                     speed_mps: 1.1,
+                    start_m: 0.0,
                 },
                 PersonConfig {
                     path_m: vec![[7.5, 2.0], [11.0, 3.5]],
                     speed_mps: 0.8,
+                    start_m: 0.0,
                 },
                 PersonConfig {
                     path_m: vec![[15.0, 2.5], [15.0, 10.0]],
                     speed_mps: 0.9,
+                    start_m: 0.0,
                 },
             ],
             // Up the corridor towards the stair going down (its edge at x = 27.5), back along
@@ -674,10 +684,18 @@ mod tests {
         let person = Person {
             path_m: vec![[0.0, 0.0], [10.0, 0.0]],
             speed_mps: 1.0,
+            start_m: 0.0,
         };
         assert!((person.state_at(4.0).0[0] - 4.0).abs() < 1e-9);
         assert!((person.state_at(14.0).0[0] - 6.0).abs() < 1e-9);
         assert!((person.state_at(14.0).1 - std::f64::consts::PI).abs() < 1e-9);
+        // Starting 3 m along the walk: 3 s ahead of the first.
+        let ahead = Person {
+            start_m: 3.0,
+            ..person.clone()
+        };
+        assert!((ahead.state_at(1.0).0[0] - person.state_at(4.0).0[0]).abs() < 1e-9);
+        assert!((ahead.state_at(11.0).0[0] - person.state_at(14.0).0[0]).abs() < 1e-9);
     }
 
     #[test]
