@@ -353,22 +353,13 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             v.angular_radps,
         );
         let recalled = memory.recall(&v.pose, &corridor, config.front_m);
-        let nearest = inputs
-            .iter()
-            .flat_map(|i| {
+        let nearest = lidarfleet_safety::memory::nearest_in_path(
+            inputs.iter().map(|i| {
                 let driven = v.linear_mps.max(0.0) * i.age_ms(now).unwrap_or(0.0) / 1e3;
-                i.hazards
-                    .iter()
-                    .filter(|h| h.in_path && !TerrainMemory::is_remembered(h))
-                    .map(move |h| (h, (h.distance_m - driven).max(0.0)))
-            })
-            .chain(
-                recalled
-                    .iter()
-                    .filter(|h| h.in_path)
-                    .map(|h| (h, h.distance_m)),
-            )
-            .min_by(|a, b| a.1.total_cmp(&b.1));
+                (&i.hazards[..], driven)
+            }),
+            &recalled,
+        );
         let input_failed = fault.is_some();
         let verdict = decider.decide(
             &Situation {

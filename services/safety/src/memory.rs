@@ -173,9 +173,62 @@ impl TerrainMemory {
     }
 }
 
+/// The nearest in-path hazard and its distance: each input's live hazards (those kinds the
+/// memory does not keep), brought forward by the distance the robot has driven since their
+/// frame (`driven_m`), and the remembered terrain where it is now (`recalled`).
+pub fn nearest_in_path<'a>(
+    live: impl IntoIterator<Item = (&'a [Hazard], f64)>,
+    recalled: &'a [Hazard],
+) -> Option<(&'a Hazard, f64)> {
+    live.into_iter()
+        .flat_map(|(hazards, driven_m)| {
+            hazards
+                .iter()
+                .filter(|h| h.in_path && !TerrainMemory::is_remembered(h))
+                .map(move |h| (h, (h.distance_m - driven_m).max(0.0)))
+        })
+        .chain(
+            recalled
+                .iter()
+                .filter(|h| h.in_path)
+                .map(|h| (h, h.distance_m)),
+        )
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_nearest_hazard_in_path_counts_the_distance_driven_and_remembered_terrain_once() {
+        let obstacle = |distance, in_path| Hazard {
+            kind: HazardKind::Obstacle,
+            in_path,
+            ..drop_ahead(distance)
+        };
+        let (near, beside, far) = (
+            obstacle(1.0, true),
+            obstacle(0.2, false),
+            obstacle(2.0, true),
+        );
+        let seen = [near.clone(), beside];
+        // A drop in a live list is the memory's to report (from where it was first seen).
+        let live_drop = [drop_ahead(0.1), far];
+        let recalled = [drop_ahead(0.9)];
+        let (hazard, distance) =
+            nearest_in_path([(&seen[..], 0.25), (&live_drop[..], 0.0)], &recalled).unwrap();
+        assert_eq!(hazard, &near);
+        assert!((distance - 0.75).abs() < 1e-12, "{distance}");
+        // Driven further than it was: at the front, never behind it.
+        let (hazard, distance) = nearest_in_path([(&seen[..], 1.5)], &recalled).unwrap();
+        assert_eq!(hazard, &near);
+        assert_eq!(distance, 0.0);
+        let closer = [drop_ahead(0.5)];
+        let (hazard, _) = nearest_in_path([(&seen[..], 0.0)], &closer).unwrap();
+        assert_eq!(hazard.kind, HazardKind::StairDown);
+        assert!(nearest_in_path([(&[][..], 0.0)], &[]).is_none());
+    }
 
     fn drop_ahead(distance: f64) -> Hazard {
         Hazard {
