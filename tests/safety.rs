@@ -120,25 +120,28 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     let mut states = Subscriber::declare(&session, &topics::safety_state(&robot), &metrics)
         .await
         .unwrap();
-    // The decisions as they change, with their reasons: what to read when this test fails.
+    // The decisions as they change, with the first reason of each: what to read when this
+    // test fails (one line per change, so that the failure's message stays in view).
+    let opened = Instant::now();
     tokio::spawn(async move {
         let mut last = None;
         while let Ok(received) = states.recv().await {
             let s = received.message;
-            let key = (s.decision, s.reason.clone());
-            if last.as_ref() != Some(&key) {
-                let hazard = s
-                    .nearest_hazard
-                    .as_ref()
-                    .map(|h| (h.kind, h.bounding_box.center_m, h.bounding_box.size_m));
+            if last != Some(s.decision) {
+                let hazard = s.nearest_hazard.as_ref().map(|h| {
+                    (
+                        h.kind,
+                        h.bounding_box.center_m.map(|c| (c * 100.0).round() / 100.0),
+                    )
+                });
                 println!(
-                    "safety: {:?} {:.2} m/s: {} {hazard:?} ages {:?}",
+                    "{:.1} s: safety {:?} {:.2} m/s: {} {hazard:?}",
+                    opened.elapsed().as_secs_f64(),
                     s.decision,
                     s.speed_limit_mps,
                     s.reason,
-                    s.input_ages.iter().map(|a| a.age_ms).collect::<Vec<_>>()
                 );
-                last = Some(key);
+                last = Some(s.decision);
             }
         }
     });
@@ -581,4 +584,156 @@ async fn odometry_that_contradicts_the_localised_pose_stops_the_robot() {
         "stopped at {at:?}: {reason}"
     );
     println!("stopped {at:?} in: {reason}");
+}
+
+/// How one closed-loop drive of the demo's route went.
+#[derive(Debug, Default)]
+struct Drive {
+    poses: Vec<Pose2>,
+    /// Each change of decision: (simulated time, decision, reason).
+    changes: Vec<(f64, lidarfleet_proto::safety::SafetyDecision, String)>,
+    /// The first ground-truth pose that put the robot's footprint over a hazard, and why.
+    entered: Option<String>,
+}
+
+/// The demo's robot and its safety in one process, in simulated time: the office world with
+/// its people `shift_s` further along their walks, the push-broom scans labelled by the
+/// preprocessing pipeline, their hazards found, remembered and decided on by the safety core,
+/// and the decision's speed limit applied to the drive at once. The same cores as the
+/// processes, without the bus: every run is the same, and the people's timing can be chosen.
+fn drive_the_office(shift_s: f64, duration_s: f64) -> Drive {
+    use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
+    use lidarfleet_safety::corridor::Corridor;
+    use lidarfleet_safety::decision::{Decider, SafetyConfig, Situation};
+    use lidarfleet_safety::hazards::{Detector, HazardParams};
+    use lidarfleet_safety::memory::{nearest_in_path, TerrainMemory};
+    use lidarfleet_sim::simulator::{Event, SimConfig, Simulator};
+
+    let mut world = WorldConfig::office();
+    for person in &mut world.people {
+        person.start_m = shift_s * person.speed_mps;
+    }
+    let config = SimConfig {
+        world: world.clone(),
+        lidar3d: None,
+        camera: None,
+        ..SimConfig::default()
+    };
+    let truth_world = World::from_config(&world).unwrap();
+    let mut sim = Simulator::new(config, &[RobotId::new("r1").unwrap()], 0).unwrap();
+    let mut pushbroom = PushBroom::new(PushBroomConfig::default()).unwrap();
+    let mut detector = Detector::new(HazardParams::default());
+    let mut decider = Decider::new(SafetyConfig::default()).unwrap();
+    let robot = *decider.config();
+    let mut memory = TerrainMemory::default();
+    let (mut velocity, mut odometry_pose) = ((0.0, 0.0), None);
+    let mut drive = Drive::default();
+    let step_ns = 5_000_000;
+    while sim.time_ns() < (duration_s * 1e9) as u64 {
+        let now_s = sim.time_ns() as f64 / 1e9;
+        for event in sim.advance(sim.time_ns() + step_ns) {
+            match event {
+                Event::Odometry(o) => {
+                    velocity = (o.linear_mps, o.angular_radps);
+                    odometry_pose = Some(Pose2 {
+                        x_m: o.x_m,
+                        y_m: o.y_m,
+                        yaw_rad: o.yaw_rad,
+                    });
+                }
+                Event::Scan(scan) => {
+                    let Some(pose) = odometry_pose else { continue };
+                    let corridor = Corridor::new(
+                        robot.corridor_half_width_m(),
+                        robot.corridor_length_m,
+                        velocity.0,
+                        velocity.1,
+                    );
+                    let points = &pushbroom.process(&scan).labelled;
+                    let hazards = detector.detect(points, &corridor, robot.front_m);
+                    memory.remember(&hazards, &pose, now_s);
+                    let recalled = memory.recall(&pose, &corridor, robot.front_m);
+                    let nearest = nearest_in_path([(&hazards[..], 0.0)], &recalled);
+                    let verdict = decider.decide(
+                        &Situation {
+                            nearest_in_path_m: nearest.map(|(_, d)| d),
+                            speed_mps: velocity.0,
+                            input_fault: None,
+                        },
+                        now_s,
+                    );
+                    if drive.changes.last().map(|c| c.1) != Some(verdict.decision) {
+                        drive
+                            .changes
+                            .push((now_s, verdict.decision, verdict.reason));
+                    }
+                    sim.set_speed_limit(0, verdict.speed_limit_mps);
+                }
+                Event::Truth(truth) => {
+                    let pose = truth.pose;
+                    let over = footprint(&pose).into_iter().find_map(|p| {
+                        if !truth_world.has_floor(p[0], p[1]) {
+                            return Some(format!("over the stair going down at {p:?}"));
+                        }
+                        let inside = |b: &lidarfleet_sim::raycast::SolidBox| {
+                            b.contains(&nalgebra::Point3::new(p[0], p[1], 0.05))
+                        };
+                        let index = truth_world.boxes.iter().position(inside)?;
+                        Some(format!("inside box {index} at {p:?}"))
+                    });
+                    if let (None, Some(why)) = (&drive.entered, over) {
+                        drive.entered = Some(format!("at {now_s:.2} s, {pose:?}: {why}"));
+                    }
+                    drive.poses.push(pose);
+                }
+                _ => {}
+            }
+        }
+    }
+    drive
+}
+
+/// Wherever the people are when the robot comes by, it never enters a hazard, it drives up
+/// to the stair and turns back from it, and it stops for the boxes and goes on again. The
+/// real-time demo test above meets the people at one moment, chosen by how fast the processes
+/// start; this one meets them at eight, every run the same.
+#[test]
+fn in_simulated_time_whenever_the_people_pass_the_robot_never_enters_a_hazard() {
+    // Not timed, but two cores busy with it would slow the real-time tests' processes.
+    let _serial = common::serial();
+    for k in 0..8 {
+        let shift_s = 2.5 * f64::from(k);
+        let drive = drive_the_office(shift_s, 75.0);
+        let story = drive
+            .changes
+            .iter()
+            .map(|(t, d, why)| format!("{t:.2} s {d:?}: {why}"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        assert!(
+            drive.entered.is_none(),
+            "people {shift_s} s along: {}\n{story}",
+            drive.entered.as_deref().unwrap_or_default()
+        );
+        let furthest = drive.poses.iter().map(|p| p.x_m).fold(f64::MIN, f64::max);
+        let back = drive
+            .poses
+            .iter()
+            .skip_while(|p| p.x_m < furthest)
+            .map(|p| p.x_m)
+            .fold(f64::MAX, f64::min);
+        println!(
+            "people {shift_s} s along: furthest x {furthest:.2}, back to {back:.2}, {} changes",
+            drive.changes.len()
+        );
+        assert!(
+            furthest > 26.0 && back < furthest - 3.0,
+            "people {shift_s} s along: furthest x {furthest:.2}, back to {back:.2}\n{story}"
+        );
+        let stopped = drive
+            .changes
+            .iter()
+            .any(|c| c.1 == lidarfleet_proto::safety::SafetyDecision::Stop);
+        assert!(stopped, "people {shift_s} s along: never stopped\n{story}");
+    }
 }
