@@ -73,6 +73,23 @@ fn floor_point(i: u16, z: f32) -> lidarfleet_proto::shm::ShmPoint {
     }
 }
 
+/// How far east the robot got on its first drive up to the stair, and how far west it drove
+/// after reaching x = 26 (the route turns back there; a later visit to the stair is not the
+/// first approach's furthest point).
+fn stair_approach(poses: &[Pose2]) -> (f64, f64) {
+    let most_east = |p: &[Pose2]| p.iter().map(|p| p.x_m).fold(f64::MIN, f64::max);
+    let Some(arrived) = poses.iter().position(|p| p.x_m > 26.0) else {
+        return (most_east(poses), f64::NAN);
+    };
+    let after = &poses[arrived..];
+    let left = after
+        .iter()
+        .position(|p| p.x_m < 23.0)
+        .unwrap_or(after.len());
+    let back = after.iter().map(|p| p.x_m).fold(f64::MAX, f64::min);
+    (most_east(&poses[..arrived + left]), back)
+}
+
 /// The robot's footprint (0.6 x 0.45 m) at `pose`, sampled on a grid.
 fn footprint(pose: &Pose2) -> Vec<[f64; 2]> {
     let (s, c) = pose.yaw_rad.sin_cos();
@@ -191,17 +208,12 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     .unwrap_or(0.0);
     drop(demo);
     assert!(poses.len() > 1000, "{} ground-truth poses", poses.len());
-    let furthest = poses.iter().map(|p| p.x_m).fold(f64::MIN, f64::max);
     // The stair's edge is at x = 27.5 and the route's turn beyond it: the robot came within
     // 1.5 m of it (its base; its front is 0.3 m further) and then turned back.
+    let (furthest, back) = stair_approach(&poses);
     assert!(furthest > 26.0, "the robot only got to x = {furthest}");
-    let back = poses
-        .iter()
-        .skip_while(|p| p.x_m < furthest)
-        .map(|p| p.x_m)
-        .fold(f64::MAX, f64::min);
     assert!(
-        back < furthest - 3.0,
+        back < 23.0,
         "it turned back from the stair (x {furthest} -> {back})"
     );
     // Near the box on the way back (x = 14, y = 6.5), or still on its way there.
@@ -715,19 +727,13 @@ fn in_simulated_time_whenever_the_people_pass_the_robot_never_enters_a_hazard() 
             "people {shift_s} s along: {}\n{story}",
             drive.entered.as_deref().unwrap_or_default()
         );
-        let furthest = drive.poses.iter().map(|p| p.x_m).fold(f64::MIN, f64::max);
-        let back = drive
-            .poses
-            .iter()
-            .skip_while(|p| p.x_m < furthest)
-            .map(|p| p.x_m)
-            .fold(f64::MAX, f64::min);
+        let (furthest, back) = stair_approach(&drive.poses);
         println!(
             "people {shift_s} s along: furthest x {furthest:.2}, back to {back:.2}, {} changes",
             drive.changes.len()
         );
         assert!(
-            furthest > 26.0 && back < furthest - 3.0,
+            furthest > 26.0 && back < 23.0,
             "people {shift_s} s along: furthest x {furthest:.2}, back to {back:.2}\n{story}"
         );
         let stopped = drive
@@ -736,4 +742,19 @@ fn in_simulated_time_whenever_the_people_pass_the_robot_never_enters_a_hazard() 
             .any(|c| c.1 == lidarfleet_proto::safety::SafetyDecision::Stop);
         assert!(stopped, "people {shift_s} s along: never stopped\n{story}");
     }
+}
+
+#[test]
+fn the_first_approach_to_the_stair_is_measured_not_a_later_one() {
+    let at = |x_m| Pose2 {
+        x_m,
+        y_m: 6.0,
+        yaw_rad: 0.0,
+    };
+    // Up to the stair, back to the box, and up to the stair again a little further.
+    let poses: Vec<Pose2> = [20.0, 26.5, 26.88, 24.0, 17.5, 22.0, 26.9].map(at).to_vec();
+    assert_eq!(stair_approach(&poses), (26.88, 17.5));
+    let (furthest, back) = stair_approach(&[20.0, 25.0].map(at));
+    assert_eq!(furthest, 25.0);
+    assert!(back.is_nan());
 }
