@@ -90,6 +90,20 @@ fn stair_approach(poses: &[Pose2]) -> (f64, f64) {
     (most_east(&poses[..arrived + left]), back)
 }
 
+/// Where the robot's footprint at `pose` is over a hazard of `world`, in words.
+fn hazard_under(world: &World, pose: &Pose2) -> Option<String> {
+    footprint(pose).into_iter().find_map(|p| {
+        if !world.has_floor(p[0], p[1]) {
+            return Some(format!("over the stair going down at {p:?}"));
+        }
+        let inside = |b: &lidarfleet_sim::raycast::SolidBox| {
+            b.contains(&nalgebra::Point3::new(p[0], p[1], 0.05))
+        };
+        let index = world.boxes.iter().position(inside)?;
+        Some(format!("inside box {index} at {p:?}"))
+    })
+}
+
 /// The robot's footprint (0.6 x 0.45 m) at `pose`, sampled on a grid.
 fn footprint(pose: &Pose2) -> Vec<[f64; 2]> {
     let (s, c) = pose.yaw_rad.sin_cos();
@@ -170,19 +184,8 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
             continue;
         };
         let pose = received.message.pose;
-        for p in footprint(&pose) {
-            assert!(
-                world.has_floor(p[0], p[1]),
-                "the robot at {pose:?} is over the stair going down at {p:?}"
-            );
-            let inside = world
-                .boxes
-                .iter()
-                .position(|b| b.contains(&nalgebra::Point3::new(p[0], p[1], 0.05)));
-            assert!(
-                inside.is_none(),
-                "the robot at {pose:?} is inside box {inside:?}"
-            );
+        if let Some(why) = hazard_under(&world, &pose) {
+            panic!("the robot at {pose:?} is {why}");
         }
         if poses.len() % 250 == 0 {
             println!(
@@ -683,16 +686,7 @@ fn drive_the_office(shift_s: f64, duration_s: f64) -> Drive {
                 }
                 Event::Truth(truth) => {
                     let pose = truth.pose;
-                    let over = footprint(&pose).into_iter().find_map(|p| {
-                        if !truth_world.has_floor(p[0], p[1]) {
-                            return Some(format!("over the stair going down at {p:?}"));
-                        }
-                        let inside = |b: &lidarfleet_sim::raycast::SolidBox| {
-                            b.contains(&nalgebra::Point3::new(p[0], p[1], 0.05))
-                        };
-                        let index = truth_world.boxes.iter().position(inside)?;
-                        Some(format!("inside box {index} at {p:?}"))
-                    });
+                    let over = hazard_under(&truth_world, &pose);
                     if let (None, Some(why)) = (&drive.entered, over) {
                         drive.entered = Some(format!("at {now_s:.2} s, {pose:?}: {why}"));
                     }
@@ -706,7 +700,8 @@ fn drive_the_office(shift_s: f64, duration_s: f64) -> Drive {
 }
 
 /// Wherever the people are when the robot comes by, it never enters a hazard, it drives up
-/// to the stair and turns back from it, and it stops for the boxes and goes on again. The
+/// to the stair and turns back from it, and it is stopped on its way (it drives up to the
+/// hazards rather than keeping clear of them). The
 /// real-time demo test above meets the people at one moment, chosen by how fast the processes
 /// start; this one meets them at eight, every run the same.
 #[test]
