@@ -209,11 +209,8 @@ impl Simulator {
             .iter()
             .enumerate()
             .map(|(local, id)| {
-                let index = local + config.first_robot_index;
-                let route = world.routes[index % world.routes.len()].clone();
-                // Spread robots sharing a route over its waypoints.
-                let start = index / world.routes.len() * 2;
-                let motion = RouteFollower::new(route, start, config.drive);
+                let (route, start) = world.route_start(local + config.first_robot_index);
+                let motion = RouteFollower::new(route.to_vec(), start, config.drive);
                 // The scan first: events of a step are sent in this order, and the scan is
                 // the one a stop decision waits for.
                 let mut schedules = Vec::new();

@@ -161,6 +161,20 @@ pub struct Scene<'w> {
 }
 
 impl World {
+    /// The route robot `fleet_index` drives, and the waypoint it starts from: robots take the
+    /// routes in turn, and those sharing a route start two waypoints apart.
+    pub fn route_start(&self, fleet_index: usize) -> (&[[f64; 2]], usize) {
+        let n = self.routes.len();
+        (&self.routes[fleet_index % n], fleet_index / n * 2)
+    }
+
+    /// Where robot `fleet_index` starts: on its first waypoint, facing the next (for a
+    /// localiser told where the robot begins, as a robot leaving its dock is).
+    pub fn start_pose(&self, fleet_index: usize) -> lidarfleet_proto::localisation::Pose2 {
+        let (route, start) = self.route_start(fleet_index);
+        crate::motion::RouteFollower::new(route.to_vec(), start, Default::default()).pose
+    }
+
     /// Places people at time `t_s` and the given robot bodies (index, body).
     pub fn scene(&self, t_s: f64, robots: Vec<(usize, SolidBox)>) -> Scene<'_> {
         Scene {
