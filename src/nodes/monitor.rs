@@ -1,15 +1,23 @@
 //! `lidarfleet monitor`: watches every stream under `fleet/**` and every process's liveliness
-//! token, and prints once a second each stream's rate, latency percentiles and losses.
+//! token, and prints once a second each stream's rate, latency percentiles and losses, and,
+//! for each robot whose localiser publishes, its status and (where a simulator publishes the
+//! ground truth) how far its poses are from the truth.
 
 use std::collections::BTreeSet;
+use std::sync::atomic::AtomicU64;
 use std::time::{Duration, Instant};
 
 use clap::Args;
 use lidarfleet_bus::clock::age_s;
 use lidarfleet_bus::metrics::{ReasonLabel, StreamLabel};
 use lidarfleet_bus::typed::RawSubscriber;
+use lidarfleet_monitor::localisation::{format_localisation, LocalisationCheck};
 use lidarfleet_monitor::{format_table, Monitor, MonitorConfig};
-use lidarfleet_proto::{keys, peek_header};
+use lidarfleet_proto::localisation::PoseEstimate;
+use lidarfleet_proto::sim::GroundTruthPose;
+use lidarfleet_proto::{decode, keys, peek_header, DecodeError, MessageKind};
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
 use zenoh::sample::SampleKind;
 
 use crate::node::{NodeArgs, NodeContext};
@@ -49,6 +57,13 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
         window_s: args.window_s,
         stale_after_s: args.window_s,
     });
+    let mut localisation = LocalisationCheck::new(args.window_s);
+    let localisation_rmse: Family<RobotLabel, Gauge<f64, AtomicU64>> = Family::default();
+    ctx.metrics.register(
+        "lidarfleet_monitor_localisation_rmse_m",
+        "Root mean square distance of a robot's tracked poses from the simulator's ground truth, over the last window",
+        localisation_rmse.clone(),
+    );
     let mut alive = BTreeSet::new();
     let started = Instant::now();
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(args.interval_s));
@@ -59,8 +74,13 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                 let raw = raw?;
                 let now_s = started.elapsed().as_secs_f64();
                 let label = StreamLabel { stream: raw.key.clone() };
-                match peek_header(&raw.sample.payload().to_bytes()) {
-                    Ok((_, header)) => {
+                let bytes = raw.sample.payload().to_bytes();
+                let read = peek_header(&bytes).and_then(|(kind, header)| {
+                    compare_with_truth(&mut localisation, kind, &bytes, now_s)?;
+                    Ok(header)
+                });
+                match read {
+                    Ok(header) => {
                         let latency = age_s(header.stamp_ns);
                         monitor.record(&raw.key, now_s, latency, header.seq);
                         ctx.metrics.messages_in.get_or_create(&label).inc();
@@ -82,7 +102,14 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                 };
             }
             _ = ticker.tick() => {
-                let reports = monitor.report(started.elapsed().as_secs_f64());
+                let now_s = started.elapsed().as_secs_f64();
+                let reports = monitor.report(now_s);
+                let localisers = localisation.report(now_s);
+                for l in &localisers {
+                    if let Some(rmse) = l.rmse_m {
+                        localisation_rmse.get_or_create(&RobotLabel { robot: l.robot.clone() }).set(rmse);
+                    }
+                }
                 if args.json {
                     for r in &reports {
                         println!(
@@ -93,9 +120,24 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                             })
                         );
                     }
+                    for l in &localisers {
+                        println!(
+                            "{}",
+                            serde_json::json!({
+                                "localiser": l.robot, "status": format!("{:?}", l.status).to_lowercase(), "estimates": l.estimates,
+                                "compared": l.compared, "error_m": l.error_m, "rmse_m": l.rmse_m, "worst_m": l.worst_m,
+                                "heading_rmse_deg": l.heading_rmse_deg,
+                            })
+                        );
+                    }
                     println!("{}", serde_json::json!({ "alive": alive.iter().collect::<Vec<_>>() }));
                 } else {
-                    println!("{}alive: {}", format_table(&reports), alive.iter().map(String::as_str).collect::<Vec<_>>().join(", "));
+                    println!(
+                        "{}{}alive: {}",
+                        format_table(&reports),
+                        format_localisation(&localisers),
+                        alive.iter().map(String::as_str).collect::<Vec<_>>().join(", ")
+                    );
                 }
                 if args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
                     return Ok(());
@@ -103,4 +145,42 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
             }
         }
     }
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, prometheus_client::encoding::EncodeLabelSet)]
+struct RobotLabel {
+    robot: String,
+}
+
+/// Ground truth and pose estimates go to the localisation check (decoded whole: a payload
+/// whose header reads but whose body does not is an undecodable one like any other).
+fn compare_with_truth(
+    check: &mut LocalisationCheck,
+    kind: MessageKind,
+    bytes: &[u8],
+    now_s: f64,
+) -> Result<(), DecodeError> {
+    match kind {
+        MessageKind::GroundTruthPose => {
+            let truth: GroundTruthPose = decode(bytes)?;
+            check.record_truth(
+                &truth.header.robot,
+                now_s,
+                truth.header.stamp_ns,
+                truth.pose,
+            );
+        }
+        MessageKind::PoseEstimate => {
+            let estimate: PoseEstimate = decode(bytes)?;
+            check.record_estimate(
+                &estimate.header.robot,
+                now_s,
+                estimate.header.stamp_ns,
+                estimate.status,
+                estimate.pose,
+            );
+        }
+        _ => {}
+    }
+    Ok(())
 }

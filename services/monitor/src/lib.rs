@@ -3,6 +3,10 @@
 //! [`Monitor::record`] takes one arrival (stream key, arrival time, latency, sequence number);
 //! [`Monitor::report`] summarises the last `window_s` of every stream as [`StreamReport`]s.
 //! Times are plain seconds from any fixed origin, so the core is tested without a clock.
+//! [`localisation::LocalisationCheck`] compares each robot's pose estimates with a simulator's
+//! ground truth.
+
+pub mod localisation;
 
 use std::collections::{BTreeMap, VecDeque};
 
