@@ -1,6 +1,8 @@
 //! `lidarfleet demo`: a simulated fleet on this machine: per robot a simulator, an ingest
-//! process (IMU vibration), a preprocess process (push-broom and 3D pipelines) and a safety
-//! process whose speed limit the simulated robot obeys, plus a monitor.
+//! process (IMU vibration), a preprocess process (push-broom and 3D pipelines), a safety
+//! process whose speed limit the simulated robot obeys and a localiser tracking the robot in
+//! the world's map from where it starts, plus a monitor (which also says how far each
+//! localiser is from the simulator's ground truth).
 //!
 //! The monitor listens on a loopback port; every simulator connects to it (Zenoh peers; no
 //! router, no multicast). Ctrl-C reaches every child (same process group) and each shuts down
@@ -39,6 +41,31 @@ pub struct DemoArgs {
 }
 
 pub(crate) struct Children(pub(crate) Vec<(String, Child)>);
+
+/// A directory of its own holding the world's map while the demo runs, removed after.
+struct MapDir {
+    dir: std::path::PathBuf,
+    map: std::path::PathBuf,
+}
+
+impl MapDir {
+    fn new(world: &lidarfleet_sim::world::World) -> anyhow::Result<Self> {
+        let dir = std::env::temp_dir().join(format!("lidarfleet-demo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let map = dir.join("office.yaml");
+        world
+            .map
+            .save(&map)
+            .with_context(|| format!("writing {}", map.display()))?;
+        Ok(Self { dir, map })
+    }
+}
+
+impl Drop for MapDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
 
 /// What a child used while the demo ran.
 #[derive(Debug, Default, Clone)]
@@ -175,6 +202,11 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.zenoh_port
     };
     let rendezvous = format!("tcp/127.0.0.1:{port}");
+    // The simulated world's walls as a ROS map, for the localisers.
+    let world =
+        lidarfleet_sim::world::World::from_config(&lidarfleet_sim::SimConfig::default().world)
+            .context("building the simulated world")?;
+    let maps = MapDir::new(&world)?;
     let mut children = Children(Vec::new());
     let mut monitor = vec![
         "monitor".to_string(),
@@ -249,10 +281,35 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             ),
         ];
         children.spawn(format!("safety {robot}"), &safety)?;
+        let start = world.start_pose(usize::from(index));
+        let localise = vec![
+            "localise".to_string(),
+            "--robot".into(),
+            robot.clone(),
+            "--map".into(),
+            maps.map.display().to_string(),
+            // The simulator's walls are solid cells, hit at their faces.
+            "--walls".into(),
+            "at-faces".into(),
+            format!(
+                "--initial-pose={},{},{}",
+                start.x_m,
+                start.y_m,
+                start.yaw_rad.to_degrees()
+            ),
+            "--connect".into(),
+            rendezvous.clone(),
+            "--metrics-addr".into(),
+            format!(
+                "127.0.0.1:{}",
+                args.metrics_base_port + 1 + 4 * args.robots + index
+            ),
+        ];
+        children.spawn(format!("localise {robot}"), &localise)?;
     }
     eprintln!(
-        "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + 1 + i, ingest {b} + 1 + {n} + i, preprocess {b} + 1 + {two_n} + i, safety {b} + 1 + {three_n} + i; Ctrl-C stops",
-        n = args.robots, b = args.metrics_base_port, two_n = 2 * args.robots, three_n = 3 * args.robots
+        "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + 1 + i, ingest {b} + 1 + {n} + i, preprocess {b} + 1 + {two_n} + i, safety {b} + 1 + {three_n} + i, localise {b} + 1 + {four_n} + i; Ctrl-C stops",
+        n = args.robots, b = args.metrics_base_port, two_n = 2 * args.robots, three_n = 3 * args.robots, four_n = 4 * args.robots
     );
     let duration = args
         .duration_s

@@ -1,5 +1,5 @@
 //! `lidarfleet demo` runs a simulated robot and a monitor as separate processes, and the
-//! monitor sees every simulator stream at a nonzero rate.
+//! monitor sees every simulator stream at a nonzero rate and the robot localised.
 
 #![allow(clippy::unwrap_used)]
 
@@ -36,11 +36,14 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     let mut last: HashMap<String, f64> = HashMap::new();
     let mut alive = Vec::new();
     let mut usage = HashMap::new();
+    let mut localiser = serde_json::Value::Null;
     for line in output.lines() {
         let value: serde_json::Value =
             serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
         if let Some(process) = value["process"].as_str() {
             usage.insert(process.to_string(), value["resident_mib"].as_f64().unwrap());
+        } else if value["localiser"] == "r1" {
+            localiser = value;
         } else if let Some(stream) = value["stream"].as_str() {
             last.insert(stream.to_string(), value["rate_hz"].as_f64().unwrap());
         } else if let Some(list) = value["alive"].as_array() {
@@ -61,6 +64,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         ("fleet/r1/lidar/front/labelled", 40.0),
         ("fleet/r1/lidar/front/projected", 40.0),
         ("fleet/r1/lidar/top/labelled", 10.0),
+        ("fleet/r1/pose", 40.0),
     ] {
         let rate = last
             .get(stream)
@@ -80,8 +84,22 @@ fn the_demo_monitor_reports_every_simulator_stream() {
         alive.iter().any(|k| k == "fleet/base/health/monitor"),
         "{alive:?}"
     );
+    // The localiser tracks the robot from its start, and the monitor, comparing its poses with
+    // the simulator's truth at their stamps, finds them within the 5 cm (root mean
+    // square over the last two seconds).
+    assert_eq!(localiser["status"], "tracking", "{localiser}");
+    assert!(localiser["compared"].as_u64().unwrap() > 10, "{localiser}");
+    let rmse = localiser["rmse_m"].as_f64().unwrap();
+    assert!(rmse < 0.05, "{localiser}");
     // The closing usage report names every child with a plausible resident size.
-    for process in ["monitor", "sim r1", "ingest r1", "preprocess r1"] {
+    for process in [
+        "monitor",
+        "sim r1",
+        "ingest r1",
+        "preprocess r1",
+        "safety r1",
+        "localise r1",
+    ] {
         let resident = usage
             .get(process)
             .copied()

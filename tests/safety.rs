@@ -11,7 +11,8 @@ use std::time::{Duration, Instant};
 
 use common::{free_port, free_port_range, lidarfleet, metric, scrape, Process};
 use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
-use lidarfleet_proto::localisation::Pose2;
+use lidarfleet_monitor::localisation::LocalisationCheck;
+use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 use lidarfleet_proto::{topics, RobotId};
 use lidarfleet_sim::world::{World, WorldConfig};
 
@@ -176,14 +177,26 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
             }
         }
     });
+    let mut estimates = Subscriber::declare(&session, &topics::pose(&robot), &metrics)
+        .await
+        .unwrap();
+    // The demo's localiser, against the truth, over the whole drive (its stops and detours).
+    let mut localisation = LocalisationCheck::new(100.0);
     let world = World::from_config(&WorldConfig::office()).unwrap();
     let (mut poses, started) = (Vec::new(), Instant::now());
     while started.elapsed() < Duration::from_secs(70) && demo.is_running() {
-        let Ok(Ok(received)) = tokio::time::timeout(Duration::from_secs(5), truth.recv()).await
-        else {
-            continue;
+        let now_s = started.elapsed().as_secs_f64();
+        let received = tokio::select! {
+            received = truth.recv() => received.unwrap().message,
+            estimate = estimates.recv() => {
+                let e = estimate.unwrap().message;
+                localisation.record_estimate("r1", now_s, e.header.stamp_ns, e.status, e.pose);
+                continue;
+            }
+            _ = tokio::time::sleep(Duration::from_secs(5)) => continue,
         };
-        let pose = received.message.pose;
+        localisation.record_truth("r1", now_s, received.header.stamp_ns, received.pose);
+        let pose = received.pose;
         if let Some(why) = hazard_under(&world, &pose) {
             panic!("the robot at {pose:?} is {why}");
         }
@@ -222,6 +235,15 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     // Near the box on the way back (x = 14, y = 6.5), or still on its way there.
     assert!(stops > 0.0 && gos > 0.0, "stops {stops}, gos {gos}");
     println!("furthest x {furthest:.2}, then back to {back:.2}; {stops} stop and {gos} go states");
+    let tracked = localisation
+        .report(started.elapsed().as_secs_f64())
+        .pop()
+        .expect("the localiser published");
+    println!("localisation: {tracked:?}");
+    assert_eq!(tracked.status, LocaliserStatus::Tracking, "{tracked:?}");
+    assert!(tracked.compared > 1500, "{tracked:?}");
+    let (rmse, worst) = (tracked.rmse_m.unwrap(), tracked.worst_m.unwrap());
+    assert!(rmse < 0.05 && worst < 0.3, "{tracked:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
