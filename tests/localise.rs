@@ -185,9 +185,11 @@ async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
         "{} poses, RMSE {rmse:.3} m, worst {worst:.3} m",
         errors.len()
     );
-    // Measured: RMSE 0.12 m, worst 0.32 m, mostly along the corridor where its walls say nothing
-    // about the position along it (the goal is 5 cm; not met yet).
-    assert!(rmse < 0.2 && worst < 0.5, "RMSE {rmse} m, worst {worst} m");
+    // Measured (nineteenth session, debug build, four runs): RMSE 3.2 cm, worst 16 cm, the worst
+    // along the corridor, whose walls say nothing of the position along it until a doorway.
+    // Each pose is compared with the truth nearest in time (50 Hz: up to 1 cm of it at 1 m/s).
+    // The goal is an RMSE of at most 5 cm.
+    assert!(rmse < 0.05 && worst < 0.3, "RMSE {rmse} m, worst {worst} m");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
