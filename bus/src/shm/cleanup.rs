@@ -107,6 +107,10 @@ pub fn cleanup_dead_nodes() -> Cleaned {
             Ok(Err(NodeCleanupFailure::AnotherInstanceIsCleaningUpTheNode)) => {
                 tracing::debug!(node = id, "another process is removing this dead node")
             }
+            // Another process finished first (processes starting together, as the demo's do).
+            Ok(Err(NodeCleanupFailure::ResourcesAlreadyCleanedUp)) => {
+                tracing::debug!(node = id, "another process removed this dead node")
+            }
             Ok(Err(e)) => {
                 tracing::warn!(
                     node = id,
