@@ -9,7 +9,8 @@
 //! silent sensor shows up as a stale input and a stop.
 //!
 //! Outputs: `safety/state` (every cycle), `safety/hazards` (per processed cloud),
-//! `safety/alert` (when its words change, and once a second). Metrics: decision latency from a
+//! `safety/alert` (when its words change, at most four times a second unless more severe, and
+//! once a second in any case: [`AlertPacing`]). Metrics: decision latency from a
 //! cloud's acquisition to the published state (`lidarfleet_safety_decision_seconds{input}`),
 //! decisions by kind, and rejected clouds (`lidarfleet_drops_total{reason}`: `non_finite`,
 //! `empty_cloud`).
@@ -29,7 +30,7 @@ use lidarfleet_proto::safety::{
 };
 use lidarfleet_proto::sensors::Point;
 use lidarfleet_proto::{keys, topics, Header, RobotId};
-use lidarfleet_safety::alerts::alert;
+use lidarfleet_safety::alerts::{alert, AlertPacing};
 use lidarfleet_safety::corridor::Corridor;
 use lidarfleet_safety::decision::{Decider, SafetyConfig, Situation};
 use lidarfleet_safety::hazards::{Detector, HazardParams};
@@ -262,7 +263,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let (mut seq, mut hazard_seq, mut alert_seq) = (0u64, 0u64, 0u64);
     let mut last_decision = None;
-    let (mut last_alert, mut last_alert_at) = (String::new(), None::<Instant>);
+    let mut pacing = AlertPacing::default();
     let odometry_name = "odom".to_string();
     tracing::info!(%robot, stop_mm = config.stop_distance_m() * 1e3, "safety running");
     loop {
@@ -419,8 +420,7 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                 lidarfleet_safety::stairs::describe(g, config.front_m)
             );
         }
-        let due = last_alert_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1));
-        if text != last_alert || due {
+        if pacing.offer(started.elapsed().as_secs_f64(), severity, &text) {
             alert_seq += 1;
             alert_out
                 .put(&Alert {
@@ -429,7 +429,6 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                     text: text.clone(),
                 })
                 .await?;
-            (last_alert, last_alert_at) = (text, Some(Instant::now()));
         }
     }
 }

@@ -1,5 +1,6 @@
 //! Plain-word alerts (DESIGN.md section 3): "2 objects in path. Object 1: 30 cm high, 120 cm
-//! ahead, 20 cm left of centre. ..." or "Path is clear."
+//! ahead, 20 cm left of centre. ..." or "Path is clear."; and [`AlertPacing`], how often they
+//! are worth saying.
 
 use lidarfleet_proto::safety::{Hazard, HazardKind, Severity};
 
@@ -50,10 +51,107 @@ pub fn alert(hazards: &[Hazard], stop_distance_m: f64) -> (Severity, String) {
     (severity, text)
 }
 
+fn rank(severity: Severity) -> u8 {
+    match severity {
+        Severity::Info => 0,
+        Severity::Warning => 1,
+        Severity::Critical => 2,
+    }
+}
+
+/// When an alert is said again. Its words are for people (read, or spoken), and an approach
+/// changes them every scan (a centimetre nearer): said whenever they changed, the demo's alerts
+/// came at 20 Hz, faster than anyone reads. So new words wait until `min_interval_s` after the
+/// last alert, unless they are more severe (a hazard now within the stopping distance is said at
+/// once); and the current words are repeated every `repeat_s` whether or not they changed, so
+/// that a listener joining late, or one that lost a message, hears the state.
+#[derive(Debug, Clone)]
+pub struct AlertPacing {
+    min_interval_s: f64,
+    repeat_s: f64,
+    /// When the last alert was said, its severity and its words.
+    last: Option<(f64, Severity, String)>,
+}
+
+impl AlertPacing {
+    pub fn new(min_interval_s: f64, repeat_s: f64) -> Self {
+        Self {
+            min_interval_s,
+            repeat_s,
+            last: None,
+        }
+    }
+
+    /// Whether `text` of `severity` is to be said at `now_s` (seconds from any origin); if so it
+    /// becomes the last alert.
+    pub fn offer(&mut self, now_s: f64, severity: Severity, text: &str) -> bool {
+        let say = match &self.last {
+            None => true,
+            Some((at, last_severity, last_text)) => {
+                let since = now_s - at;
+                rank(severity) > rank(*last_severity)
+                    || (text != last_text && since >= self.min_interval_s)
+                    || since >= self.repeat_s
+            }
+        };
+        if say {
+            self.last = Some((now_s, severity, text.to_string()));
+        }
+        say
+    }
+}
+
+impl Default for AlertPacing {
+    /// At most four new alerts a second, and the state repeated once a second.
+    fn default() -> Self {
+        Self::new(0.25, 1.0)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use lidarfleet_proto::safety::OrientedBox;
+
+    #[test]
+    fn an_approach_is_said_four_times_a_second_and_danger_at_once() {
+        let mut pacing = AlertPacing::default();
+        // 50 decisions a second for 2 s, the obstacle 2 cm nearer at each.
+        let mut said = Vec::new();
+        for k in 0..100 {
+            let t = f64::from(k) / 50.0;
+            let ahead = 200 - 2 * k;
+            let severity = if k >= 65 {
+                Severity::Critical
+            } else {
+                Severity::Warning
+            };
+            let text = format!("1 object in path. Object 1: 30 cm high, {ahead} cm ahead.");
+            if pacing.offer(t, severity, &text) {
+                said.push((t, severity));
+            }
+        }
+        let times: Vec<f64> = said
+            .iter()
+            .map(|(t, _)| (t * 100.0).round() / 100.0)
+            .collect();
+        // Every 0.25 s, and the first critical alert at its moment (1.3 s), not at 1.5 s.
+        assert_eq!(
+            times,
+            [0.0, 0.26, 0.52, 0.78, 1.04, 1.3, 1.56, 1.82],
+            "{said:?}"
+        );
+        assert_eq!(said[5].1, Severity::Critical);
+    }
+
+    #[test]
+    fn unchanged_words_are_repeated_once_a_second() {
+        let mut pacing = AlertPacing::default();
+        let said: Vec<u32> = (0..150)
+            .filter(|&k| pacing.offer(f64::from(k) / 50.0, Severity::Info, "Path is clear."))
+            .collect();
+        assert_eq!(said, [0, 50, 100]);
+    }
 
     fn hazard(kind: HazardKind, y: f64, height: f64, distance: f64, in_path: bool) -> Hazard {
         Hazard {
