@@ -221,91 +221,49 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     children.spawn("monitor".into(), &monitor)?;
     for index in 0..args.robots {
         let robot = format!("r{}", index + 1);
-        let mut sim = vec![
-            "sim".to_string(),
-            "--robot".into(),
-            robot.clone(),
-            "--fleet-index".into(),
-            index.to_string(),
-            "--connect".into(),
-            rendezvous.clone(),
-            "--metrics-addr".into(),
-            format!("127.0.0.1:{}", args.metrics_base_port + 1 + index),
-        ];
+        // Robot i's k-th process (sim, ingest, preprocess, safety, localise) serves its metrics
+        // on base + 1 + k * robots + i.
+        let process = |k: u16, name: &str, extra: &[&str]| -> Vec<String> {
+            let port = args.metrics_base_port + 1 + k * args.robots + index;
+            [name, "--robot", &robot, "--connect", &rendezvous]
+                .into_iter()
+                .chain(["--metrics-addr", &format!("127.0.0.1:{port}")])
+                .chain(extra.iter().copied())
+                .map(String::from)
+                .collect()
+        };
+        let fleet_index = index.to_string();
+        let mut sim = vec!["--fleet-index", &fleet_index, "--obey-safety"];
         if args.no_lidar3d {
-            sim.push("--no-lidar3d".into());
+            sim.push("--no-lidar3d");
         }
-        sim.push("--obey-safety".into());
-        children.spawn(format!("sim {robot}"), &sim)?;
-        let ingest = vec![
-            "ingest".to_string(),
-            "--robot".into(),
-            robot.clone(),
-            "--vibration-window-s".into(),
-            "2".into(),
-            "--connect".into(),
-            rendezvous.clone(),
-            "--metrics-addr".into(),
-            format!(
-                "127.0.0.1:{}",
-                args.metrics_base_port + 1 + args.robots + index
-            ),
-        ];
-        children.spawn(format!("ingest {robot}"), &ingest)?;
-        let mut preprocess = vec![
-            "preprocess".to_string(),
-            "--robot".into(),
-            robot.clone(),
-            "--connect".into(),
-            rendezvous.clone(),
-            "--metrics-addr".into(),
-            format!(
-                "127.0.0.1:{}",
-                args.metrics_base_port + 1 + 2 * args.robots + index
-            ),
-        ];
-        if !args.no_lidar3d {
-            preprocess.extend(["--cloud-sensor".to_string(), "top".to_string()]);
-        }
-        children.spawn(format!("preprocess {robot}"), &preprocess)?;
-        let safety = vec![
-            "safety".to_string(),
-            "--robot".into(),
-            robot.clone(),
-            "--connect".into(),
-            rendezvous.clone(),
-            "--metrics-addr".into(),
-            format!(
-                "127.0.0.1:{}",
-                args.metrics_base_port + 1 + 3 * args.robots + index
-            ),
-        ];
-        children.spawn(format!("safety {robot}"), &safety)?;
+        children.spawn(format!("sim {robot}"), &process(0, "sim", &sim))?;
+        let ingest = ["--vibration-window-s", "2"];
+        children.spawn(format!("ingest {robot}"), &process(1, "ingest", &ingest))?;
+        let preprocess: &[&str] = if args.no_lidar3d {
+            &[]
+        } else {
+            &["--cloud-sensor", "top"]
+        };
+        children.spawn(
+            format!("preprocess {robot}"),
+            &process(2, "preprocess", preprocess),
+        )?;
+        children.spawn(format!("safety {robot}"), &process(3, "safety", &[]))?;
         let start = world.start_pose(usize::from(index));
-        let localise = vec![
-            "localise".to_string(),
-            "--robot".into(),
-            robot.clone(),
-            "--map".into(),
-            maps.map.display().to_string(),
-            // The simulator's walls are solid cells, hit at their faces.
-            "--walls".into(),
-            "at-faces".into(),
-            format!(
-                "--initial-pose={},{},{}",
-                start.x_m,
-                start.y_m,
-                start.yaw_rad.to_degrees()
-            ),
-            "--connect".into(),
-            rendezvous.clone(),
-            "--metrics-addr".into(),
-            format!(
-                "127.0.0.1:{}",
-                args.metrics_base_port + 1 + 4 * args.robots + index
-            ),
-        ];
-        children.spawn(format!("localise {robot}"), &localise)?;
+        let initial_pose = format!(
+            "--initial-pose={},{},{}",
+            start.x_m,
+            start.y_m,
+            start.yaw_rad.to_degrees()
+        );
+        let map = maps.map.display().to_string();
+        // The simulator's walls are solid cells, hit at their faces.
+        let localise = ["--map", &map, "--walls", "at-faces", &initial_pose];
+        children.spawn(
+            format!("localise {robot}"),
+            &process(4, "localise", &localise),
+        )?;
     }
     eprintln!(
         "lidarfleet demo: {n} robot(s); metrics on http://127.0.0.1:PORT/metrics: monitor {b}, robot i's simulator {b} + 1 + i, ingest {b} + 1 + {n} + i, preprocess {b} + 1 + {two_n} + i, safety {b} + 1 + {three_n} + i, localise {b} + 1 + {four_n} + i; Ctrl-C stops",
