@@ -32,6 +32,16 @@ fn the_demo_monitor_reports_every_simulator_stream() {
             .filter(|body| body.contains("lidarfleet_messages_out_total{stream=\"fleet/r1/imu\"}"))
     });
     assert!(sim_metrics.contains("lidarfleet_process_info{process=\"sim\",robot=\"r1\"} 1"));
+    // The monitor exports each localiser's error against the truth for Prometheus.
+    wait_for(
+        "the monitor's localisation figure",
+        Duration::from_secs(30),
+        || {
+            scrape(base).filter(|body| {
+                body.contains("lidarfleet_monitor_localisation_rmse_m{robot=\"r1\"}")
+            })
+        },
+    );
     let output = demo.0.wait_with_output_ref();
     let mut last: HashMap<String, f64> = HashMap::new();
     let mut alive = Vec::new();

@@ -106,8 +106,11 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                 let reports = monitor.report(now_s);
                 let localisers = localisation.report(now_s);
                 for l in &localisers {
-                    if let Some(rmse) = l.rmse_m {
-                        localisation_rmse.get_or_create(&RobotLabel { robot: l.robot.clone() }).set(rmse);
+                    let label = RobotLabel { robot: l.robot.clone() };
+                    // No figure while nothing was compared (relocalising, no truth): none kept.
+                    match l.rmse_m {
+                        Some(rmse) => { localisation_rmse.get_or_create(&label).set(rmse); }
+                        None => { localisation_rmse.remove(&label); }
                     }
                 }
                 if args.json {
@@ -124,7 +127,7 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                         println!(
                             "{}",
                             serde_json::json!({
-                                "localiser": l.robot, "status": format!("{:?}", l.status).to_lowercase(), "estimates": l.estimates,
+                                "localiser": l.robot, "status": l.status_word(), "estimates": l.estimates,
                                 "compared": l.compared, "error_m": l.error_m, "rmse_m": l.rmse_m, "worst_m": l.worst_m,
                                 "heading_rmse_deg": l.heading_rmse_deg,
                             })

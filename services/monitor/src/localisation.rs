@@ -171,6 +171,13 @@ impl Robot {
     }
 }
 
+impl LocalisationReport {
+    /// The status as one lowercase word ("tracking").
+    pub fn status_word(&self) -> String {
+        format!("{:?}", self.status).to_lowercase()
+    }
+}
+
 /// The reports as an aligned text table (empty when there are none).
 pub fn format_localisation(reports: &[LocalisationReport]) -> String {
     if reports.is_empty() {
@@ -185,7 +192,7 @@ pub fn format_localisation(reports: &[LocalisationReport]) -> String {
         text.push_str(&format!(
             "{:<10}  {:<12}  {:>9}  {:>8}  {:>8}  {:>8}  {:>11}\n",
             r.robot,
-            format!("{:?}", r.status).to_lowercase(),
+            r.status_word(),
             r.estimates,
             cm(r.error_m),
             cm(r.rmse_m),
