@@ -64,6 +64,9 @@ pub struct EvalSimArgs {
     /// by odometry, as the `localise` service does (1: each scan alone).
     #[arg(long, default_value_t = 1)]
     pub relocalise_window: usize,
+    /// Track without wheel odometry (each scan predicted by the tracker's motion model).
+    #[arg(long)]
+    pub no_odometry: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -708,7 +711,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
                         .collect();
                     let step = match (odom_at_scan, odom_now) {
-                        (Some(before), Some(now)) => Some(before.between(&now)),
+                        (Some(before), Some(now)) if !args.no_odometry => {
+                            Some(before.between(&now))
+                        }
                         _ => None,
                     };
                     odom_at_scan = odom_now;

@@ -2,7 +2,10 @@
 //!
 //! Each projected scan (`lidar/<sensor>/projected`: the push-broom's obstacles on the floor
 //! plane, or a level LiDAR's returns) is matched to the map by point-to-line ICP on its distance
-//! field (`lidarfleet_localise`), from the pose predicted by wheel odometry since the last scan.
+//! field (`lidarfleet_localise`), from the pose predicted by wheel odometry since the last scan
+//! (without odometry, from the last pose, with a wide prior: enough where the scans fix the
+//! position, as in the Willow Garage map, not along a corridor, where the pose stays behind; the
+//! localiser warns after a second of it).
 //! A match is accepted when at least `--min-score` of the scan's points lie on the map's walls
 //! and it moves the pose no further from the prediction than `--max-jump-m` and
 //! `--max-turn-deg`; otherwise the prediction stands (the pose never jumps to one the score
@@ -211,6 +214,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     // The last search's best pose and confidence, republished until the robot has moved.
     let mut last_search = (Pose2::IDENTITY, 0.0);
     let mut odom_at_last_scan: Option<Pose2> = None;
+    let mut unpredicted_in_a_row = 0u32;
     let mut seq = 0u64;
     loop {
         if odometry_task.is_finished() {
@@ -220,6 +224,17 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         let odom_now = odometry_at(&history, scan.header.stamp_ns).await?;
         if odom_now.is_none() {
             without_odometry.inc();
+            unpredicted_in_a_row += 1;
+            if unpredicted_in_a_row == UNPREDICTED_WARNING {
+                tracing::warn!(
+                    "{UNPREDICTED_WARNING} scans in a row without odometry: each is matched from \
+                     the last pose, and where the scans cannot tell the robot's position (along \
+                     a corridor) the pose stays behind (`eval localise-sim --no-odometry`: the \
+                     office corridor is lost within 3 s)"
+                );
+            }
+        } else {
+            unpredicted_in_a_row = 0;
         }
         let points: Vec<[f64; 2]> = scan
             .points
@@ -371,6 +386,9 @@ async fn follow_odometry(
         }
     }
 }
+
+/// Scans without odometry in a row (a second at 40 Hz) before the localiser warns of it.
+const UNPREDICTED_WARNING: u32 = 40;
 
 /// How long a scan waits for odometry that is late, not missing.
 const ODOMETRY_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
