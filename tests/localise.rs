@@ -297,6 +297,25 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
 }
 
 #[test]
+fn without_odometry_the_willow_map_is_tracked_and_the_office_corridor_is_not() {
+    let Some(data) = shared_data_dir() else {
+        return;
+    };
+    let map = data.join("maps/willow-full-0.05.yaml");
+    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
+    let map = map.to_str().unwrap();
+    let willow = simulated_drive(&["--world", world, "--map", map, "--no-odometry"], "30");
+    // Measured over 100 m: RMSE 7.0 mm, worst 3.9 cm (with odometry 6.8 mm).
+    let rmse = willow["rmse_m"].as_f64().unwrap();
+    assert!(rmse < 0.05 && willow["diverged"] == false, "{willow}");
+    // The office corridor's walls say nothing of the position along it: without odometry the
+    // pose falls behind within seconds (what the service warns of). With odometry the same
+    // drive is tracked within 5 cm (the test above), so this also shows the flag takes it away.
+    let office = simulated_drive(&["--no-odometry"], "10");
+    assert!(office["rmse_m"].as_f64().unwrap() > 0.3, "{office}");
+}
+
+#[test]
 fn windows_of_scans_in_the_office_corridor_are_never_confidently_placed_at_another_doorway() {
     // The office corridor repeats every 6 m (a door each side per room): a few metres of
     // push-broom scans fit every copy alike, and only its ends tell them apart. Relocalised
