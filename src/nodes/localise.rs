@@ -278,6 +278,26 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     .await?;
                     window = back;
                     ctx.metrics.observe_stage("relocalise", t0);
+                    tracing::debug!(
+                        confidence = found.confidence,
+                        window = window.len(),
+                        "places: {}",
+                        found
+                            .places
+                            .iter()
+                            .take(4)
+                            .map(|p| format!(
+                                "({:.2}, {:.2}, {:.0} deg) ll {:.1} p {:.2} score {:.2}",
+                                p.alignment.pose.x_m,
+                                p.alignment.pose.y_m,
+                                p.alignment.pose.yaw_rad.to_degrees(),
+                                p.log_likelihood,
+                                p.posterior,
+                                p.alignment.score
+                            ))
+                            .collect::<Vec<_>>()
+                            .join("; ")
+                    );
                     match found.best() {
                         // A fix needs the whole window (one scan of a corridor fits too many
                         // places) and the next confident window to agree with it.
