@@ -102,12 +102,32 @@ fn a_map_built_from_the_log_reads_back_as_a_ros_map() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// How [`office_run`] sets the robot up.
+#[derive(Default)]
+struct Setup {
+    /// The robot's place in the fleet (1: the second robot's start, by the stair).
+    fleet_index: usize,
+    /// With a safety process whose speed limit the robot obeys (it stops at the box, waits and
+    /// turns round).
+    obey_safety: bool,
+    /// The localiser starts this long after the others.
+    localise_after_s: u64,
+}
+
 /// Runs the simulated robot l1 through the office with preprocess and `localise <args>` for
 /// `seconds`; every published pose's status and its distance from the ground truth nearest in
 /// time.
 async fn office_run(
     localise_args: &[&str],
     seconds: u64,
+) -> Vec<(lidarfleet_proto::localisation::LocaliserStatus, f64)> {
+    office_run_with(localise_args, seconds, Setup::default()).await
+}
+
+async fn office_run_with(
+    localise_args: &[&str],
+    seconds: u64,
+    setup: Setup,
 ) -> Vec<(lidarfleet_proto::localisation::LocaliserStatus, f64)> {
     use std::time::{Duration, Instant};
 
@@ -143,8 +163,15 @@ async fn office_run(
             .args(extra);
         Process::start(&mut command)
     };
-    let _sim = node("sim", &["--no-lidar3d", "--no-camera"]);
+    let fleet_index = setup.fleet_index.to_string();
+    let mut sim_args = vec!["--no-lidar3d", "--no-camera", "--fleet-index", &fleet_index];
+    if setup.obey_safety {
+        sim_args.push("--obey-safety");
+    }
+    let _sim = node("sim", &sim_args);
     let _preprocess = node("preprocess", &[]);
+    let _safety = setup.obey_safety.then(|| node("safety", &[]));
+    tokio::time::sleep(Duration::from_secs(setup.localise_after_s)).await;
     let map_arg = map.to_string_lossy().to_string();
     // The simulator's walls are its map's occupied cells, hit at their faces.
     let mut args = vec!["--map", map_arg.as_str(), "--walls", "at-faces"];
@@ -243,6 +270,41 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
         after.len()
     );
     assert!(worst < 0.5, "worst error after relocalising {worst} m");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn a_robot_turning_on_the_spot_is_not_placed_where_it_is_not() {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
+    let _serial = common::serial();
+    // The second robot's start, by the stair: it drives west, stops at the box (safety), waits,
+    // gives up and turns round. With the localiser started 8 s late, its first window of scans
+    // is taken during that turn, 15 deg apart on one spot, and was placed with confidence 0.85
+    // at (29.27, 5.74), 11.8 m away and turned round, until a fix needed the window to span
+    // 3 m of driving. Now it is found once the robot has driven back (at about 35 s).
+    let run = office_run_with(
+        &[],
+        45,
+        Setup {
+            fleet_index: 1,
+            obey_safety: true,
+            localise_after_s: 8,
+        },
+    )
+    .await;
+    let tracked: Vec<f64> = run
+        .iter()
+        .filter(|(s, _)| *s == LocaliserStatus::Tracking)
+        .map(|(_, e)| *e)
+        .collect();
+    let worst = tracked.iter().copied().fold(0.0, f64::max);
+    println!(
+        "{} poses, {} tracking, worst {worst:.3} m",
+        run.len(),
+        tracked.len()
+    );
+    assert!(worst < 0.5, "a tracked pose {worst} m from the truth");
 }
 
 /// `eval localise-sim`'s JSON figures for a drive of `distance` metres.

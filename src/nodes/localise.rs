@@ -93,6 +93,12 @@ pub struct LocaliseArgs {
     /// Driving between two scans of the relocalisation window (or a 15 deg turn).
     #[arg(long, default_value_t = 1.0)]
     pub relocalise_spacing_m: f64,
+    /// A fix needs the window to span at least this much driving. Scans taken while turning on
+    /// the spot see the same few metres of floor around one place (a push-broom looks about a
+    /// metre ahead), and such a window was confidently placed 12 m from the truth, turned
+    /// round, in the office.
+    #[arg(long, default_value_t = 3.0)]
+    pub relocalise_min_driven_m: f64,
     /// Least confidence of a relocalisation for tracking to resume from it.
     #[arg(long, default_value_t = 0.6)]
     pub min_confidence: f64,
@@ -134,6 +140,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.relocalise_window >= 1,
         "--relocalise-window must be at least 1"
+    );
+    anyhow::ensure!(
+        args.relocalise_min_driven_m >= 0.0 && args.relocalise_min_driven_m.is_finite(),
+        "--relocalise-min-driven-m must be a distance of zero or more, got {}",
+        args.relocalise_min_driven_m
     );
     let started = Instant::now();
     let walls = match args.walls {
@@ -304,6 +315,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                         Some(best)
                             if found.confidence >= args.min_confidence
                                 && window.len() >= args.relocalise_window
+                                && window.driven_m() >= args.relocalise_min_driven_m
                                 && confirm.offer(best.pose, at) =>
                         {
                             relocalised.inc();
@@ -326,6 +338,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                         Some(best) => {
                             if found.confidence < args.min_confidence
                                 || window.len() < args.relocalise_window
+                                || window.driven_m() < args.relocalise_min_driven_m
                             {
                                 confirm.reset();
                             }

@@ -417,6 +417,16 @@ impl ScanWindow {
         self.scans.is_empty()
     }
 
+    /// How far the robot drove (by odometry) from the window's first scan to its last: turns
+    /// on the spot add nothing.
+    pub fn driven_m(&self) -> f64 {
+        self.scans
+            .iter()
+            .zip(self.scans.iter().skip(1))
+            .map(|(a, b)| (b.odometry.x_m - a.odometry.x_m).hypot(b.odometry.y_m - a.odometry.y_m))
+            .sum()
+    }
+
     /// The window's scans in the latest scan's frame, by odometry.
     pub fn joined(&self) -> Vec<[f64; 2]> {
         let Some(latest) = self.scans.back() else {
@@ -919,6 +929,33 @@ mod tests {
         let threaded = threaded_found.unwrap();
         assert_eq!(threaded.confidence, found.confidence);
         assert_eq!(threaded.best().unwrap().pose, best);
+    }
+
+    #[test]
+    fn a_window_turned_on_the_spot_has_driven_nothing() {
+        let (map, field) = (office(), DistanceField::new(&office(), 1.0));
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let mut window = ScanWindow::new(4);
+        for k in 0..4 {
+            let at = Pose2 {
+                x_m: 1.0,
+                y_m: 2.0,
+                yaw_rad: f64::from(k) * 15f64.to_radians(),
+            };
+            window.push(&matcher, &field, at, vec![[1.0, 0.0]; 3]);
+        }
+        assert_eq!(window.driven_m(), 0.0);
+        window.push(
+            &matcher,
+            &field,
+            Pose2 {
+                x_m: 4.0,
+                y_m: 6.0,
+                yaw_rad: 0.0,
+            },
+            Vec::new(),
+        );
+        assert!((window.driven_m() - 5.0).abs() < 1e-12);
     }
 
     #[test]
