@@ -46,14 +46,42 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
     assert_eq!(figures["confirmed_wrong"], 0, "{figures}");
 }
 
+/// The split: the first half of the log makes the map, the second is localised, and
+/// it sees much the first half never did. Those returns, in cells the map never observed, are
+/// left unmatched; pulled to the nearest mapped wall, as they were, the median was 4.4 cm and
+/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.42 deg, 9.7 %).
+#[test]
+fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
+    let Some(figures) = intel(&["--split", "half", "--seed", "1"]) else {
+        return;
+    };
+    assert!(figures["median_m"].as_f64().unwrap() < 0.037, "{figures}");
+    assert!(figures["median_deg"].as_f64().unwrap() < 0.47, "{figures}");
+    assert!(figures["fail_rate"].as_f64().unwrap() < 0.12, "{figures}");
+    // The scans the map does explain at their reference pose: 2.7 cm, 1.2 % failures.
+    assert!(
+        figures["covered_median_m"].as_f64().unwrap() < 0.03,
+        "{figures}"
+    );
+    assert!(
+        figures["covered_fail_rate"].as_f64().unwrap() < 0.025,
+        "{figures}"
+    );
+}
+
 /// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
 /// ones are localised), with `extra` arguments; `None` without the shared data.
 fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {
+    intel(&[&["--split", "interleave"], extra].concat())
+}
+
+/// `eval localise`'s JSON figures on the Intel log with `args`; `None` without the shared data.
+fn intel(args: &[&str]) -> Option<serde_json::Value> {
     let data = shared_data_dir()?;
     let text = stdout_of(
         lidarfleet()
-            .args(["eval", "localise", "--split", "interleave", "--json"])
-            .args(extra)
+            .args(["eval", "localise", "--json"])
+            .args(args)
             .arg("--log")
             .arg(data.join("intel-lab/intel.flaser.log")),
     );

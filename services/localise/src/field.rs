@@ -31,11 +31,21 @@ pub struct DistanceField {
     /// faces (see [`Self::sample_surface`]).
     distance_m: Vec<f32>,
     cap_m: f32,
+    /// The cells the map never observed (unknown: neither free nor occupied).
+    unobserved: Vec<bool>,
+    /// How far from a wall a point in an unobserved cell may still be matched to it.
+    unobserved_margin_m: f64,
 }
+
+/// A point in a cell the map never observed, further than this from a wall, is not matched:
+/// the map does not know what is there. Two cells at the usual 0.05 m, which keeps returns
+/// from a wall's far side (range noise, a pose a little off) pulling towards it.
+const UNOBSERVED_MARGIN_M: f64 = 0.1;
 
 impl DistanceField {
     /// From a map built from laser hits ([`Walls::InCells`]); distances are capped at `cap_m`
-    /// (nothing further is a match anyway). Unknown cells count as free.
+    /// (nothing further is a match anyway). Unknown cells count as free in the distances; see
+    /// [`Self::sample_surface`] for how they are matched.
     pub fn new(map: &OccupancyMap, cap_m: f64) -> Self {
         Self::with_walls(map, cap_m, Walls::InCells)
     }
@@ -57,6 +67,8 @@ impl DistanceField {
                 .map(|d| ((d - 0.5) * map.resolution_m).min(cap_m) as f32)
                 .collect(),
             cap_m: cap_m as f32,
+            unobserved: map.cells.iter().map(|c| *c == Cell::Unknown).collect(),
+            unobserved_margin_m: UNOBSERVED_MARGIN_M.max(map.resolution_m),
         }
     }
 
@@ -68,17 +80,40 @@ impl DistanceField {
     }
 
     /// The distance to the nearest wall's surface at (x, y) and its gradient, as the map's
-    /// [`Walls`] place it: what ICP matches against.
+    /// [`Walls`] place it: what ICP matches against. `None` outside the map, and where the map
+    /// cannot say: in a cell it never observed, beyond a margin from its walls. A scan sees
+    /// much the map's own scans did not (rooms they never entered, what lay behind a door then
+    /// shut); pulled to the nearest mapped wall, those returns bias the fit, and on the Intel
+    /// log's half split they were a quarter of its failures.
     pub fn sample_surface(&self, x_m: f64, y_m: f64) -> Option<(f64, [f64; 2])> {
-        if self.walls == Walls::InCells {
-            return self.sample(x_m, y_m);
+        let (d, g) = match self.walls {
+            Walls::InCells => self.sample(x_m, y_m)?,
+            Walls::AtFaces => {
+                let (d, g) = self.bilinear(x_m, y_m, |d| d)?;
+                if d < 0.0 {
+                    (-d, [-g[0], -g[1]])
+                } else {
+                    (d, g)
+                }
+            }
+        };
+        if d > self.unobserved_margin_m && self.is_unobserved(x_m, y_m) {
+            return None;
         }
-        let (d, g) = self.bilinear(x_m, y_m, |d| d)?;
-        Some(if d < 0.0 {
-            (-d, [-g[0], -g[1]])
-        } else {
-            (d, g)
-        })
+        Some((d, g))
+    }
+
+    /// Whether (x, y) lies in a cell the map never observed (or outside it).
+    pub fn is_unobserved(&self, x_m: f64, y_m: f64) -> bool {
+        let (u, v) = (
+            (x_m - self.origin[0]) * self.inverse_resolution,
+            (y_m - self.origin[1]) * self.inverse_resolution,
+        );
+        if !(u >= 0.0 && v >= 0.0) {
+            return true;
+        }
+        let (i, j) = (u as usize, v as usize);
+        i >= self.width || j >= self.height || self.unobserved[j * self.width + i]
     }
 
     fn bilinear(&self, x_m: f64, y_m: f64, value: impl Fn(f64) -> f64) -> Option<(f64, [f64; 2])> {

@@ -380,4 +380,45 @@ pub(crate) mod tests {
             "{at_centre} {at_face}"
         );
     }
+
+    #[test]
+    fn what_the_map_never_observed_is_not_matched_to_its_walls() {
+        // A shelf along the room's right wall, 0.3 m in front of it, in a part of the room the
+        // map's scans never saw (unknown cells, though its walls are mapped from elsewhere).
+        let mut world = room();
+        world.fill_rect(9.5, 0.5, 9.6, 3.5, Cell::Occupied);
+        let truth = Pose2 {
+            x_m: 6.0,
+            y_m: 3.0,
+            yaw_rad: 0.1,
+        };
+        let points = scan(&world, truth, 0.005, 4);
+        let align_in = |unseen: Cell| {
+            let mut map = room();
+            map.fill_rect(8.0, 0.1, 9.9, 3.9, unseen);
+            // The scan is marched to the cells' faces, as the simulator's is.
+            let field = DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces);
+            if unseen == Cell::Unknown {
+                assert!(
+                    field.sample_surface(9.55, 2.0).is_none(),
+                    "the shelf's place"
+                );
+                assert!(field.sample_surface(9.85, 2.0).is_some(), "by the wall");
+                assert!(field.sample_surface(7.0, 2.0).is_some(), "observed, free");
+            }
+            let start = Pose2 {
+                x_m: 6.1,
+                y_m: 2.9,
+                yaw_rad: 0.1 + 2f64.to_radians(),
+            };
+            let a = align(&field, &points, start, &IcpParams::default());
+            (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m)
+        };
+        let (masked, matched) = (align_in(Cell::Unknown), align_in(Cell::Free));
+        assert!(masked < 0.005, "unobserved: {masked} m off");
+        assert!(
+            matched > 4.0 * masked,
+            "had the shelf's returns been matched to the wall behind it: {matched} m against {masked} m"
+        );
+    }
 }
