@@ -9,7 +9,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
-use lidarfleet_localise::icp::align_multi_start;
+use lidarfleet_localise::icp::{align_multi_start_with_prior, Prior};
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
@@ -96,6 +96,11 @@ pub struct EvalLocaliseArgs {
     pub noise_deg: f64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Start from the perturbed pose without its uncertainty. By default the matcher is told
+    /// it, as an initial pose's covariance would (N(0, S) per axis and N(0, D)), and pulled
+    /// towards the start only in what the scan leaves open.
+    #[arg(long)]
+    pub no_prior: bool,
     #[arg(long)]
     pub json: bool,
     /// No initial pose: every scan is relocalised over the whole map (branch and bound).
@@ -310,7 +315,21 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                     ),
                 }
             }
-            None => (align_multi_start(&field, &points, initial), 1.0),
+            None => {
+                let prior = Prior {
+                    pose: initial,
+                    sigma: [
+                        args.noise_xy_m.max(1e-3),
+                        args.noise_xy_m.max(1e-3),
+                        args.noise_deg.max(0.05).to_radians(),
+                    ],
+                };
+                let prior = (!args.no_prior).then_some(&prior);
+                (
+                    align_multi_start_with_prior(&field, &points, initial, prior),
+                    1.0,
+                )
+            }
         };
         times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         estimates.push((scan.stamp_s, result.pose));

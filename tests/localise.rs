@@ -20,7 +20,7 @@ fn scans_of_mapped_places_are_localised_within_3_cm_from_20_cm_and_5_deg_off() {
     assert!(figures["median_deg"].as_f64().unwrap() < 0.5, "{figures}");
     assert!(figures["fail_rate"].as_f64().unwrap() < 0.02, "{figures}");
     // Against Kuemmerle et al.'s ground-truth relations from mapping scans to localised ones,
-    // our poses are as good as the log's own SLAM poses are (3.5 and 3.6 cm measured).
+    // our poses are as good as the log's own SLAM poses are (3.7 and 3.6 cm measured).
     assert!(figures["map_relations"].as_u64().unwrap() > 50, "{figures}");
     let (ours, reference) = (
         figures["map_relation_trans_m"].as_f64().unwrap(),
@@ -49,16 +49,20 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
 /// The split: the first half of the log makes the map, the second is localised, and
 /// it sees much the first half never did. Those returns, in cells the map never observed, are
 /// left unmatched; pulled to the nearest mapped wall, as they were, the median was 4.4 cm and
-/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.42 deg, 9.7 %).
+/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.41 deg, 8.1 %). Told how uncertain
+/// its start is, the matcher holds it where the scan says little: 9.7 % failures without.
 #[test]
 fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     let Some(figures) = intel(&["--split", "half", "--seed", "1"]) else {
         return;
     };
+    let unheld = intel(&["--split", "half", "--seed", "1", "--no-prior"]).unwrap();
+    let failures = |f: &serde_json::Value| f["fail_rate"].as_f64().unwrap();
+    assert!(failures(&figures) < failures(&unheld), "{figures} {unheld}");
     assert!(figures["median_m"].as_f64().unwrap() < 0.037, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.47, "{figures}");
-    assert!(figures["fail_rate"].as_f64().unwrap() < 0.12, "{figures}");
-    // The scans the map does explain at their reference pose: 2.7 cm, 1.2 % failures.
+    assert!(figures["fail_rate"].as_f64().unwrap() < 0.1, "{figures}");
+    // The scans the map does explain at their reference pose: 2.6 cm, 1.2 % failures.
     assert!(
         figures["covered_median_m"].as_f64().unwrap() < 0.03,
         "{figures}"
