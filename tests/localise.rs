@@ -233,10 +233,30 @@ async fn office_run_with(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::await_holding_lock)]
 async fn the_localiser_tracks_the_simulated_robot_along_the_office_corridor() {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
     let _serial = common::serial();
-    // The route starts at (3.0, 6.0) heading along +x.
-    let run = office_run(&["--initial-pose", "3.0,6.0,0"], 25).await;
-    let errors: Vec<f64> = run.iter().map(|(_, e)| *e).collect();
+    // The route starts at (3.0, 6.0) heading along +x; the localiser is told (3.0, 6.4, 8 deg),
+    // known to 0.2 m and 5 deg: across the corridor, and further than a tracked pose may move
+    // in one scan (0.3 m), so that taken as exact it would be refused until lost.
+    let run = office_run(
+        &["--initial-pose", "3.0,6.4,8", "--initial-sigma", "0.2,5"],
+        25,
+    )
+    .await;
+    let first = run
+        .iter()
+        .position(|(s, _)| *s == LocaliserStatus::Tracking)
+        .expect("never tracking");
+    assert!(
+        first < 5
+            && run[..first]
+                .iter()
+                .all(|(s, _)| *s == LocaliserStatus::Initialising),
+        "{:?}",
+        &run[..first + 1]
+    );
+    let errors: Vec<f64> = run[first..].iter().map(|(_, e)| *e).collect();
     assert!(errors.len() > 200, "{} poses", errors.len());
     let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
     let worst = errors.iter().copied().fold(0.0, f64::max);

@@ -12,6 +12,11 @@
 //! does not support) and `match_quality` says so. A scan with fewer than `--min-points` valid
 //! points is not matched: the status is `Degraded` and the pose is the prediction.
 //!
+//! An `--initial-pose` is known only to `--initial-sigma` (0.2 m, 5 deg unless told): until a
+//! scan confirms it, scans are matched from headings across that uncertainty, pulled towards
+//! the pose with it, and may move it by up to three deviations (status `Initialising`); then
+//! tracking as above.
+//!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
 //! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
 //! apart and linked by odometry, are searched for over the whole map, each alone and joined
@@ -73,6 +78,10 @@ pub struct LocaliseArgs {
     /// Where the robot starts, in the map frame: x,y,yaw_deg.
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub initial_pose: Vec<f64>,
+    /// How well `--initial-pose` is known: xy_m,yaw_deg (one deviation). The first scans are
+    /// matched across it (status `Initialising` until one fits); 0,0 takes the pose as exact.
+    #[arg(long, value_delimiter = ',', default_value = "0.2,5")]
+    pub initial_sigma: Vec<f64>,
     /// Fraction of a scan's points that must lie on walls for a match to be accepted.
     #[arg(long, default_value_t = 0.5)]
     pub min_score: f64,
@@ -169,16 +178,28 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         lost_after: args.lost_after,
         ..TrackerParams::default()
     };
+    let initial_sigma = match args.initial_sigma.as_slice() {
+        [xy, yaw] if [xy, yaw].iter().all(|v| v.is_finite() && **v >= 0.0) => {
+            [*xy, *xy, yaw.to_radians()]
+        }
+        other => anyhow::bail!(
+            "--initial-sigma wants xy_m,yaw_deg (two finite numbers, not negative), got {other:?}"
+        ),
+    };
     let mut mode = match args.initial_pose.as_slice() {
         [] => Mode::Relocalising,
-        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Mode::Tracking(Tracker::new(
-            tracker_params.clone(),
-            Pose2 {
+        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => {
+            let pose = Pose2 {
                 x_m: *x,
                 y_m: *y,
                 yaw_rad: yaw.to_radians(),
-            },
-        )),
+            };
+            Mode::Tracking(if initial_sigma.iter().all(|s| *s == 0.0) {
+                Tracker::new(tracker_params.clone(), pose)
+            } else {
+                Tracker::with_uncertainty(tracker_params.clone(), pose, initial_sigma)
+            })
+        }
         other => {
             anyhow::bail!("--initial-pose wants x,y,yaw_deg (three finite numbers), got {other:?}")
         }

@@ -194,9 +194,21 @@ pub fn align_multi_start_with_prior(
     initial: Pose2,
     prior: Option<&Prior>,
 ) -> Alignment {
+    align_turned(field, points, initial, &[0.0, 4.0, -4.0], prior)
+}
+
+/// ICP from `initial` turned by each of `turns_deg` (none: `initial` alone), pulled towards
+/// `prior` if given, keeping the alignment that fits the most points.
+pub fn align_turned(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    initial: Pose2,
+    turns_deg: &[f64],
+    prior: Option<&Prior>,
+) -> Alignment {
     let params = IcpParams::default();
-    [0.0f64, 4.0, -4.0]
-        .into_iter()
+    turns_deg
+        .iter()
         .map(|turn| {
             let start = Pose2 {
                 yaw_rad: initial.yaw_rad + turn.to_radians(),

@@ -5,7 +5,7 @@ use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
 use crate::field::DistanceField;
-use crate::icp::{align_with_prior, inliers, IcpParams, Prior};
+use crate::icp::{align_turned, align_with_prior, inliers, IcpParams, Prior};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackerParams {
@@ -75,14 +75,30 @@ pub struct Tracker {
     params: TrackerParams,
     pose: Pose2,
     poor_in_a_row: u32,
+    /// Until a first match is accepted, how uncertain the pose it was given is (x, y in
+    /// metres, yaw in radians); `None` once tracking.
+    settling: Option<[f64; 3]>,
 }
 
 impl Tracker {
+    /// Tracking from `pose`, known as well as one scan's match would know it (a fix).
     pub fn new(params: TrackerParams, pose: Pose2) -> Self {
         Self {
             params,
             pose,
             poor_in_a_row: 0,
+            settling: None,
+        }
+    }
+
+    /// Tracking from `pose` known only to within `sigma` (x, y in metres, yaw in radians): a
+    /// pose measured by hand or picked on the map. The first scans are matched from several
+    /// headings across that uncertainty, pulled towards `pose` with it, and a match may move
+    /// the pose by up to three deviations; the status is `Initialising` until one is accepted.
+    pub fn with_uncertainty(params: TrackerParams, pose: Pose2, sigma: [f64; 3]) -> Self {
+        Self {
+            settling: Some(sigma),
+            ..Self::new(params, pose)
         }
     }
 
@@ -110,17 +126,37 @@ impl Tracker {
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
         let mut supported = false;
         if points.len() >= p.min_points {
+            let sigma = match (self.settling, odometry_step) {
+                (Some(sigma), _) => sigma,
+                (None, Some(_)) => p.prediction_sigma,
+                (None, None) => p.unpredicted_sigma,
+            };
             let prior = Prior {
                 pose: predicted,
-                sigma: if odometry_step.is_some() {
-                    p.prediction_sigma
-                } else {
-                    p.unpredicted_sigma
-                },
+                sigma,
             };
-            // From odometry's prediction at scan rate one start suffices; extra starts turned a
-            // few degrees only let clutter the map lacks (boxes by the walls) pick a wrong one.
-            let a = align_with_prior(field, points, predicted, &p.icp, Some(&prior));
+            let (a, max_jump_m, max_turn_rad) = match self.settling {
+                // From odometry's prediction at scan rate one start suffices; extra starts
+                // turned a few degrees only let clutter the map lacks (boxes by the walls)
+                // pick a wrong one.
+                None => (
+                    align_with_prior(field, points, predicted, &p.icp, Some(&prior)),
+                    p.max_jump_m,
+                    p.max_turn_deg.to_radians(),
+                ),
+                // From a pose given with its uncertainty: starts every 4 deg across two
+                // deviations of heading (a start several degrees off is what most often
+                // leaves ICP in a wrong minimum).
+                Some(sigma) => {
+                    let reach = (2.0 * sigma[2].to_degrees() / 4.0).floor().max(1.0) as i32;
+                    let turns: Vec<f64> = (-reach..=reach).map(|k| 4.0 * f64::from(k)).collect();
+                    (
+                        align_turned(field, points, predicted, &turns, Some(&prior)),
+                        (3.0 * sigma[0].hypot(sigma[1])).max(p.max_jump_m),
+                        (3.0 * sigma[2]).max(p.max_turn_deg.to_radians()),
+                    )
+                }
+            };
             // ICP minimises a robust cost, not the inlier count: clutter the map lacks can pull
             // it to a pose that fits fewer points than the prediction did. Such a match is
             // refused.
@@ -131,13 +167,16 @@ impl Tracker {
             track.status = LocaliserStatus::Tracking;
             if a.score >= p.min_score
                 && a.inliers + points.len() / 50 >= at_prediction
-                && jump <= p.max_jump_m
-                && turn.abs() <= p.max_turn_deg.to_radians()
+                && jump <= max_jump_m
+                && turn.abs() <= max_turn_rad
                 && a.covariance.iter().all(|v| v.is_finite())
             {
                 track.pose = a.pose;
                 track.covariance = a.covariance;
                 track.accepted = true;
+                self.settling = None;
+            } else if self.settling.is_some() {
+                track.status = LocaliserStatus::Initialising;
             }
             supported = track.accepted || at_prediction as f64 >= p.min_score * points.len() as f64;
             if !track.accepted {
@@ -236,5 +275,64 @@ mod tests {
             (tracker.pose().x_m - 2.0).abs() < 1e-9,
             "the pose never jumped"
         );
+    }
+
+    #[test]
+    fn a_pose_given_with_its_uncertainty_is_found_where_a_fix_would_refuse_it() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let truth = Pose2 {
+            x_m: 2.3,
+            y_m: 3.1,
+            yaw_rad: 0.4,
+        };
+        // Given 0.42 m and 8 deg off: beyond what one scan may move a tracked pose.
+        let given = Pose2 {
+            x_m: 2.6,
+            y_m: 2.8,
+            yaw_rad: 0.4 + 8f64.to_radians(),
+        };
+        let sigma = [0.3, 0.3, 10f64.to_radians()];
+        let points = scan(&map, truth, 0.01, 5);
+        let mut fix = Tracker::new(TrackerParams::default(), given);
+        let refused = fix.update(&field, &points, None);
+        assert!(!refused.accepted, "{refused:?}");
+        let mut tracker = Tracker::with_uncertainty(TrackerParams::default(), given, sigma);
+        let track = tracker.update(&field, &points, None);
+        assert!(track.accepted, "{track:?}");
+        assert_eq!(track.status, LocaliserStatus::Tracking);
+        let error = (track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m);
+        assert!(error < 0.02, "{error} m: {track:?}");
+        assert!(wrap(track.pose.yaw_rad - truth.yaw_rad).abs() < 0.5f64.to_radians());
+        // Tracking from then on, with a fix's limits: a scan from 0.7 m away is refused.
+        let far = Pose2 {
+            x_m: truth.x_m + 0.7,
+            ..truth
+        };
+        let after = tracker.update(&field, &scan(&map, far, 0.01, 6), None);
+        assert!(!after.accepted, "{after:?}");
+    }
+
+    #[test]
+    fn until_a_given_pose_is_confirmed_by_a_scan_the_status_is_initialising() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let given = Pose2 {
+            x_m: 5.0,
+            y_m: 4.0,
+            yaw_rad: 0.0,
+        };
+        let mut tracker =
+            Tracker::with_uncertainty(TrackerParams::default(), given, [0.2, 0.2, 0.1]);
+        // A circle of 3 m: nothing like the room, anywhere near the given pose.
+        let circle: Vec<[f64; 2]> = (0..360)
+            .map(|k| {
+                let a = f64::from(k).to_radians();
+                [3.0 * a.cos(), 3.0 * a.sin()]
+            })
+            .collect();
+        let track = tracker.update(&field, &circle, None);
+        assert_eq!(track.status, LocaliserStatus::Initialising);
+        assert!(!track.accepted && track.pose == given, "{track:?}");
     }
 }
