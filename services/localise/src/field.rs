@@ -97,10 +97,16 @@ impl DistanceField {
                 }
             }
         };
-        if d > self.unobserved_margin_m && self.is_unobserved(x_m, y_m) {
+        if self.cannot_say(x_m, y_m, d) {
             return None;
         }
         Some((d, g))
+    }
+
+    /// Whether a point at (x, y), `distance_m` from the nearest wall, lies where the map cannot
+    /// say what is there: in a cell it never observed, beyond the margin from its walls.
+    pub fn cannot_say(&self, x_m: f64, y_m: f64, distance_m: f64) -> bool {
+        distance_m > self.unobserved_margin_m && self.is_unobserved(x_m, y_m)
     }
 
     /// Whether (x, y) lies in a cell the map never observed (or outside it).

@@ -738,12 +738,17 @@ impl Confirmation {
 /// The scan's log-likelihood at `pose`: each point's distance to the nearest wall under a
 /// mixture of a 5 cm Gaussian (a hit) and a uniform outlier over the field's range, and each
 /// beam that would have had to pass through a wall before its return counted as an outlier.
-/// Scans of more than 300 points are evenly thinned to about 300, the sum scaled back up.
+/// A point where the map cannot say what is there ([`DistanceField::cannot_say`]) is as likely
+/// as anywhere in the field's range: ten times an outlier where the map saw free floor, but a
+/// seventh of a hit. Scans of more than 300 points are evenly thinned to about 300, the sum
+/// scaled back up.
 pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -> f64 {
     const SIGMA_M: f64 = 0.05;
     const HIT: f64 = 0.9;
     let peak = HIT / (SIGMA_M * (std::f64::consts::TAU).sqrt());
     let outlier = (1.0 - HIT) / field.cap_m();
+    // Where the map never looked anything may be: as likely as anywhere in the field's range.
+    let unknown = 1.0 / field.cap_m();
     let (s, c) = pose.yaw_rad.sin_cos();
     let step = 0.5 * field.resolution_m();
     // Every point counts, but at most about 300 are cast (the free-space check walks each beam):
@@ -756,7 +761,11 @@ pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -
             pose.y_m + s * p[0] + c * p[1],
         );
         let d = field.sample(x, y).map_or(field.cap_m(), |(d, _)| d);
-        let fits = peak * (-0.5 * (d / SIGMA_M).powi(2)).exp() + outlier;
+        let fits = if field.cannot_say(x, y, d) {
+            unknown
+        } else {
+            peak * (-0.5 * (d / SIGMA_M).powi(2)).exp() + outlier
+        };
         // Free space: the beam crossed everything before its last 3 cells (half-cell steps).
         let range = p[0].hypot(p[1]);
         let (ux, uy) = ((x - pose.x_m) / range, (y - pose.y_m) / range);
@@ -1024,5 +1033,30 @@ mod tests {
             .collect();
         let found = matcher.relocalise(&field, &points);
         assert!(found.confidence < 0.4, "{found:?}");
+    }
+
+    #[test]
+    fn returns_where_the_map_never_looked_weigh_less_against_a_place_than_returns_on_its_free_floor(
+    ) {
+        // A 10 x 8 m room; the robot at its middle sees the west wall and, 1.5 m to its east,
+        // something the map does not hold: on floor the map saw free, or in its unknown east half.
+        let seen = map_with(10.0, 8.0, &boundary(10.0, 8.0));
+        let mut unseen = seen.clone();
+        unseen.fill_rect(6.0, 0.1, 9.9, 7.9, Cell::Unknown);
+        let pose = Pose2 {
+            x_m: 5.0,
+            y_m: 4.0,
+            yaw_rad: 0.0,
+        };
+        let west: Vec<[f64; 2]> = (-10..=10).map(|k| [-4.9, 0.1 * f64::from(k)]).collect();
+        let east: Vec<[f64; 2]> = (-10..=10).map(|k| [1.5, 0.1 * f64::from(k)]).collect();
+        let points = [west.clone(), east].concat();
+        let at = |map: &OccupancyMap, points: &[[f64; 2]]| {
+            log_likelihood(&DistanceField::new(map, 1.0), points, pose)
+        };
+        let (on_free, on_unknown) = (at(&seen, &points), at(&unseen, &points));
+        assert!(on_unknown > on_free + 21.0 * 2.0, "{on_unknown} {on_free}");
+        // The wall's returns count the same in both.
+        assert!((at(&seen, &west) - at(&unseen, &west)).abs() < 1e-9);
     }
 }
