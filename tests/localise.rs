@@ -94,6 +94,49 @@ fn intel(args: &[&str]) -> Option<serde_json::Value> {
 }
 
 #[test]
+fn the_localiser_refuses_bad_options_naming_them() {
+    let dir = std::env::temp_dir().join(format!("lidarfleet-options-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let map = dir.join("office.yaml");
+    assert!(lidarfleet()
+        .args(["sim", "--write-map"])
+        .arg(&map)
+        .status()
+        .unwrap()
+        .success());
+    let pose = ["--initial-pose", "3,6,0"];
+    let cases: [(&[&str], &str); 5] = [
+        (&["--initial-pose", "3,6"], "--initial-pose"),
+        (
+            &[&pose[..], &["--initial-sigma", "0.2,90"]].concat(),
+            "--initial-sigma",
+        ),
+        (
+            &[&pose[..], &["--initial-sigma", "nan,5"]].concat(),
+            "--initial-sigma",
+        ),
+        (
+            &[&pose[..], &["--initial-sigma", "0.2"]].concat(),
+            "--initial-sigma",
+        ),
+        (&["--min-confidence", "2"], "--min-confidence"),
+    ];
+    for (options, named) in cases {
+        let output = lidarfleet()
+            .arg("localise")
+            .arg("--map")
+            .arg(&map)
+            .args(options)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{options:?} was accepted");
+        assert!(stderr.contains(named), "{options:?}: {stderr}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn a_map_built_from_the_log_reads_back_as_a_ros_map() {
     let Some(data) = shared_data_dir() else {
         return;

@@ -178,12 +178,15 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         lost_after: args.lost_after,
         ..TrackerParams::default()
     };
+    // Wider than this is not knowing where the robot is: leave out --initial-pose, and the
+    // whole map is searched.
     let initial_sigma = match args.initial_sigma.as_slice() {
-        [xy, yaw] if [xy, yaw].iter().all(|v| v.is_finite() && **v >= 0.0) => {
+        [xy, yaw] if (0.0..=2.0).contains(xy) && (0.0..=45.0).contains(yaw) => {
             [*xy, *xy, yaw.to_radians()]
         }
         other => anyhow::bail!(
-            "--initial-sigma wants xy_m,yaw_deg (two finite numbers, not negative), got {other:?}"
+            "--initial-sigma wants xy_m,yaw_deg, at most 2 m and 45 deg (wider: leave out \
+             --initial-pose and the whole map is searched), got {other:?}"
         ),
     };
     let mut mode = match args.initial_pose.as_slice() {
