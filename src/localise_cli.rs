@@ -107,8 +107,9 @@ pub struct EvalLocaliseArgs {
     #[arg(long)]
     pub global: bool,
     /// With `--global`: how many scans are relocalised together (the localised one and those
-    /// localised just before it, linked by the log's wheel odometry; 1: each scan alone).
-    #[arg(long, default_value_t = 4)]
+    /// localised just before it, linked by the log's wheel odometry; 1: each scan alone). The
+    /// default is the localise service's `--relocalise-window`.
+    #[arg(long, default_value_t = 6)]
     pub window: usize,
     /// With `--global`: a relocalisation at or above this confidence counts as claimed; the
     /// figures say how many claimed poses were wrong.
