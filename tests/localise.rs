@@ -93,9 +93,10 @@ fn intel(args: &[&str]) -> Option<serde_json::Value> {
     Some(last_json(&text))
 }
 
-#[test]
-fn the_localiser_refuses_bad_options_naming_them() {
-    let dir = std::env::temp_dir().join(format!("lidarfleet-options-{}", std::process::id()));
+/// The simulator's office written as a ROS map into a new directory named after `prefix` and
+/// this process: (the directory, the map's YAML).
+fn office_map(prefix: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let map = dir.join("office.yaml");
     assert!(lidarfleet()
@@ -104,6 +105,12 @@ fn the_localiser_refuses_bad_options_naming_them() {
         .status()
         .unwrap()
         .success());
+    (dir, map)
+}
+
+#[test]
+fn the_localiser_refuses_bad_options_naming_them() {
+    let (dir, map) = office_map("lidarfleet-options");
     let pose = ["--initial-pose", "3,6,0"];
     let cases: [(&[&str], &str); 5] = [
         (&["--initial-pose", "3,6"], "--initial-pose"),
@@ -210,15 +217,7 @@ async fn office_run_with(
     use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
     use lidarfleet_proto::{topics, RobotId};
 
-    let dir = std::env::temp_dir().join(format!("lidarfleet-office-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let map = dir.join("office.yaml");
-    assert!(lidarfleet()
-        .args(["sim", "--write-map"])
-        .arg(&map)
-        .status()
-        .unwrap()
-        .success());
+    let (dir, map) = office_map("lidarfleet-office");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let session = open_session(&TransportOptions::peer(&[&endpoint], &[]))
         .await
