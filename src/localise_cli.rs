@@ -9,7 +9,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
-use lidarfleet_localise::icp::{align_multi_start_with_prior, Prior};
+use lidarfleet_localise::icp::{align_multi_start, align_turned, turns_across, Prior};
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
@@ -96,9 +96,10 @@ pub struct EvalLocaliseArgs {
     pub noise_deg: f64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Start from the perturbed pose without its uncertainty. By default the matcher is told
-    /// it, as an initial pose's covariance would (N(0, S) per axis and N(0, D)), and pulled
-    /// towards the start only in what the scan leaves open.
+    /// Start from the perturbed pose without its uncertainty (ICP from it and turned +-4 deg).
+    /// By default the matcher is told it, as the localise service is by `--initial-sigma`
+    /// (N(0, S) per axis and N(0, D)): it starts from headings every 4 deg across two
+    /// deviations and is pulled towards the start only in what the scan leaves open.
     #[arg(long)]
     pub no_prior: bool,
     #[arg(long)]
@@ -325,11 +326,20 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                         args.noise_deg.max(0.05).to_radians(),
                     ],
                 };
-                let prior = (!args.no_prior).then_some(&prior);
-                (
-                    align_multi_start_with_prior(&field, &points, initial, prior),
-                    1.0,
-                )
+                // As the localise service starts from `--initial-pose` with `--initial-sigma`:
+                // headings every 4 deg across two deviations, pulled towards the start.
+                let result = if args.no_prior {
+                    align_multi_start(&field, &points, initial)
+                } else {
+                    align_turned(
+                        &field,
+                        &points,
+                        initial,
+                        &turns_across(prior.sigma[2]),
+                        Some(&prior),
+                    )
+                };
+                (result, 1.0)
             }
         };
         times_ms.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -37,7 +37,7 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
     let Some(figures) = intel_interleaved(&["--global"]) else {
         return;
     };
-    // 100 % and 141 fixes, none wrong, measured.
+    // 99.8 % and 143 fixes, none wrong, measured.
     assert!(
         figures["success_rate"].as_f64().unwrap() >= 0.95,
         "{figures}"
@@ -49,8 +49,10 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
 /// The split: the first half of the log makes the map, the second is localised, and
 /// it sees much the first half never did. Those returns, in cells the map never observed, are
 /// left unmatched; pulled to the nearest mapped wall, as they were, the median was 4.4 cm and
-/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.41 deg, 8.1 %). Told how uncertain
-/// its start is, the matcher holds it where the scan says little: 9.7 % failures without.
+/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.39 deg, 6.8 %). Told how uncertain
+/// its start is, the matcher holds it where the scan says little and starts from headings
+/// across that uncertainty, keeping the most likely fit: 9.7 % failures without; 8.1 % when
+/// it kept the best-fitting of three headings.
 #[test]
 fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     let Some(figures) = intel(&["--split", "half", "--seed", "1"]) else {
@@ -61,7 +63,7 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     assert!(failures(&figures) < failures(&unheld), "{figures} {unheld}");
     assert!(figures["median_m"].as_f64().unwrap() < 0.037, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.47, "{figures}");
-    assert!(figures["fail_rate"].as_f64().unwrap() < 0.1, "{figures}");
+    assert!(figures["fail_rate"].as_f64().unwrap() < 0.075, "{figures}");
     // The scans the map does explain at their reference pose: 2.6 cm, 1.2 % failures.
     assert!(
         figures["covered_median_m"].as_f64().unwrap() < 0.03,

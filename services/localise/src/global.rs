@@ -24,6 +24,7 @@ use lidarfleet_proto::localisation::Pose2;
 
 use crate::field::DistanceField;
 use crate::icp::{align, align_multi_start, Alignment, IcpParams};
+use crate::likelihood::log_likelihood;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalParams {
@@ -733,53 +734,6 @@ impl Confirmation {
     pub fn reset(&mut self) {
         self.pending = None;
     }
-}
-
-/// The scan's log-likelihood at `pose`: each point's distance to the nearest wall under a
-/// mixture of a 5 cm Gaussian (a hit) and a uniform outlier over the field's range, and each
-/// beam that would have had to pass through a wall before its return counted as an outlier.
-/// A point where the map cannot say what is there ([`DistanceField::cannot_say`]) is as likely
-/// as anywhere in the field's range: ten times an outlier where the map saw free floor, but a
-/// seventh of a hit. Scans of more than 300 points are evenly thinned to about 300, the sum
-/// scaled back up.
-pub fn log_likelihood(field: &DistanceField, points: &[[f64; 2]], pose: Pose2) -> f64 {
-    const SIGMA_M: f64 = 0.05;
-    const HIT: f64 = 0.9;
-    let peak = HIT / (SIGMA_M * (std::f64::consts::TAU).sqrt());
-    let outlier = (1.0 - HIT) / field.cap_m();
-    // Where the map never looked anything may be: as likely as anywhere in the field's range.
-    let unknown = 1.0 / field.cap_m();
-    let (s, c) = pose.yaw_rad.sin_cos();
-    let step = 0.5 * field.resolution_m();
-    // Every point counts, but at most about 300 are cast (the free-space check walks each beam):
-    // the rest are represented by the ones cast.
-    let stride = points.len().div_ceil(300).max(1);
-    let mut total = 0.0;
-    for p in points.iter().step_by(stride) {
-        let (x, y) = (
-            pose.x_m + c * p[0] - s * p[1],
-            pose.y_m + s * p[0] + c * p[1],
-        );
-        let d = field.sample(x, y).map_or(field.cap_m(), |(d, _)| d);
-        let fits = if field.cannot_say(x, y, d) {
-            unknown
-        } else {
-            peak * (-0.5 * (d / SIGMA_M).powi(2)).exp() + outlier
-        };
-        // Free space: the beam crossed everything before its last 3 cells (half-cell steps).
-        let range = p[0].hypot(p[1]);
-        let (ux, uy) = ((x - pose.x_m) / range, (y - pose.y_m) / range);
-        let mut t = step;
-        let mut blocked = false;
-        while t < range - 6.0 * step && !blocked {
-            blocked = field
-                .sample(pose.x_m + ux * t, pose.y_m + uy * t)
-                .is_some_and(|(d, _)| d < 0.25 * step);
-            t += step;
-        }
-        total += if blocked { outlier.ln() } else { fits.ln() };
-    }
-    total * stride as f64
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@ use lidarfleet_proto::localisation::Pose2;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::field::DistanceField;
+use crate::likelihood::log_likelihood;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IcpParams {
@@ -49,6 +50,22 @@ pub struct Alignment {
 pub struct Prior {
     pub pose: Pose2,
     pub sigma: [f64; 3],
+}
+
+impl Prior {
+    /// The log of the prior's density at `pose`, up to a constant.
+    pub fn log_density(&self, pose: Pose2) -> f64 {
+        let error = [
+            pose.x_m - self.pose.x_m,
+            pose.y_m - self.pose.y_m,
+            wrap(pose.yaw_rad - self.pose.yaw_rad),
+        ];
+        -0.5 * error
+            .iter()
+            .zip(self.sigma)
+            .map(|(e, s)| (e / s.max(1e-9)).powi(2))
+            .sum::<f64>()
+    }
 }
 
 /// Aligns `points` (the scan in the robot frame) to the map from `initial`.
@@ -180,25 +197,37 @@ pub fn inliers(field: &DistanceField, points: &[[f64; 2]], pose: Pose2, inlier_m
         .count()
 }
 
-/// ICP from `initial` and from `initial` turned by +-4 deg, keeping the alignment that fits
-/// the most points: a heading error of several degrees is what most often leaves a single ICP
-/// run in a wrong minimum.
+/// ICP from `initial` and from `initial` turned by +-4 deg, keeping the alignment that fits the
+/// most points ([`align_turned`]): a heading error of several degrees is what most often
+/// leaves a single ICP run in a wrong minimum.
 pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Pose2) -> Alignment {
-    align_multi_start_with_prior(field, points, initial, None)
+    align_turned(field, points, initial, &[0.0, 4.0, -4.0], None)
 }
 
-/// [`align_multi_start`] pulled towards `prior`.
-pub fn align_multi_start_with_prior(
-    field: &DistanceField,
-    points: &[[f64; 2]],
-    initial: Pose2,
-    prior: Option<&Prior>,
-) -> Alignment {
-    align_turned(field, points, initial, &[0.0, 4.0, -4.0], prior)
+/// The turns (degrees) to start ICP from for a heading known to within `sigma_yaw_rad`: every
+/// 4 deg across two deviations, and at least +-4 deg.
+pub fn turns_across(sigma_yaw_rad: f64) -> Vec<f64> {
+    let reach = (2.0 * sigma_yaw_rad.to_degrees() / 4.0)
+        .floor()
+        .clamp(1.0, 45.0) as i32;
+    (-reach..=reach).map(|k| 4.0 * f64::from(k)).collect()
 }
 
 /// ICP from `initial` turned by each of `turns_deg` (none: `initial` alone), pulled towards
-/// `prior` if given, keeping the alignment that fits the most points.
+/// `prior` if given.
+///
+/// With a prior, of the poses the runs reach the most likely is kept: the scan's
+/// [`log_likelihood`] there plus the prior's [`Prior::log_density`] (when every run reaches
+/// the same pose, nothing is scored). Not the one that fits the most points, which ignores
+/// beams that would pass through a wall and how far the prior says the pose can be: on the
+/// Intel log's half split, from five headings, the most likely failed 6.8-7.3 % of scans
+/// (seeds 1-3), the best-fitting 7.5-8.4 %.
+///
+/// Without a prior, the one that fits the most points is kept. The global search ranks each
+/// place by the likelihood of its window of scans, refitting the place at each scan; choosing
+/// those fits by the same likelihood lets wrong copies of a place score as well as the true
+/// one (in the simulated office corridor, 2 wrong of 17 confident relocalisations, against
+/// none).
 pub fn align_turned(
     field: &DistanceField,
     points: &[[f64; 2]],
@@ -207,7 +236,7 @@ pub fn align_turned(
     prior: Option<&Prior>,
 ) -> Alignment {
     let params = IcpParams::default();
-    turns_deg
+    let runs: Vec<Alignment> = turns_deg
         .iter()
         .map(|turn| {
             let start = Pose2 {
@@ -216,8 +245,35 @@ pub fn align_turned(
             };
             align_with_prior(field, points, start, &params, prior)
         })
-        .max_by(|a, b| a.score.total_cmp(&b.score))
-        .unwrap_or_else(|| align_with_prior(field, points, initial, &params, prior))
+        .collect();
+    let Some(&first) = runs.first() else {
+        return align_with_prior(field, points, initial, &params, prior);
+    };
+    let Some(prior) = prior else {
+        return runs
+            .into_iter()
+            .max_by(|a, b| a.score.total_cmp(&b.score))
+            .unwrap_or(first);
+    };
+    let same = |a: &Alignment, b: &Alignment| {
+        (a.pose.x_m - b.pose.x_m).hypot(a.pose.y_m - b.pose.y_m) < 0.01
+            && wrap(a.pose.yaw_rad - b.pose.yaw_rad).abs() < 0.2f64.to_radians()
+    };
+    if runs.iter().all(|a| same(a, &first)) {
+        return first;
+    }
+    let likely = |a: &Alignment| log_likelihood(field, points, a.pose) + prior.log_density(a.pose);
+    let mut scored: Vec<(Alignment, f64)> = Vec::with_capacity(runs.len());
+    for a in runs {
+        if scored.iter().all(|(b, _)| !same(&a, b)) {
+            let l = likely(&a);
+            scored.push((a, l));
+        }
+    }
+    scored
+        .into_iter()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(first, |(a, _)| a)
 }
 
 #[cfg(test)]

@@ -9,6 +9,9 @@
 //!   correspondences are searched; Gauss-Newton over (x, y, yaw) with a Huber kernel, points
 //!   further than `max_distance_m` from any wall trimmed as outliers.
 
+//! - [`likelihood::log_likelihood`]: how likely a scan is at a pose: each return's distance to
+//!   the nearest wall, whether its beam would have passed through one, and nothing held
+//!   against a return where the map never looked.
 //! - [`global::GlobalMatcher`]: the pose with no prior, by branch-and-bound correlative
 //!   matching over a max-pooled pyramid of the map, refined by ICP, with a confidence that
 //!   falls where another place fits the scan nearly as well.
@@ -22,6 +25,7 @@ pub mod field;
 pub mod global;
 pub mod icp;
 pub mod landmark;
+pub mod likelihood;
 pub mod mapping;
 pub mod odometry;
 pub mod tracking;

@@ -5,7 +5,7 @@ use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
 use crate::field::DistanceField;
-use crate::icp::{align_turned, align_with_prior, inliers, IcpParams, Prior};
+use crate::icp::{align_turned, align_with_prior, inliers, turns_across, IcpParams, Prior};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackerParams {
@@ -148,8 +148,7 @@ impl Tracker {
                 // deviations of heading (a start several degrees off is what most often
                 // leaves ICP in a wrong minimum).
                 Some(sigma) => {
-                    let reach = (2.0 * sigma[2].to_degrees() / 4.0).floor().max(1.0) as i32;
-                    let turns: Vec<f64> = (-reach..=reach).map(|k| 4.0 * f64::from(k)).collect();
+                    let turns = turns_across(sigma[2]);
                     (
                         align_turned(field, points, predicted, &turns, Some(&prior)),
                         (3.0 * sigma[0].hypot(sigma[1])).max(p.max_jump_m),
