@@ -75,6 +75,29 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     );
 }
 
+/// With no initial pose, on the split. The second half of the log often stands in
+/// rooms its first half saw only through their doors, and much of what it sees is where the
+/// map never looked: the search covers the floor the map did not observe within 2 m of floor
+/// it saw free, and counts returns where it never looked as the likelihood does, about half a
+/// return on a wall. Searching only free floor with such returns counted as nothing, 68.6 % of
+/// the scans were found, and 7 of the 115 fixes the localise service would take were wrong;
+/// now 80.7 %, 3 of 118 (the goal is 90 %).
+#[test]
+fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors() {
+    let Some(figures) = intel(&["--split", "half", "--global"]) else {
+        return;
+    };
+    assert!(
+        figures["success_rate"].as_f64().unwrap() >= 0.78,
+        "{figures}"
+    );
+    assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");
+    assert!(
+        figures["confirmed_wrong"].as_u64().unwrap() <= 4,
+        "{figures}"
+    );
+}
+
 /// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
 /// ones are localised), with `extra` arguments; `None` without the shared data.
 fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {

@@ -9,7 +9,10 @@
 //! sum over a scan's points at level `h` bounds every translation in that window from above.
 //! For each heading, windows are scored coarsest first and split best-first; a window is
 //! dropped as soon as its bound cannot beat the candidates already found. Only windows holding
-//! a free cell are searched: the robot stands in free space.
+//! a cell the robot may stand on are searched: floor the map saw free, or cells it never
+//! observed within `unknown_reach_m` of such floor (a room the map's scans saw only through its
+//! door). Map cells it never observed score as [`unknown_share`] of a wall: a return there
+//! is no evidence against a place.
 //!
 //! Instead of the single best pose the search keeps the best few that are *distinct* (further
 //! apart than `distinct_m` or `distinct_deg`); each is refined by ICP and ranked by the scan's
@@ -18,13 +21,13 @@
 //! (tempered) likelihood among them: a long corridor, or a room that looks the same turned
 //! round, yields several nearly equal places and so a low confidence.
 
-use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
+use lidarfleet_formats::rosmap::{distance_field, Cell, OccupancyMap};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 
 use crate::field::DistanceField;
 use crate::icp::{align, align_multi_start, Alignment, IcpParams};
-use crate::likelihood::log_likelihood;
+use crate::likelihood::{log_likelihood, unknown_share};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalParams {
@@ -49,6 +52,10 @@ pub struct GlobalParams {
     /// Scan points are not independent (a wall is seen by many beams, the map misses what
     /// moved): their joint log-likelihood is multiplied by this before places are compared.
     pub tempering: f64,
+    /// How far from floor the map saw free the robot may stand in cells the map never
+    /// observed. A map made from part of a log has seen many rooms only through their doors; 0
+    /// searches free cells alone.
+    pub unknown_reach_m: f64,
 }
 
 impl Default for GlobalParams {
@@ -65,6 +72,7 @@ impl Default for GlobalParams {
             candidates: 6,
             min_match: 0.2,
             tempering: 0.1,
+            unknown_reach_m: 2.0,
         }
     }
 }
@@ -120,7 +128,7 @@ pub struct GlobalMatcher {
     /// Per level, `(width + 2 margin) x (height + 2 margin)` match values, 0..255: at each
     /// cell the best level-0 value of the window that starts there.
     levels: Vec<Vec<u8>>,
-    /// Per level, whether the window holds a free cell.
+    /// Per level, whether the window holds a cell the robot may stand on.
     free: Vec<Vec<bool>>,
 }
 
@@ -143,6 +151,10 @@ impl GlobalMatcher {
         );
         assert!(params.resolution_m > 0.0 && params.sigma_m > 0.0);
         assert!(params.max_range_m > 0.0 && params.max_range_m.is_finite());
+        assert!(
+            params.unknown_reach_m >= 0.0,
+            "unknown_reach_m must not be negative"
+        );
         let pool = (params.resolution_m / map.resolution_m).round().max(1.0) as usize;
         let resolution = pool as f64 * map.resolution_m;
         let (width, height) = (map.width.div_ceil(pool), map.height.div_ceil(pool));
@@ -152,13 +164,26 @@ impl GlobalMatcher {
         let mut match0 = vec![0u8; stride * rows];
         let mut free0 = vec![false; stride * rows];
         let inverse = -0.5 / (params.sigma_m * params.sigma_m);
+        let unknown = (255.0 * unknown_share(field)).round() as u8;
+        let free_cells: Vec<bool> = map.cells.iter().map(|c| *c == Cell::Free).collect();
+        let to_free = distance_field(&free_cells, map.width, map.height);
+        let reach_cells = params.unknown_reach_m / map.resolution_m;
         for row in 0..map.height {
             for column in 0..map.width {
                 let d = field.at_cell(column, row);
-                let value = (255.0 * (d * d * inverse).exp()).round() as u8;
+                let (x, y) = map.cell_centre(column, row);
+                let value = if field.cannot_say(x, y, d) {
+                    unknown
+                } else {
+                    (255.0 * (d * d * inverse).exp()).round() as u8
+                };
                 let k = (row / pool + margin) * stride + column / pool + margin;
                 match0[k] = match0[k].max(value);
-                free0[k] |= map.get(column, row) == Cell::Free;
+                free0[k] |= match map.get(column, row) {
+                    Cell::Free => true,
+                    Cell::Unknown => to_free[row * map.width + column] <= reach_cells,
+                    Cell::Occupied => false,
+                };
             }
         }
         let mut levels = vec![match0];
@@ -817,6 +842,35 @@ mod tests {
             assert!(e_m < 0.05 && e_deg < 0.5, "{truth:?}: {found:?}");
             assert!(found.confidence > 0.7, "{truth:?}: {found:?}");
         }
+    }
+
+    #[test]
+    fn a_robot_in_a_room_the_map_saw_only_through_its_door_is_found() {
+        // The office's south-west room as a map made from a log that only looked in at its door:
+        // it holds the room's walls and pillar, but its floor only within 1.5 m of the door.
+        let mut map = office();
+        map.fill_rect(0.1, 0.1, 7.9, 5.5, Cell::Unknown);
+        map.fill_rect(3.0, 2.5, 3.6, 3.1, Cell::Occupied);
+        let truth = Pose2 {
+            x_m: 2.0,
+            y_m: 4.0,
+            yaw_rad: 0.3,
+        };
+        let (found, e_m, e_deg) = relocalise(&map, truth);
+        assert!(e_m < 0.05 && e_deg < 0.5, "{found:?}");
+        // Searching only the floor the map saw free, the place is not found.
+        let field = DistanceField::new(&map, 1.0);
+        let free_only = GlobalParams {
+            unknown_reach_m: 0.0,
+            ..GlobalParams::default()
+        };
+        let found = GlobalMatcher::new(&map, &field, free_only)
+            .relocalise(&field, &scan(&map, truth, 0.01, 7));
+        let best = found.best().expect("a place").pose;
+        assert!(
+            (best.x_m - truth.x_m).hypot(best.y_m - truth.y_m) > 0.3,
+            "{found:?}"
+        );
     }
 
     #[test]
