@@ -129,7 +129,7 @@ pub struct GlobalMatcher {
     /// cell the best level-0 value of the window that starts there.
     levels: Vec<Vec<u8>>,
     /// Per level, whether the window holds a cell the robot may stand on.
-    free: Vec<Vec<bool>>,
+    standable: Vec<Vec<bool>>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -162,7 +162,7 @@ impl GlobalMatcher {
         let margin = (1usize << (params.levels - 1)) + reach;
         let (stride, rows) = (width + 2 * margin, height + 2 * margin);
         let mut match0 = vec![0u8; stride * rows];
-        let mut free0 = vec![false; stride * rows];
+        let mut standable0 = vec![false; stride * rows];
         let inverse = -0.5 / (params.sigma_m * params.sigma_m);
         let unknown = (255.0 * unknown_share(field)).round() as u8;
         let free_cells: Vec<bool> = map.cells.iter().map(|c| *c == Cell::Free).collect();
@@ -179,7 +179,7 @@ impl GlobalMatcher {
                 };
                 let k = (row / pool + margin) * stride + column / pool + margin;
                 match0[k] = match0[k].max(value);
-                free0[k] |= match map.get(column, row) {
+                standable0[k] |= match map.get(column, row) {
                     Cell::Free => true,
                     Cell::Unknown => to_free[row * map.width + column] <= reach_cells,
                     Cell::Occupied => false,
@@ -187,12 +187,12 @@ impl GlobalMatcher {
             }
         }
         let mut levels = vec![match0];
-        let mut free = vec![free0];
+        let mut standable = vec![standable0];
         for h in 1..params.levels {
             let half = 1usize << (h - 1);
-            let (below, below_free) = (&levels[h - 1], &free[h - 1]);
+            let (below, below_standable) = (&levels[h - 1], &standable[h - 1]);
             let mut level = vec![0u8; stride * rows];
-            let mut level_free = vec![false; stride * rows];
+            let mut level_standable = vec![false; stride * rows];
             for y in 0..rows {
                 for x in 0..stride {
                     let mut best = 0u8;
@@ -201,15 +201,15 @@ impl GlobalMatcher {
                         if x + dx < stride && y + dy < rows {
                             let k = (y + dy) * stride + x + dx;
                             best = best.max(below[k]);
-                            any |= below_free[k];
+                            any |= below_standable[k];
                         }
                     }
                     level[y * stride + x] = best;
-                    level_free[y * stride + x] = any;
+                    level_standable[y * stride + x] = any;
                 }
             }
             levels.push(level);
-            free.push(level_free);
+            standable.push(level_standable);
         }
         Self {
             params: GlobalParams {
@@ -222,7 +222,7 @@ impl GlobalMatcher {
             stride,
             origin: [map.origin_x_m, map.origin_y_m],
             levels,
-            free,
+            standable,
         }
     }
 
@@ -264,8 +264,9 @@ impl GlobalMatcher {
         sums
     }
 
-    fn is_free(&self, level: usize, i: i32, j: i32) -> bool {
-        self.free[level][self.index(i, j)]
+    /// Whether the window at (i, j) of `level` holds a cell the robot may stand on.
+    fn may_stand(&self, level: usize, i: i32, j: i32) -> bool {
+        self.standable[level][self.index(i, j)]
     }
 
     fn pose_of(&self, c: &Candidate, headings: usize) -> Pose2 {
@@ -309,7 +310,7 @@ impl GlobalMatcher {
         for (heading, offsets) in offsets.iter().enumerate() {
             for j in (0..self.height).step_by(step as usize) {
                 for i in (0..self.width).step_by(step as usize) {
-                    if self.is_free(top, i, j) {
+                    if self.may_stand(top, i, j) {
                         roots.push(Candidate {
                             heading,
                             i,
@@ -689,7 +690,7 @@ impl Search<'_> {
                 .zip(scores)
             {
                 let (i, j) = (c.i + di, c.j + dj);
-                if i < m.width && j < m.height && m.is_free(level - 1, i, j) {
+                if i < m.width && j < m.height && m.may_stand(level - 1, i, j) {
                     children[count] = Candidate { i, j, score, ..*c };
                     count += 1;
                 }
