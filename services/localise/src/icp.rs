@@ -259,19 +259,19 @@ pub fn align_turned(
         (a.pose.x_m - b.pose.x_m).hypot(a.pose.y_m - b.pose.y_m) < 0.01
             && wrap(a.pose.yaw_rad - b.pose.yaw_rad).abs() < 0.2f64.to_radians()
     };
-    if runs.iter().all(|a| same(a, &first)) {
+    let mut distinct: Vec<Alignment> = Vec::with_capacity(runs.len());
+    for a in runs {
+        if distinct.iter().all(|b| !same(&a, b)) {
+            distinct.push(a);
+        }
+    }
+    if distinct.len() == 1 {
         return first;
     }
     let likely = |a: &Alignment| log_likelihood(field, points, a.pose) + prior.log_density(a.pose);
-    let mut scored: Vec<(Alignment, f64)> = Vec::with_capacity(runs.len());
-    for a in runs {
-        if scored.iter().all(|(b, _)| !same(&a, b)) {
-            let l = likely(&a);
-            scored.push((a, l));
-        }
-    }
-    scored
+    distinct
         .into_iter()
+        .map(|a| (a, likely(&a)))
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .map_or(first, |(a, _)| a)
 }
