@@ -67,7 +67,8 @@ pub enum LocaliserStatus {
     Relocalising,
     /// Matches have been poor for too long; the pose is not to be trusted.
     Lost,
-    /// The last scan had too few valid points to match: the pose is odometry's prediction.
+    /// The last scan was not matched (too few valid points, or a match refused where the scan
+    /// does not fit the prediction either): the pose is odometry's prediction.
     Degraded,
 }
 

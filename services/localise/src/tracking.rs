@@ -16,7 +16,8 @@ pub struct TrackerParams {
     /// correction odometry could need.
     pub max_jump_m: f64,
     pub max_turn_deg: f64,
-    /// Scans with fewer points are not matched (status `Degraded`).
+    /// Scans with fewer points are not matched (status `Degraded`, as for a scan that neither
+    /// matches nor fits the prediction).
     pub min_points: usize,
     /// Scans in a row that support neither the match nor the prediction (fewer than
     /// `min_score` of their points on walls at either) before the status is `Lost`.
@@ -28,6 +29,10 @@ pub struct TrackerParams {
     /// millimetre over one 25 ms scan; these also carry the uncertainty of the pose it starts
     /// from.
     pub prediction_sigma: [f64; 3],
+    /// How much more odometry's prediction may be off for the motion it measured: what a
+    /// scan every few centimetres never notices, but scans a metre apart (a log recorded only
+    /// as the robot moved, a slow or dropped scan stream) do.
+    pub odometry_drift: OdometryDrift,
     /// The same with no odometry (the pose is predicted to stay where it was): as far as the
     /// robot can move between two scans.
     pub unpredicted_sigma: [f64; 3],
@@ -45,6 +50,7 @@ impl Default for TrackerParams {
             min_points: 20,
             lost_after: 40,
             prediction_sigma: [0.02, 0.02, 0.5f64.to_radians()],
+            odometry_drift: OdometryDrift::default(),
             unpredicted_sigma: [0.5, 0.5, 10f64.to_radians()],
             icp: IcpParams {
                 max_distance_m: 0.2,
@@ -53,6 +59,47 @@ impl Default for TrackerParams {
         }
     }
 }
+
+/// How odometry's error grows with the motion it measures (after the motion model of Thrun,
+/// Burgard and Fox's "Probabilistic Robotics", 5.4, that AMCL's `odom_alpha` parameters set):
+/// each deviation grows in proportion to the distance driven and the angle turned.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OdometryDrift {
+    /// Position error per metre driven (m/m).
+    pub xy_per_m: f64,
+    /// Heading error per radian turned (rad/rad).
+    pub yaw_per_rad: f64,
+    /// Heading error per metre driven (rad/m): wheels of unequal size, slip.
+    pub yaw_per_m: f64,
+}
+
+impl Default for OdometryDrift {
+    /// 10 % of the distance, 10 % of the turn and 5.7 deg a metre: wide enough for the Intel
+    /// lab log's raw odometry, whose heading disagrees with the corrected poses' by 4-5 deg a
+    /// metre. At 40 scans a second it adds under 0.1 deg and 2 mm.
+    fn default() -> Self {
+        Self {
+            xy_per_m: 0.1,
+            yaw_per_rad: 0.1,
+            yaw_per_m: 0.1,
+        }
+    }
+}
+
+impl OdometryDrift {
+    /// `sigma` (x, y in metres, yaw in radians) widened for a step of odometry.
+    pub fn widen(&self, sigma: [f64; 3], step: Pose2) -> [f64; 3] {
+        let driven = step.x_m.hypot(step.y_m);
+        let turned = wrap(step.yaw_rad).abs();
+        let xy = self.xy_per_m * driven;
+        let yaw = self.yaw_per_rad * turned + self.yaw_per_m * driven;
+        [sigma[0].hypot(xy), sigma[1].hypot(xy), sigma[2].hypot(yaw)]
+    }
+}
+
+/// A prediction whose heading is known to less than this (one deviation) is matched from
+/// several headings ([`turns_across`]), as a pose given with its uncertainty is.
+const TURNED_FROM_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 
 /// The outcome of one scan.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -126,35 +173,41 @@ impl Tracker {
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
         let mut supported = false;
         if points.len() >= p.min_points {
-            let sigma = match (self.settling, odometry_step) {
-                (Some(sigma), _) => sigma,
-                (None, Some(_)) => p.prediction_sigma,
-                (None, None) => p.unpredicted_sigma,
+            // How far the prediction may be off, and whether that bounds how far a match may
+            // move it (without odometry the wide guess does not: `max_jump_m` does).
+            let (sigma, gated_by_sigma) = match (self.settling, odometry_step) {
+                (Some(sigma), _) => (sigma, true),
+                (None, Some(step)) => (p.odometry_drift.widen(p.prediction_sigma, step), true),
+                (None, None) => (p.unpredicted_sigma, false),
             };
             let prior = Prior {
                 pose: predicted,
                 sigma,
             };
-            let (a, max_jump_m, max_turn_rad) = match self.settling {
+            let a = if self.settling.is_some() || (gated_by_sigma && sigma[2] >= TURNED_FROM_RAD) {
+                // From a pose given with its uncertainty, or after a long step of odometry:
+                // starts every 4 deg across two deviations of heading (a start several
+                // degrees off is what most often leaves ICP in a wrong minimum).
+                align_turned(
+                    field,
+                    points,
+                    predicted,
+                    &turns_across(sigma[2]),
+                    Some(&prior),
+                )
+            } else {
                 // From odometry's prediction at scan rate one start suffices; extra starts
                 // turned a few degrees only let clutter the map lacks (boxes by the walls)
                 // pick a wrong one.
-                None => (
-                    align_with_prior(field, points, predicted, &p.icp, Some(&prior)),
-                    p.max_jump_m,
-                    p.max_turn_deg.to_radians(),
-                ),
-                // From a pose given with its uncertainty: starts every 4 deg across two
-                // deviations of heading (a start several degrees off is what most often
-                // leaves ICP in a wrong minimum).
-                Some(sigma) => {
-                    let turns = turns_across(sigma[2]);
-                    (
-                        align_turned(field, points, predicted, &turns, Some(&prior)),
-                        (3.0 * sigma[0].hypot(sigma[1])).max(p.max_jump_m),
-                        (3.0 * sigma[2]).max(p.max_turn_deg.to_radians()),
-                    )
-                }
+                align_with_prior(field, points, predicted, &p.icp, Some(&prior))
+            };
+            let (max_jump_m, max_turn_rad) = if gated_by_sigma {
+                (
+                    (3.0 * sigma[0].hypot(sigma[1])).max(p.max_jump_m),
+                    (3.0 * sigma[2]).max(p.max_turn_deg.to_radians()),
+                )
+            } else {
+                (p.max_jump_m, p.max_turn_deg.to_radians())
             };
             // ICP minimises a robust cost, not the inlier count: clutter the map lacks can pull
             // it to a pose that fits fewer points than the prediction did. Such a match is
@@ -178,6 +231,12 @@ impl Tracker {
                 track.status = LocaliserStatus::Initialising;
             }
             supported = track.accepted || at_prediction as f64 >= p.min_score * points.len() as f64;
+            // Neither matched nor fitting the prediction: the pose is odometry's alone, and
+            // says so. On the Intel log's half split, driven in order, such poses published
+            // as tracking were 104 of the 107 wrong ones.
+            if !supported && track.status == LocaliserStatus::Tracking {
+                track.status = LocaliserStatus::Degraded;
+            }
             if !track.accepted {
                 track.score = at_prediction as f64 / points.len() as f64;
             }
@@ -262,11 +321,13 @@ mod tests {
                     .status
             })
             .collect();
+        // Neither the refused match nor the prediction fits the scan: the pose is odometry's
+        // alone (degraded), until lost.
         assert_eq!(
             statuses,
             [
-                LocaliserStatus::Tracking,
-                LocaliserStatus::Tracking,
+                LocaliserStatus::Degraded,
+                LocaliserStatus::Degraded,
                 LocaliserStatus::Lost
             ]
         );
@@ -310,6 +371,65 @@ mod tests {
         };
         let after = tracker.update(&field, &scan(&map, far, 0.01, 6), None);
         assert!(!after.accepted, "{after:?}");
+    }
+
+    #[test]
+    fn scans_a_metre_apart_are_tracked_through_odometry_that_drifts_with_the_distance() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        // Along the room's lower half and back up, a metre a scan; odometry turns 12 deg less
+        // than the robot each step (more than the 10 deg a match may turn a prediction at scan
+        // rate) and drives 8 cm short.
+        let route = [
+            (1.5, 1.5, 0.0),
+            (2.5, 1.6, 5.0),
+            (3.5, 1.8, 10.0),
+            (3.6, 2.8, 60.0),
+            (3.0, 3.6, 120.0),
+            (2.0, 3.9, 170.0),
+            (1.0, 3.5, 200.0),
+        ]
+        .map(|(x_m, y_m, yaw_deg): (f64, f64, f64)| Pose2 {
+            x_m,
+            y_m,
+            yaw_rad: yaw_deg.to_radians(),
+        });
+        let drive = |params: TrackerParams| {
+            let mut tracker = Tracker::new(params, route[0]);
+            route
+                .windows(2)
+                .enumerate()
+                .map(|(k, w)| {
+                    let step = w[0].between(&w[1]);
+                    let odometry = Pose2 {
+                        x_m: step.x_m - 0.08,
+                        yaw_rad: step.yaw_rad - 12f64.to_radians(),
+                        ..step
+                    };
+                    let track =
+                        tracker.update(&field, &scan(&map, w[1], 0.01, k as u64), Some(odometry));
+                    let error = (track.pose.x_m - w[1].x_m).hypot(track.pose.y_m - w[1].y_m);
+                    (track, error)
+                })
+                .collect::<Vec<_>>()
+        };
+        for (track, error) in drive(TrackerParams::default()) {
+            assert!(track.accepted && error < 0.02, "{error} m: {track:?}");
+        }
+        // With the prediction held as tightly as at 40 scans a second, the drift is refused
+        // or followed.
+        let tight = drive(TrackerParams {
+            odometry_drift: OdometryDrift {
+                xy_per_m: 0.0,
+                yaw_per_rad: 0.0,
+                yaw_per_m: 0.0,
+            },
+            ..TrackerParams::default()
+        });
+        assert!(
+            tight.iter().any(|(t, e)| !t.accepted || *e > 0.1),
+            "{tight:?}"
+        );
     }
 
     #[test]
