@@ -8,11 +8,14 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::{DistanceField, Walls};
-use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
-use lidarfleet_localise::icp::{align_multi_start, align_turned, turns_across, Prior};
+use lidarfleet_localise::global::{
+    Confirmation, GlobalMatcher, GlobalParams, ScanWindow, SPACING_TURN_DEG,
+};
+use lidarfleet_localise::icp::{align_multi_start, align_turned, turns_across, Alignment, Prior};
+use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
-use lidarfleet_proto::localisation::Pose2;
+use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
@@ -112,10 +115,22 @@ pub struct EvalLocaliseArgs {
     /// default is the localise service's `--relocalise-window`.
     #[arg(long, default_value_t = 6)]
     pub window: usize,
+    /// With `--global`: driving between two scans of the window (or a 15 deg turn), as the
+    /// service's `--relocalise-spacing-m`. A scan nearer the window's latest is not searched
+    /// for; as in the service, the last search's place carried by odometry is its pose (0:
+    /// every scan searched for, the window its consecutive scans).
+    #[arg(long, default_value_t = 1.0)]
+    pub spacing_m: f64,
     /// With `--global`: a relocalisation at or above this confidence counts as claimed; the
     /// figures say how many claimed poses were wrong.
     #[arg(long, default_value_t = 0.5)]
     pub confidence: f64,
+    /// Drive the localised scans in order through what the `localise` service does with each
+    /// (tracking with the log's odometry, and when lost a search of the whole map until two
+    /// confident windows agree), from the first one's perturbed pose (with `--global`: from
+    /// nowhere). The figures say how often the pose it gives as tracked is wrong.
+    #[arg(long)]
+    pub track: bool,
     /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
     /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
     #[arg(long)]
@@ -227,6 +242,9 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let map =
         build(&mapping, &MapParams::default()).context("no usable beams in the map's scans")?;
     let field = DistanceField::new(&map, 1.0);
+    if args.track {
+        return eval_track(&args, &scans, &odometry, &test, &map, &field);
+    }
     let global = args
         .global
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
@@ -241,6 +259,9 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     let (mut confirm, mut confirmed, mut confirmed_wrong) =
         (Confirmation::new(0.3, 5.0), 0usize, 0usize);
     let mut window = ScanWindow::new(args.window);
+    // The last search's place and confidence, and the odometry there.
+    let mut last_search: Option<(Alignment, f64, Pose2)> = None;
+    let mut searches = 0usize;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
     let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
@@ -277,12 +298,23 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             }));
         }
         let t0 = Instant::now();
-        let (result, confidence) = match &global {
-            Some(matcher) => {
-                // This scan and the localised ones just before it, linked by the log's odometry.
-                let found =
-                    window.push_and_relocalise(matcher, &field, odometry[index], points.clone());
-                let near = |a: &lidarfleet_localise::icp::Alignment| {
+        let at = odometry[index];
+        // As the service does until the robot has moved enough to search again: the last
+        // search's place, carried by odometry.
+        let carried = last_search
+            .filter(|_| !window.is_spaced(at, args.spacing_m))
+            .map(|(last, confidence, then)| {
+                let pose = last.pose.compose(&then.between(&at));
+                (Alignment { pose, ..last }, confidence)
+            });
+        let searched = carried.is_none();
+        let (result, confidence) = match (&global, carried) {
+            (Some(_), Some(carried)) => carried,
+            (Some(matcher), None) => {
+                searches += 1;
+                // This scan and the localised ones before it, linked by the log's odometry.
+                let found = window.push_and_relocalise(matcher, &field, at, points.clone());
+                let near = |a: &Alignment| {
                     (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 0.3
                         && wrap(a.pose.yaw_rad - truth.yaw_rad).abs() < 5f64.to_radians()
                 };
@@ -291,18 +323,18 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                 }
                 match found.best() {
                     Some(best) if found.confidence >= 0.6 => {
-                        if confirm.offer(best.pose, odometry[index]) {
+                        if confirm.offer(best.pose, at) {
                             confirmed += 1;
                             confirmed_wrong += usize::from(!near(best));
                         }
                     }
                     _ => confirm.reset(),
                 }
-                match found.best() {
+                let result = match found.best() {
                     Some(best) => (*best, found.confidence),
                     // Nothing in the map fits: a failure, said as one.
                     None => (
-                        lidarfleet_localise::icp::Alignment {
+                        Alignment {
                             pose: Pose2 {
                                 x_m: f64::INFINITY,
                                 y_m: f64::INFINITY,
@@ -315,9 +347,11 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                         },
                         0.0,
                     ),
-                }
+                };
+                last_search = Some((result.0, result.1, at));
+                result
             }
-            None => {
+            (None, _) => {
                 let prior = Prior {
                     pose: initial,
                     sigma: [
@@ -342,7 +376,10 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                 (result, 1.0)
             }
         };
-        times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        // With --global, the time of a search (a scan not searched for costs nothing).
+        if searched {
+            times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
         estimates.push((scan.stamp_s, result.pose));
         let e_m = (result.pose.x_m - truth.x_m).hypot(result.pose.y_m - truth.y_m);
         let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
@@ -445,6 +482,12 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             "global: success {:.1} %; {claimed} claimed at confidence >= {}, {confident_wrong} of them wrong; {truth_not_first} found the true place but ranked another first",
             (1.0 - fail_rate) * 100.0,
             args.confidence
+        );
+        println!(
+            "searched for: {searches} of {} scans (the others within {} m and {} deg of the window's latest, placed by odometry from it)",
+            test.len(),
+            args.spacing_m,
+            SPACING_TURN_DEG
         );
         println!(
             "confirmed by the next window at confidence >= 0.6 (as the service takes a fix): {confirmed}, {confirmed_wrong} of them wrong"
@@ -635,6 +678,142 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         }
     }
     println!("{figures}");
+    Ok(())
+}
+
+/// `eval localise --track`: the localised scans, in the log's order, through the service's
+/// [`Localiser`] with the log's wheel odometry.
+fn eval_track(
+    args: &EvalLocaliseArgs,
+    scans: &[PosedScan],
+    odometry: &[Pose2],
+    test: &[usize],
+    map: &lidarfleet_formats::rosmap::OccupancyMap,
+    field: &DistanceField,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(!args.peer, "--peer does not apply with --track");
+    let matcher = GlobalMatcher::new(map, field, GlobalParams::default());
+    let start = match test.first() {
+        Some(_) if args.global => Start::Unknown,
+        Some(&first) => {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+            let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
+            let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
+            let truth = scans[first].pose;
+            Start::At {
+                pose: Pose2 {
+                    x_m: truth.x_m + xy.sample(&mut rng),
+                    y_m: truth.y_m + xy.sample(&mut rng),
+                    yaw_rad: truth.yaw_rad + yaw.sample(&mut rng),
+                },
+                sigma: [
+                    args.noise_xy_m,
+                    args.noise_xy_m,
+                    args.noise_deg.to_radians(),
+                ],
+            }
+        }
+        None => anyhow::bail!("no scans to localise"),
+    };
+    let mut localiser = Localiser::new(LocaliserParams::default(), start);
+    // Per status: (scans, wrong: over 0.3 m or 5 deg).
+    let mut by_status: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
+    let (mut tracked_m, mut tracked_deg) = (Vec::new(), Vec::new());
+    let (mut match_ms, mut search_ms) = (Vec::new(), Vec::new());
+    let (mut fixes, mut fixes_wrong, mut lost) = (0usize, 0usize, 0usize);
+    let mut first_tracked = None;
+    for (k, &index) in test.iter().enumerate() {
+        let scan = &scans[index];
+        let points: Vec<[f64; 2]> = scan
+            .beams
+            .iter()
+            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
+            .map(|(a, r)| [r * a.cos(), r * a.sin()])
+            .collect();
+        let t0 = Instant::now();
+        let update = localiser.update(field, &matcher, points, Some(odometry[index]));
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let truth = scan.pose;
+        let e_m = (update.pose.x_m - truth.x_m).hypot(update.pose.y_m - truth.y_m);
+        let e_deg = wrap(update.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
+        let wrong = !(e_m <= 0.3 && e_deg <= 5.0);
+        match &update.event {
+            Some(Event::Searched(_)) => search_ms.push(ms),
+            Some(Event::Relocalised(_)) => {
+                search_ms.push(ms);
+                fixes += 1;
+                fixes_wrong += usize::from(wrong);
+            }
+            Some(Event::Lost) => lost += 1,
+            None if !localiser.is_relocalising() => match_ms.push(ms),
+            None => {}
+        }
+        let entry = by_status.entry(format!("{:?}", update.status)).or_default();
+        entry.0 += 1;
+        entry.1 += usize::from(wrong);
+        if update.status == LocaliserStatus::Tracking {
+            first_tracked.get_or_insert(k);
+            tracked_m.push(e_m);
+            tracked_deg.push(e_deg);
+        }
+    }
+    let sorted = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let (tracked_m, tracked_deg) = (sorted(tracked_m), sorted(tracked_deg));
+    let (match_ms, search_ms) = (sorted(match_ms), sorted(search_ms));
+    let q = |v: &[f64], p: f64| lidarfleet_monitor::percentile(v, p);
+    let n = test.len();
+    let (tracking, tracking_wrong) = by_status.get("Tracking").copied().unwrap_or_default();
+    println!(
+        "{n} scans in the log's order from {}, with its wheel odometry, through the localise service's tracking and relocalisation",
+        if args.global {
+            "no initial pose".to_string()
+        } else {
+            format!(
+                "the first one's pose perturbed by N(0, {} m) x N(0, {} deg)",
+                args.noise_xy_m, args.noise_deg
+            )
+        }
+    );
+    println!("| status | scans | wrong (over 0.3 m or 5 deg) |\n|---|---:|---:|");
+    for (status, (count, wrong)) in &by_status {
+        println!("| {status} | {count} | {wrong} |");
+    }
+    println!(
+        "tracking: {tracking} of {n} scans ({:.1} %), {tracking_wrong} of them wrong; median {:.4} m, {:.3} deg, p95 {:.4} m",
+        100.0 * tracking as f64 / n.max(1) as f64,
+        q(&tracked_m, 0.5),
+        q(&tracked_deg, 0.5),
+        q(&tracked_m, 0.95),
+    );
+    println!(
+        "lost {lost} times; {fixes} relocalisations taken, {fixes_wrong} of them wrong; first tracked at scan {}",
+        first_tracked.map_or("-".to_string(), |k| k.to_string())
+    );
+    println!(
+        "time: {:.3} ms a tracked scan (median), {:.1} ms a search ({} searches)",
+        q(&match_ms, 0.5),
+        q(&search_ms, 0.5),
+        search_ms.len()
+    );
+    println!(
+        "{}",
+        serde_json::json!({
+            "scans": n,
+            "tracking_rate": tracking as f64 / n.max(1) as f64,
+            "tracking_wrong": tracking_wrong,
+            "median_m": q(&tracked_m, 0.5),
+            "p95_m": q(&tracked_m, 0.95),
+            "median_deg": q(&tracked_deg, 0.5),
+            "lost": lost,
+            "relocalisations": fixes,
+            "relocalisations_wrong": fixes_wrong,
+            "ms_per_scan_median": q(&match_ms, 0.5),
+            "ms_per_search_median": q(&search_ms, 0.5),
+        })
+    );
     Ok(())
 }
 

@@ -100,6 +100,39 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
 
 /// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
 /// ones are localised), with `extra` arguments; `None` without the shared data.
+/// The second half of the log driven in order through what the localise service does with
+/// each scan, from the first one's perturbed pose, with the log's raw wheel odometry between
+/// scans half a metre apart. That odometry's heading disagrees with the corrected poses' by
+/// 4-5 deg a metre; with the prediction held to the 0.5 deg a scan at 40 Hz needs, 241 of the
+/// 338 poses published as tracking were wrong (over 0.3 m or 5 deg). Known to within the
+/// odometry's drift over each step, and a pose neither matched nor fitting the scan published
+/// as degraded, not tracking: 3 of 274 (2.7 cm median), and none of the 454 when every place is
+/// in the map.
+#[test]
+fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
+    let Some(figures) = intel(&["--split", "half", "--track"]) else {
+        return;
+    };
+    let rate = figures["tracking_rate"].as_f64().unwrap();
+    let wrong = figures["tracking_wrong"].as_u64().unwrap();
+    assert!(rate > 0.5, "{figures}");
+    assert!((wrong as f64) < 0.02 * rate * 455.0, "{figures}");
+    assert!(figures["median_m"].as_f64().unwrap() < 0.03, "{figures}");
+    assert!(
+        figures["relocalisations_wrong"].as_u64().unwrap() == 0,
+        "{figures}"
+    );
+    let every_place = intel_interleaved(&["--track"]).unwrap();
+    assert!(
+        every_place["tracking_rate"].as_f64().unwrap() > 0.95,
+        "{every_place}"
+    );
+    assert!(
+        every_place["tracking_wrong"].as_u64().unwrap() <= 2,
+        "{every_place}"
+    );
+}
+
 fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {
     intel(&[&["--split", "interleave"], extra].concat())
 }

@@ -9,8 +9,12 @@
 //! A match is accepted when at least `--min-score` of the scan's points lie on the map's walls
 //! and it moves the pose no further from the prediction than `--max-jump-m` and
 //! `--max-turn-deg`; otherwise the prediction stands (the pose never jumps to one the score
-//! does not support) and `match_quality` says so. A scan with fewer than `--min-points` valid
-//! points is not matched: the status is `Degraded` and the pose is the prediction.
+//! does not support) and `match_quality` says so; where the scan does not fit the prediction
+//! either, the status is `Degraded`. A scan with fewer than `--min-points` valid points is not
+//! matched: the status is `Degraded` and the pose is the prediction. The prediction is known to
+//! within odometry's drift over the step (`tracking::OdometryDrift`), so scans far apart (a
+//! stream that slows or drops) are matched across that, from several headings once it exceeds
+//! 2 deg.
 //!
 //! An `--initial-pose` is known only to `--initial-sigma` (0.2 m, 5 deg unless told): until a
 //! scan confirms it, scans are matched from headings across that uncertainty, pulled towards
@@ -42,11 +46,12 @@ use clap::Args;
 use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
-use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
+use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Relocalisation};
+use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, Update};
 use lidarfleet_localise::odometry::OdometryHistory;
-use lidarfleet_localise::tracking::{Tracker, TrackerParams};
+use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
-use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
+use lidarfleet_proto::localisation::{Pose2, PoseEstimate};
 use lidarfleet_proto::sensors::WheelOdometry;
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -119,13 +124,6 @@ pub struct LocaliseArgs {
     pub confirm_deg: f64,
 }
 
-/// What the localiser does with the next scan.
-#[derive(Debug, Clone)]
-enum Mode {
-    Tracking(Tracker),
-    Relocalising,
-}
-
 pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let robot: RobotId = args.node.member("localise").parse().context("--robot")?;
     anyhow::ensure!(
@@ -170,13 +168,21 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         map.resolution_m,
         started.elapsed().as_secs_f64() * 1e3
     );
-    let tracker_params = TrackerParams {
-        min_score: args.min_score,
-        max_jump_m: args.max_jump_m,
-        max_turn_deg: args.max_turn_deg,
-        min_points: args.min_points,
-        lost_after: args.lost_after,
-        ..TrackerParams::default()
+    let params = LocaliserParams {
+        tracker: TrackerParams {
+            min_score: args.min_score,
+            max_jump_m: args.max_jump_m,
+            max_turn_deg: args.max_turn_deg,
+            min_points: args.min_points,
+            lost_after: args.lost_after,
+            ..TrackerParams::default()
+        },
+        relocalise_window: args.relocalise_window,
+        relocalise_spacing_m: args.relocalise_spacing_m,
+        relocalise_min_driven_m: args.relocalise_min_driven_m,
+        min_confidence: args.min_confidence,
+        confirm_m: args.confirm_m,
+        confirm_deg: args.confirm_deg,
     };
     // Wider than this is not knowing where the robot is: leave out --initial-pose, and the
     // whole map is searched.
@@ -189,24 +195,21 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
              --initial-pose and the whole map is searched), got {other:?}"
         ),
     };
-    let mut mode = match args.initial_pose.as_slice() {
-        [] => Mode::Relocalising,
-        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => {
-            let pose = Pose2 {
+    let start = match args.initial_pose.as_slice() {
+        [] => Start::Unknown,
+        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Start::At {
+            pose: Pose2 {
                 x_m: *x,
                 y_m: *y,
                 yaw_rad: yaw.to_radians(),
-            };
-            Mode::Tracking(if initial_sigma.iter().all(|s| *s == 0.0) {
-                Tracker::new(tracker_params.clone(), pose)
-            } else {
-                Tracker::with_uncertainty(tracker_params.clone(), pose, initial_sigma)
-            })
-        }
+            },
+            sigma: initial_sigma,
+        },
         other => {
             anyhow::bail!("--initial-pose wants x,y,yaw_deg (three finite numbers), got {other:?}")
         }
     };
+    let mut localiser = Localiser::new(params, start);
     let mut scans = Subscriber::declare(
         &ctx.session,
         &topics::projected(&robot, &args.sensor),
@@ -244,11 +247,6 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Global relocalisations that resumed tracking",
         relocalised.clone(),
     );
-    let mut window = ScanWindow::new(args.relocalise_window);
-    let mut confirm = Confirmation::new(args.confirm_m, args.confirm_deg);
-    // The last search's best pose and confidence, republished until the robot has moved.
-    let mut last_search = (Pose2::IDENTITY, 0.0);
-    let mut odom_at_last_scan: Option<Pose2> = None;
     let mut unpredicted_in_a_row = 0u32;
     let mut seq = 0u64;
     loop {
@@ -277,133 +275,56 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             .filter(|p| p.x_m.is_finite() && p.y_m.is_finite())
             .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
             .collect();
-        let odometry_step = match (odom_at_last_scan, odom_now) {
-            (Some(before), Some(now)) => Some(before.between(&now)),
-            _ => None,
-        };
-        odom_at_last_scan = odom_now;
         let t0 = Instant::now();
-        let (estimate, quality, covariance, status) = match mode.clone() {
-            Mode::Relocalising => {
-                // Without odometry the scans cannot be linked: each is searched for alone.
-                if odom_now.is_none() {
-                    window.clear();
-                    confirm.reset();
-                }
-                let at = odom_now.unwrap_or(Pose2::IDENTITY);
-                // The window's scans are spaced by driving: scans from one spot add nothing.
-                let moved = window.last_odometry().is_none_or(|last| {
-                    let d = last.between(&at);
-                    d.x_m.hypot(d.y_m) >= args.relocalise_spacing_m
-                        || wrap(d.yaw_rad).abs() >= 15f64.to_radians()
-                });
-                if points.len() < args.min_points {
-                    poor.inc();
-                    (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising)
-                } else if !moved {
-                    // Until the robot has moved, the last search's guess stands.
-                    let (pose, confidence) = last_search;
-                    (pose, confidence, UNKNOWN, LocaliserStatus::Relocalising)
-                } else {
-                    let (m, f) = (matcher.clone(), field.clone());
-                    let (back, found) = tokio::task::spawn_blocking(move || {
-                        let found = window.push_and_relocalise(&m, &f, at, points);
-                        (window, found)
-                    })
-                    .await?;
-                    window = back;
-                    ctx.metrics.observe_stage("relocalise", t0);
-                    tracing::debug!(
-                        confidence = found.confidence,
-                        window = window.len(),
-                        "places: {}",
-                        found
-                            .places
-                            .iter()
-                            .take(4)
-                            .map(|p| format!(
-                                "({:.2}, {:.2}, {:.0} deg) ll {:.1} p {:.2} score {:.2}",
-                                p.alignment.pose.x_m,
-                                p.alignment.pose.y_m,
-                                p.alignment.pose.yaw_rad.to_degrees(),
-                                p.log_likelihood,
-                                p.posterior,
-                                p.alignment.score
-                            ))
-                            .collect::<Vec<_>>()
-                            .join("; ")
-                    );
-                    match found.best() {
-                        // A fix needs the whole window (one scan of a corridor fits too many
-                        // places) and the next confident window to agree with it.
-                        Some(best)
-                            if found.confidence >= args.min_confidence
-                                && window.len() >= args.relocalise_window
-                                && window.driven_m() >= args.relocalise_min_driven_m
-                                && confirm.offer(best.pose, at) =>
-                        {
-                            relocalised.inc();
-                            window.clear();
-                            mode = Mode::Tracking(Tracker::new(tracker_params.clone(), best.pose));
-                            tracing::info!(
-                                "relocalised at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}",
-                                best.pose.x_m,
-                                best.pose.y_m,
-                                best.pose.yaw_rad.to_degrees(),
-                                found.confidence
-                            );
-                            (
-                                best.pose,
-                                best.score,
-                                best.covariance,
-                                LocaliserStatus::Tracking,
-                            )
-                        }
-                        Some(best) => {
-                            if found.confidence < args.min_confidence
-                                || window.len() < args.relocalise_window
-                                || window.driven_m() < args.relocalise_min_driven_m
-                            {
-                                confirm.reset();
-                            }
-                            last_search = (best.pose, found.confidence);
-                            (
-                                best.pose,
-                                found.confidence,
-                                UNKNOWN,
-                                LocaliserStatus::Relocalising,
-                            )
-                        }
-                        None => {
-                            confirm.reset();
-                            (Pose2::IDENTITY, 0.0, UNKNOWN, LocaliserStatus::Relocalising)
-                        }
-                    }
-                }
+        let relocalising = localiser.is_relocalising();
+        // Matching and searching run on a blocking thread; scans that arrive meanwhile wait in
+        // the subscriber's queue.
+        let (f, m) = (field.clone(), matcher.clone());
+        let (back, update) = tokio::task::spawn_blocking(move || {
+            let update = localiser.update(&f, &m, points, odom_now);
+            (localiser, update)
+        })
+        .await?;
+        localiser = back;
+        // A search's time, or a match's; a scan that waits for the robot to move costs nothing.
+        match &update.event {
+            Some(Event::Searched(_) | Event::Relocalised(_)) => {
+                ctx.metrics.observe_stage("relocalise", t0)
             }
-            Mode::Tracking(mut tracker) => {
-                let f = field.clone();
-                let (track, tracker) = tokio::task::spawn_blocking(move || {
-                    let track = tracker.update(&f, &points, odometry_step);
-                    (track, tracker)
-                })
-                .await?;
-                ctx.metrics.observe_stage("localise", t0);
-                if !track.accepted {
-                    poor.inc();
-                }
-                mode = if track.status == LocaliserStatus::Lost {
-                    tracing::warn!(
-                        "{} poor scans in a row: lost, relocalising",
-                        args.lost_after
-                    );
-                    Mode::Relocalising
-                } else {
-                    Mode::Tracking(tracker)
-                };
-                (track.pose, track.score, track.covariance, track.status)
+            _ if relocalising => {}
+            _ => ctx.metrics.observe_stage("localise", t0),
+        }
+        if update.poor {
+            poor.inc();
+        }
+        match &update.event {
+            Some(Event::Lost) => {
+                tracing::warn!(
+                    "{} poor scans in a row: lost, relocalising",
+                    args.lost_after
+                )
             }
-        };
+            Some(Event::Searched(found)) => log_places(found),
+            Some(Event::Relocalised(found)) => {
+                log_places(found);
+                relocalised.inc();
+                tracing::info!(
+                    "relocalised at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}",
+                    update.pose.x_m,
+                    update.pose.y_m,
+                    update.pose.yaw_rad.to_degrees(),
+                    found.confidence
+                );
+            }
+            None => {}
+        }
+        let Update {
+            pose: estimate,
+            quality,
+            covariance,
+            status,
+            ..
+        } = update;
         seq += 1;
         out.put(&PoseEstimate {
             header: Header::new(
@@ -423,6 +344,29 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         })
         .await?;
     }
+}
+
+/// The places a search found, for debugging.
+fn log_places(found: &Relocalisation) {
+    tracing::debug!(
+        confidence = found.confidence,
+        "places: {}",
+        found
+            .places
+            .iter()
+            .take(4)
+            .map(|p| format!(
+                "({:.2}, {:.2}, {:.0} deg) ll {:.1} p {:.2} score {:.2}",
+                p.alignment.pose.x_m,
+                p.alignment.pose.y_m,
+                p.alignment.pose.yaw_rad.to_degrees(),
+                p.log_likelihood,
+                p.posterior,
+                p.alignment.score
+            ))
+            .collect::<Vec<_>>()
+            .join("; ")
+    );
 }
 
 /// Keeps `history` up to date with the odometry stream.
@@ -488,6 +432,3 @@ fn lock(
 
 /// Odometry kept for matching scans to: longer than any scan waits in its queue.
 const ODOMETRY_SPAN_NS: u64 = 5_000_000_000;
-
-/// The covariance published with a pose the localiser does not know.
-const UNKNOWN: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];

@@ -385,6 +385,10 @@ impl GlobalMatcher {
 /// found for any of them, or for the scans joined by odometry, is carried to the latest scan,
 /// and scored by walking it back through the window, refining at each scan, summing the
 /// scans' log-likelihoods ([`ScanWindow::relocalise`]).
+/// A turn on the spot this large spaces a window's scans as `spacing_m` of driving does
+/// ([`ScanWindow::is_spaced`]).
+pub const SPACING_TURN_DEG: f64 = 15.0;
+
 #[derive(Debug, Clone)]
 pub struct ScanWindow {
     capacity: usize,
@@ -434,6 +438,17 @@ impl ScanWindow {
     /// Where odometry was at the latest scan.
     pub fn last_odometry(&self) -> Option<Pose2> {
         self.scans.back().map(|s| s.odometry)
+    }
+
+    /// Whether a scan taken at `odometry` adds to the window: the robot drove `spacing_m` or
+    /// turned [`SPACING_TURN_DEG`] since its latest scan (or the window is empty). Scans from
+    /// one spot see the same walls again, and add nothing to tell places apart.
+    pub fn is_spaced(&self, odometry: Pose2, spacing_m: f64) -> bool {
+        self.last_odometry().is_none_or(|last| {
+            let d = last.between(&odometry);
+            d.x_m.hypot(d.y_m) >= spacing_m
+                || wrap(d.yaw_rad).abs() >= SPACING_TURN_DEG.to_radians()
+        })
     }
 
     pub fn len(&self) -> usize {

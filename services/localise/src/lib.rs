@@ -18,6 +18,8 @@
 //! - [`landmark::find_corner`]: map-free odometry from where two walls meet the floor.
 //! - [`tracking::Tracker`]: each scan matched near odometry's prediction, accepted only
 //!   where the match supports it; `Degraded` and `Lost` when it cannot.
+//! - [`localiser::Localiser`]: what the `localise` service does with each scan: tracking,
+//!   and when lost a search of the whole map, until two confident windows agree.
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
 //! - [`odometry::OdometryHistory`]: wheel odometry at a scan's stamp, not at its arrival.
 
@@ -26,6 +28,7 @@ pub mod global;
 pub mod icp;
 pub mod landmark;
 pub mod likelihood;
+pub mod localiser;
 pub mod mapping;
 pub mod odometry;
 pub mod tracking;

@@ -1,0 +1,367 @@
+//! What the `localise` service does with each scan, without its I/O: track near odometry's
+//! prediction; when lost (or never told where it is), search the whole map with a window of
+//! scans spaced by driving, and resume tracking once two confident windows agree.
+//!
+//! The service feeds it scans from the bus; `lidarfleet eval localise --track` feeds it a
+//! recorded log, so the service's behaviour is what the real data measures.
+
+use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
+
+use crate::field::DistanceField;
+use crate::global::{Confirmation, GlobalMatcher, Relocalisation, ScanWindow};
+use crate::tracking::{Tracker, TrackerParams};
+
+/// The covariance given with a pose the localiser does not know.
+pub const UNKNOWN_COVARIANCE: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocaliserParams {
+    pub tracker: TrackerParams,
+    /// Scans searched for together when relocalising.
+    pub relocalise_window: usize,
+    /// Driving between two scans of the window (or a turn of
+    /// [`crate::global::SPACING_TURN_DEG`]).
+    pub relocalise_spacing_m: f64,
+    /// A fix needs the window to span at least this much driving: scans taken while turning
+    /// on the spot see the same few metres around one place.
+    pub relocalise_min_driven_m: f64,
+    /// Least confidence of a relocalisation for tracking to resume from it.
+    pub min_confidence: f64,
+    /// A confident relocalisation is taken once the next confident one agrees with it (carried
+    /// by odometry) within this distance (m) and angle (deg).
+    pub confirm_m: f64,
+    pub confirm_deg: f64,
+}
+
+impl Default for LocaliserParams {
+    fn default() -> Self {
+        Self {
+            tracker: TrackerParams::default(),
+            relocalise_window: 6,
+            relocalise_spacing_m: 1.0,
+            relocalise_min_driven_m: 3.0,
+            min_confidence: 0.6,
+            confirm_m: 0.3,
+            confirm_deg: 5.0,
+        }
+    }
+}
+
+/// Where the localiser starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Start {
+    /// Nowhere: the whole map is searched.
+    Unknown,
+    /// At a pose known to within `sigma` (x and y in metres, yaw in radians; all zero: exactly).
+    At { pose: Pose2, sigma: [f64; 3] },
+}
+
+/// What one scan did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Update {
+    pub pose: Pose2,
+    /// The match's score while tracking; the search's confidence while relocalising.
+    pub quality: f64,
+    pub covariance: [f64; 9],
+    pub status: LocaliserStatus,
+    /// The scan was not used: too few points, or a match that was not accepted.
+    pub poor: bool,
+    pub event: Option<Event>,
+}
+
+/// What changed with a scan, for the service's log and metrics.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// Poor scans in a row: relocalising from the next scan.
+    Lost,
+    /// The map was searched; no fix taken.
+    Searched(Relocalisation),
+    /// The map was searched, and tracking resumes from its best place.
+    Relocalised(Relocalisation),
+}
+
+#[derive(Debug, Clone)]
+enum Mode {
+    Tracking(Box<Tracker>),
+    Relocalising,
+}
+
+#[derive(Debug, Clone)]
+pub struct Localiser {
+    params: LocaliserParams,
+    mode: Mode,
+    window: ScanWindow,
+    confirm: Confirmation,
+    /// The last search's best pose and confidence, and odometry there.
+    last_search: (Pose2, f64, Pose2),
+    odometry_at_last_scan: Option<Pose2>,
+}
+
+impl Localiser {
+    pub fn new(params: LocaliserParams, start: Start) -> Self {
+        let mode = match start {
+            Start::Unknown => Mode::Relocalising,
+            Start::At { pose, sigma } if sigma.iter().all(|s| *s == 0.0) => {
+                Mode::Tracking(Box::new(Tracker::new(params.tracker.clone(), pose)))
+            }
+            Start::At { pose, sigma } => Mode::Tracking(Box::new(Tracker::with_uncertainty(
+                params.tracker.clone(),
+                pose,
+                sigma,
+            ))),
+        };
+        Self {
+            window: ScanWindow::new(params.relocalise_window),
+            confirm: Confirmation::new(params.confirm_m, params.confirm_deg),
+            last_search: (Pose2::IDENTITY, 0.0, Pose2::IDENTITY),
+            odometry_at_last_scan: None,
+            mode,
+            params,
+        }
+    }
+
+    pub fn is_relocalising(&self) -> bool {
+        matches!(self.mode, Mode::Relocalising)
+    }
+
+    /// Takes the next scan (`points` in the robot frame, finite), with odometry at its stamp
+    /// if there is any.
+    pub fn update(
+        &mut self,
+        field: &DistanceField,
+        matcher: &GlobalMatcher,
+        points: Vec<[f64; 2]>,
+        odometry: Option<Pose2>,
+    ) -> Update {
+        let step = self
+            .odometry_at_last_scan
+            .zip(odometry)
+            .map(|(before, now)| before.between(&now));
+        self.odometry_at_last_scan = odometry;
+        match &mut self.mode {
+            Mode::Tracking(tracker) => {
+                let track = tracker.update(field, &points, step);
+                let lost = track.status == LocaliserStatus::Lost;
+                if lost {
+                    self.mode = Mode::Relocalising;
+                    self.window.clear();
+                    self.confirm.reset();
+                }
+                Update {
+                    pose: track.pose,
+                    quality: track.score,
+                    covariance: track.covariance,
+                    status: track.status,
+                    poor: !track.accepted,
+                    event: lost.then_some(Event::Lost),
+                }
+            }
+            Mode::Relocalising => self.relocalise(field, matcher, points, odometry),
+        }
+    }
+
+    fn relocalise(
+        &mut self,
+        field: &DistanceField,
+        matcher: &GlobalMatcher,
+        points: Vec<[f64; 2]>,
+        odometry: Option<Pose2>,
+    ) -> Update {
+        let p = &self.params;
+        // Without odometry the scans cannot be linked: each is searched for alone.
+        if odometry.is_none() {
+            self.window.clear();
+            self.confirm.reset();
+        }
+        let at = odometry.unwrap_or(Pose2::IDENTITY);
+        let unknown = |pose, quality, poor, event| Update {
+            pose,
+            quality,
+            covariance: UNKNOWN_COVARIANCE,
+            status: LocaliserStatus::Relocalising,
+            poor,
+            event,
+        };
+        if points.len() < p.tracker.min_points {
+            return unknown(Pose2::IDENTITY, 0.0, true, None);
+        }
+        // The window's scans are spaced by driving: scans from one spot add nothing. Until the
+        // robot has moved enough, the last search's guess, carried by odometry.
+        if !self.window.is_spaced(at, p.relocalise_spacing_m) {
+            let (pose, confidence, then) = self.last_search;
+            return unknown(pose.compose(&then.between(&at)), confidence, false, None);
+        }
+        let found = self.window.push_and_relocalise(matcher, field, at, points);
+        let Some(best) = found.best().copied() else {
+            self.confirm.reset();
+            self.last_search = (Pose2::IDENTITY, 0.0, at);
+            return unknown(Pose2::IDENTITY, 0.0, false, Some(Event::Searched(found)));
+        };
+        // A fix needs the whole window (one scan of a corridor fits too many places), enough
+        // driving across it, and the next confident window to agree with it.
+        let fit_for_a_fix = found.confidence >= p.min_confidence
+            && self.window.len() >= p.relocalise_window
+            && self.window.driven_m() >= p.relocalise_min_driven_m;
+        if fit_for_a_fix && self.confirm.offer(best.pose, at) {
+            self.window.clear();
+            self.confirm.reset();
+            self.mode = Mode::Tracking(Box::new(Tracker::new(p.tracker.clone(), best.pose)));
+            return Update {
+                pose: best.pose,
+                quality: best.score,
+                covariance: best.covariance,
+                status: LocaliserStatus::Tracking,
+                poor: false,
+                event: Some(Event::Relocalised(found)),
+            };
+        }
+        if !fit_for_a_fix {
+            self.confirm.reset();
+        }
+        self.last_search = (best.pose, found.confidence, at);
+        unknown(
+            best.pose,
+            found.confidence,
+            false,
+            Some(Event::Searched(found)),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::global::GlobalParams;
+    use crate::icp::tests::{room, scan};
+
+    fn pose(x_m: f64, y_m: f64, yaw_deg: f64) -> Pose2 {
+        Pose2 {
+            x_m,
+            y_m,
+            yaw_rad: yaw_deg.to_radians(),
+        }
+    }
+
+    fn error(a: Pose2, b: Pose2) -> f64 {
+        (a.x_m - b.x_m).hypot(a.y_m - b.y_m)
+    }
+
+    #[test]
+    fn with_no_start_the_robot_is_found_once_two_windows_agree_and_then_tracked() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let params = LocaliserParams {
+            relocalise_window: 2,
+            relocalise_min_driven_m: 0.5,
+            relocalise_spacing_m: 0.5,
+            ..LocaliserParams::default()
+        };
+        let mut localiser = Localiser::new(params, Start::Unknown);
+        // Driving along +x through the room's lower half; odometry in its own frame, exact.
+        let odometry_origin = pose(-3.0, 1.0, 30.0);
+        let (mut found_at, mut statuses) = (None, Vec::new());
+        for k in 0u32..12 {
+            let truth = pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
+            let odometry = odometry_origin.compose(&truth);
+            let update = localiser.update(
+                &field,
+                &matcher,
+                scan(&map, truth, 0.01, u64::from(k)),
+                Some(odometry),
+            );
+            statuses.push(update.status);
+            if matches!(update.event, Some(Event::Relocalised(_))) {
+                found_at.get_or_insert(k as usize);
+            }
+            if update.status == LocaliserStatus::Tracking {
+                assert!(error(update.pose, truth) < 0.05, "scan {k}: {update:?}");
+            }
+        }
+        // Not before a full window (two scans) and the next confident one to confirm it (scan
+        // 4 here).
+        let k = found_at.unwrap_or_else(|| panic!("never found: {statuses:?}"));
+        assert!((2..=6).contains(&k), "found at scan {k}: {statuses:?}");
+        assert!(statuses[..k]
+            .iter()
+            .all(|s| *s == LocaliserStatus::Relocalising));
+        assert!(statuses[k..]
+            .iter()
+            .all(|s| *s == LocaliserStatus::Tracking));
+    }
+
+    #[test]
+    fn until_the_robot_has_moved_the_last_search_is_carried_by_odometry_not_repeated() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let mut localiser = Localiser::new(LocaliserParams::default(), Start::Unknown);
+        let truth = pose(2.0, 2.0, 10.0);
+        let first = localiser.update(
+            &field,
+            &matcher,
+            scan(&map, truth, 0.01, 1),
+            Some(Pose2::IDENTITY),
+        );
+        assert!(matches!(first.event, Some(Event::Searched(_))), "{first:?}");
+        assert!(error(first.pose, truth) < 0.05, "{first:?}");
+        // 20 cm on (less than the 1 m the next search waits for): the same place, moved.
+        let step = pose(0.2, 0.0, 0.0);
+        let moved = truth.compose(&step);
+        let next = localiser.update(&field, &matcher, scan(&map, moved, 0.01, 2), Some(step));
+        assert_eq!(next.event, None);
+        assert_eq!(next.status, LocaliserStatus::Relocalising);
+        assert!(error(next.pose, moved) < 0.05, "{next:?}");
+        assert_eq!(next.quality, first.quality);
+        // Too few points to search with: said as poor, still relocalising.
+        let few = localiser.update(&field, &matcher, vec![[1.0, 0.0]; 5], Some(step));
+        assert!(
+            few.poor && few.status == LocaliserStatus::Relocalising,
+            "{few:?}"
+        );
+    }
+
+    #[test]
+    fn scans_that_fit_nothing_lose_the_track_and_start_a_search() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let params = LocaliserParams {
+            tracker: TrackerParams {
+                lost_after: 3,
+                ..TrackerParams::default()
+            },
+            ..LocaliserParams::default()
+        };
+        let start = pose(2.0, 2.0, 0.0);
+        let mut localiser = Localiser::new(
+            params,
+            Start::At {
+                pose: start,
+                sigma: [0.0; 3],
+            },
+        );
+        // The robot is really 3 m away, turned: nothing it sees fits where it is believed.
+        let truth = pose(6.0, 6.0, 120.0);
+        let mut events = Vec::new();
+        for k in 0..4 {
+            let update = localiser.update(
+                &field,
+                &matcher,
+                scan(&map, truth, 0.01, k),
+                Some(Pose2::IDENTITY),
+            );
+            events.push((update.status, update.event.is_some()));
+        }
+        assert_eq!(
+            events,
+            vec![
+                (LocaliserStatus::Degraded, false),
+                (LocaliserStatus::Degraded, false),
+                (LocaliserStatus::Lost, true),
+                (LocaliserStatus::Relocalising, true),
+            ]
+        );
+        assert!(localiser.is_relocalising());
+    }
+}
