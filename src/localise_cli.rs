@@ -262,9 +262,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     // The last search's place and confidence, and the odometry there.
     let mut last_search: Option<(Alignment, f64, Pose2)> = None;
     let mut searches = 0usize;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-    let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
-    let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
+    let mut noise = StartNoise::new(&args)?;
     let mut map_prefers = 0usize;
     // (scans the map explains at their reference pose, failures among them)
     let mut covered = (0usize, 0usize);
@@ -275,21 +273,10 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         (Vec::new(), Vec::new(), Vec::new(), 0usize);
     let mut problem_scans = Vec::new();
     let mut estimates: Vec<(f64, Pose2)> = Vec::new();
-    let robot_points = |scan: &PosedScan| -> Vec<[f64; 2]> {
-        scan.beams
-            .iter()
-            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
-            .map(|(a, r)| [r * a.cos(), r * a.sin()])
-            .collect()
-    };
     for &index in &test {
         let scan = &scans[index];
         let truth = scan.pose;
-        let initial = Pose2 {
-            x_m: truth.x_m + xy.sample(&mut rng),
-            y_m: truth.y_m + xy.sample(&mut rng),
-            yaw_rad: truth.yaw_rad + yaw.sample(&mut rng),
-        };
+        let initial = noise.perturb(truth);
         let points = robot_points(scan);
         if args.peer {
             problem_scans.push(serde_json::json!({
@@ -681,6 +668,41 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A scan's returns in the robot frame, as the eval localises them.
+fn robot_points(scan: &PosedScan) -> Vec<[f64; 2]> {
+    scan.beams
+        .iter()
+        .filter(|(_, r)| *r > 0.05 && *r < 40.0)
+        .map(|(a, r)| [r * a.cos(), r * a.sin()])
+        .collect()
+}
+
+/// `--noise-xy-m` and `--noise-deg` drawn from `--seed`: where a scan's localisation starts.
+struct StartNoise {
+    rng: rand_chacha::ChaCha8Rng,
+    xy: Normal<f64>,
+    yaw: Normal<f64>,
+}
+
+impl StartNoise {
+    fn new(args: &EvalLocaliseArgs) -> anyhow::Result<Self> {
+        Ok(Self {
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(args.seed),
+            xy: Normal::new(0.0, args.noise_xy_m.max(1e-12))?,
+            yaw: Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?,
+        })
+    }
+
+    /// `truth` moved by N(0, S) per axis and turned by N(0, D).
+    fn perturb(&mut self, truth: Pose2) -> Pose2 {
+        Pose2 {
+            x_m: truth.x_m + self.xy.sample(&mut self.rng),
+            y_m: truth.y_m + self.xy.sample(&mut self.rng),
+            yaw_rad: truth.yaw_rad + self.yaw.sample(&mut self.rng),
+        }
+    }
+}
+
 /// `eval localise --track`: the localised scans, in the log's order, through the service's
 /// [`Localiser`] with the log's wheel odometry.
 fn eval_track(
@@ -695,27 +717,22 @@ fn eval_track(
     let matcher = GlobalMatcher::new(map, field, GlobalParams::default());
     let start = match test.first() {
         Some(_) if args.global => Start::Unknown,
-        Some(&first) => {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-            let xy = Normal::new(0.0, args.noise_xy_m.max(1e-12))?;
-            let yaw = Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?;
-            let truth = scans[first].pose;
-            Start::At {
-                pose: Pose2 {
-                    x_m: truth.x_m + xy.sample(&mut rng),
-                    y_m: truth.y_m + xy.sample(&mut rng),
-                    yaw_rad: truth.yaw_rad + yaw.sample(&mut rng),
-                },
-                sigma: [
-                    args.noise_xy_m,
-                    args.noise_xy_m,
-                    args.noise_deg.to_radians(),
-                ],
-            }
-        }
+        Some(&first) => Start::At {
+            pose: StartNoise::new(args)?.perturb(scans[first].pose),
+            sigma: [
+                args.noise_xy_m,
+                args.noise_xy_m,
+                args.noise_deg.to_radians(),
+            ],
+        },
         None => anyhow::bail!("no scans to localise"),
     };
-    let mut localiser = Localiser::new(LocaliserParams::default(), start);
+    let params = LocaliserParams {
+        relocalise_window: args.window,
+        relocalise_spacing_m: args.spacing_m,
+        ..LocaliserParams::default()
+    };
+    let mut localiser = Localiser::new(params, start);
     // Per status: (scans, wrong: over 0.3 m or 5 deg).
     let mut by_status: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
     let (mut tracked_m, mut tracked_deg) = (Vec::new(), Vec::new());
@@ -724,12 +741,7 @@ fn eval_track(
     let mut first_tracked = None;
     for (k, &index) in test.iter().enumerate() {
         let scan = &scans[index];
-        let points: Vec<[f64; 2]> = scan
-            .beams
-            .iter()
-            .filter(|(_, r)| *r > 0.05 && *r < 40.0)
-            .map(|(a, r)| [r * a.cos(), r * a.sin()])
-            .collect();
+        let points = robot_points(scan);
         let t0 = Instant::now();
         let update = localiser.update(field, &matcher, points, Some(odometry[index]));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
