@@ -88,39 +88,39 @@ pub struct LocaliseArgs {
     #[arg(long, value_delimiter = ',', default_value = "0.2,5")]
     pub initial_sigma: Vec<f64>,
     /// Fraction of a scan's points that must lie on walls for a match to be accepted.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = TrackerParams::default().min_score)]
     pub min_score: f64,
     /// How far a match may move the pose from the odometry's prediction, between two scans.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = TrackerParams::default().max_jump_m)]
     pub max_jump_m: f64,
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = TrackerParams::default().max_turn_deg)]
     pub max_turn_deg: f64,
     /// Scans with fewer points only predict.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = TrackerParams::default().min_points)]
     pub min_points: usize,
     /// Poor scans in a row before the status is `Lost` (and relocalisation starts).
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = TrackerParams::default().lost_after)]
     pub lost_after: u32,
     /// Scans searched for together when relocalising.
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = LocaliserParams::default().relocalise_window)]
     pub relocalise_window: usize,
     /// Driving between two scans of the relocalisation window (or a 15 deg turn).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = LocaliserParams::default().relocalise_spacing_m)]
     pub relocalise_spacing_m: f64,
     /// A fix needs the window to span at least this much driving. Scans taken while turning on
     /// the spot see the same few metres of floor around one place (a push-broom looks about a
     /// metre ahead), and such a window was confidently placed 12 m from the truth, turned
     /// round, in the office.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = LocaliserParams::default().relocalise_min_driven_m)]
     pub relocalise_min_driven_m: f64,
     /// Least confidence of a relocalisation for tracking to resume from it.
-    #[arg(long, default_value_t = 0.6)]
+    #[arg(long, default_value_t = LocaliserParams::default().min_confidence)]
     pub min_confidence: f64,
     /// A confident relocalisation is taken once the next confident one agrees with it (carried
     /// by odometry) within this distance and angle.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = LocaliserParams::default().confirm_m)]
     pub confirm_m: f64,
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = LocaliserParams::default().confirm_deg)]
     pub confirm_deg: f64,
 }
 
