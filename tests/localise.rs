@@ -105,9 +105,9 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
 /// scans half a metre apart. That odometry's heading disagrees with the corrected poses' by
 /// 4-5 deg a metre; with the prediction held to the 0.5 deg a scan at 40 Hz needs, 241 of the
 /// 338 poses published as tracking were wrong (over 0.3 m or 5 deg). Known to within the
-/// odometry's drift over each step, and a pose neither matched nor fitting the scan published
-/// as degraded, not tracking: 3 of 274 (2.7 cm median), and none of the 454 when every place is
-/// in the map.
+/// odometry's drift over each step, a pose neither matched nor fitting the scan published as
+/// degraded, not tracking, and lost after 3 m on odometry alone: 2 of 301 (2.75 cm median), and
+/// none of the 454 when every place is in the map.
 #[test]
 fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
     let Some(figures) = intel(&["--split", "half", "--track"]) else {

@@ -98,9 +98,13 @@ pub struct LocaliseArgs {
     /// Scans with fewer points only predict.
     #[arg(long, default_value_t = TrackerParams::default().min_points)]
     pub min_points: usize,
-    /// Poor scans in a row before the status is `Lost` (and relocalisation starts).
+    /// Poor scans in a row (neither matched nor fitting the prediction) before the status is
+    /// `Lost` (and relocalisation starts).
     #[arg(long, default_value_t = TrackerParams::default().lost_after)]
     pub lost_after: u32,
+    /// Or this far driven on odometry alone (scans far apart reach few in a row).
+    #[arg(long, default_value_t = TrackerParams::default().lost_after_m)]
+    pub lost_after_m: f64,
     /// Scans searched for together when relocalising.
     #[arg(long, default_value_t = LocaliserParams::default().relocalise_window)]
     pub relocalise_window: usize,
@@ -145,6 +149,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         args.confirm_deg
     );
     anyhow::ensure!(
+        args.lost_after_m > 0.0,
+        "--lost-after-m must be a positive distance, got {}",
+        args.lost_after_m
+    );
+    anyhow::ensure!(
         args.relocalise_window >= 1,
         "--relocalise-window must be at least 1"
     );
@@ -175,6 +184,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             max_turn_deg: args.max_turn_deg,
             min_points: args.min_points,
             lost_after: args.lost_after,
+            lost_after_m: args.lost_after_m,
             ..TrackerParams::default()
         },
         relocalise_window: args.relocalise_window,
@@ -300,8 +310,9 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         match &update.event {
             Some(Event::Lost) => {
                 tracing::warn!(
-                    "{} poor scans in a row: lost, relocalising",
-                    args.lost_after
+                    "{} poor scans in a row, or {} m on odometry alone: lost, relocalising",
+                    args.lost_after,
+                    args.lost_after_m
                 )
             }
             Some(Event::Searched(found)) => log_places(found),

@@ -22,6 +22,9 @@ pub struct TrackerParams {
     /// Scans in a row that support neither the match nor the prediction (fewer than
     /// `min_score` of their points on walls at either) before the status is `Lost`.
     pub lost_after: u32,
+    /// Or this far driven on odometry alone: scans far apart (a log recorded as the robot
+    /// moved, a stream that slows) reach few scans in a row while odometry's drift grows.
+    pub lost_after_m: f64,
     /// How far odometry's prediction may be off at a scan (x, y in metres, yaw in radians):
     /// the match is pulled towards the prediction with these, so directions the scan leaves
     /// open (along a corridor) keep the prediction instead of drifting, and each scan's noise
@@ -49,6 +52,7 @@ impl Default for TrackerParams {
             max_turn_deg: 10.0,
             min_points: 20,
             lost_after: 40,
+            lost_after_m: 3.0,
             prediction_sigma: [0.02, 0.02, 0.5f64.to_radians()],
             odometry_drift: OdometryDrift::default(),
             unpredicted_sigma: [0.5, 0.5, 10f64.to_radians()],
@@ -122,6 +126,8 @@ pub struct Tracker {
     params: TrackerParams,
     pose: Pose2,
     poor_in_a_row: u32,
+    /// Driven (by odometry) since the last scan that supported the pose.
+    unsupported_m: f64,
     /// Until a first match is accepted, how uncertain the pose it was given is (x, y in
     /// metres, yaw in radians); `None` once tracking.
     settling: Option<[f64; 3]>,
@@ -134,6 +140,7 @@ impl Tracker {
             params,
             pose,
             poor_in_a_row: 0,
+            unsupported_m: 0.0,
             settling: None,
         }
     }
@@ -245,9 +252,11 @@ impl Tracker {
         // match whose prediction the scan agrees with is no sign of being lost.
         if supported {
             self.poor_in_a_row = 0;
+            self.unsupported_m = 0.0;
         } else {
             self.poor_in_a_row += 1;
-            if self.poor_in_a_row >= p.lost_after {
+            self.unsupported_m += odometry_step.map_or(0.0, |s| s.x_m.hypot(s.y_m));
+            if self.poor_in_a_row >= p.lost_after || self.unsupported_m >= p.lost_after_m {
                 track.status = LocaliserStatus::Lost;
             }
         }
@@ -371,6 +380,42 @@ mod tests {
         };
         let after = tracker.update(&field, &scan(&map, far, 0.01, 6), None);
         assert!(!after.accepted, "{after:?}");
+    }
+
+    #[test]
+    fn three_metres_on_odometry_alone_are_lost_however_few_the_scans() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let mut tracker = Tracker::new(
+            TrackerParams::default(),
+            Pose2 {
+                x_m: 2.0,
+                y_m: 3.0,
+                yaw_rad: 0.0,
+            },
+        );
+        // Scans a metre apart of somewhere the map does not have (a circle of 3 m).
+        let circle: Vec<[f64; 2]> = (0..360)
+            .map(|k| {
+                let a = f64::from(k).to_radians();
+                [3.0 * a.cos(), 3.0 * a.sin()]
+            })
+            .collect();
+        let step = Pose2 {
+            x_m: 1.0,
+            ..Pose2::IDENTITY
+        };
+        let statuses: Vec<_> = (0..3)
+            .map(|_| tracker.update(&field, &circle, Some(step)).status)
+            .collect();
+        assert_eq!(
+            statuses,
+            [
+                LocaliserStatus::Degraded,
+                LocaliserStatus::Degraded,
+                LocaliserStatus::Lost
+            ]
+        );
     }
 
     #[test]
