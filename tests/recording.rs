@@ -69,15 +69,21 @@ async fn a_recording_reads_with_the_mcap_package_and_replays_exactly() {
             .unwrap_or_default()
     };
     for (topic, rate) in [
-        ("fleet/m1/lidar/front/scan", 40),
+        ("fleet/m1/lidar/front/scan", 40u64),
         ("fleet/m1/imu", 100),
         ("fleet/m1/odom", 50),
         ("fleet/m1/sim/truth", 50),
         ("fleet/m1/lidar/top/cloud", 10),
     ] {
         let n = count(topic);
-        // About 3 s of each stream after the subscriber has matched; at most 4 s.
-        assert!(n >= rate && n <= rate * 4 + 2, "{topic}: {n} messages");
+        // Up to 4 s of each stream: at most that, and at least a quarter of a second's worth.
+        // How much more depends on how fast the simulator runs beside the recorder (a debug
+        // build on 2 busy cores fell behind and cast 9 clouds in the 4 s), which is not what
+        // this test checks: the exact replay below is.
+        assert!(
+            n >= rate.div_ceil(4) && n <= rate * 4 + 2,
+            "{topic}: {n} messages"
+        );
         assert_eq!(
             schema(topic),
             format!(
