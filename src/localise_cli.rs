@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
+use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{
     Confirmation, GlobalMatcher, GlobalParams, ScanWindow, SPACING_TURN_DEG,
@@ -739,6 +740,8 @@ fn eval_track(
     let (mut match_ms, mut search_ms) = (Vec::new(), Vec::new());
     let (mut fixes, mut fixes_wrong, mut lost) = (0usize, 0usize, 0usize);
     let mut first_tracked = None;
+    // NEES against the reference, for tracked and for degraded poses.
+    let (mut nees_tracked, mut nees_degraded) = (Vec::new(), Vec::new());
     for (k, &index) in test.iter().enumerate() {
         let scan = &scans[index];
         let points = robot_points(scan);
@@ -763,6 +766,12 @@ fn eval_track(
         let entry = by_status.entry(format!("{:?}", update.status)).or_default();
         entry.0 += 1;
         entry.1 += usize::from(wrong);
+        let nees = covariance::nees(update.pose, truth, &update.covariance);
+        match update.status {
+            LocaliserStatus::Tracking => nees_tracked.extend(nees),
+            LocaliserStatus::Degraded => nees_degraded.extend(nees),
+            _ => {}
+        }
         if update.status == LocaliserStatus::Tracking {
             first_tracked.get_or_insert(k);
             tracked_m.push(e_m);
@@ -810,9 +819,25 @@ fn eval_track(
         q(&search_ms, 0.5),
         search_ms.len()
     );
+    let (tracked, degraded) = (
+        Consistency::of(&nees_tracked),
+        Consistency::of(&nees_degraded),
+    );
+    print_consistency(
+        "tracking poses' covariance against the reference",
+        tracked.as_ref(),
+    );
+    print_consistency(
+        "degraded poses' covariance against the reference",
+        degraded.as_ref(),
+    );
     println!(
         "{}",
         serde_json::json!({
+            "nees_tracking_mean": tracked.map(|c| c.mean),
+            "nees_tracking_within_95": tracked.map(|c| c.within_95),
+            "nees_degraded_mean": degraded.map(|c| c.mean),
+            "nees_degraded_within_95": degraded.map(|c| c.within_95),
             "scans": n,
             "tracking_rate": tracking as f64 / n.max(1) as f64,
             "tracking_wrong": tracking_wrong,
@@ -827,6 +852,21 @@ fn eval_track(
         })
     );
     Ok(())
+}
+
+/// A line saying how well covariances matched the errors (normalised estimation error
+/// squared: 3 on average, within 7.8 for 95 % of poses, where they are right).
+fn print_consistency(what: &str, consistency: Option<&Consistency>) {
+    if let Some(c) = consistency {
+        println!(
+            "{what}: NEES mean {:.1}, median {:.1}, {:.1} % within the 95 % bound ({} poses; a \
+             right covariance: 3.0, 2.4, 95 %)",
+            c.mean,
+            c.median,
+            100.0 * c.within_95,
+            c.poses
+        );
+    }
 }
 
 /// Distance from `p` to the segment from `a` to `b`.
@@ -902,7 +942,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let mut next_relocalisation_m = 0.0;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
-    let mut estimates: Vec<(u64, Pose2, bool)> = Vec::new();
+    // (stamp, pose, accepted, covariance) per scan.
+    let mut estimates: Vec<(u64, Pose2, bool, [f64; 9])> = Vec::new();
     let mut times_ms = Vec::new();
     let (mut travelled, mut last_truth) = (0.0, sim.true_pose(0));
     let step_ns = 25_000_000;
@@ -978,7 +1019,12 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let t0 = Instant::now();
                     let track = tracker.update(&field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    estimates.push((scan.header.stamp_ns, track.pose, track.accepted));
+                    estimates.push((
+                        scan.header.stamp_ns,
+                        track.pose,
+                        track.accepted,
+                        track.covariance,
+                    ));
                 }
                 _ => {}
             }
@@ -992,7 +1038,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let (mut errors_m, mut errors_deg) = (Vec::new(), Vec::new());
     // Where the worst moment was: (error, stamp, true pose).
     let mut worst_at: Option<(f64, u64, Pose2)> = None;
-    for (stamp, pose, _) in &estimates {
+    let mut nees = Vec::new();
+    for (stamp, pose, _, covariance) in &estimates {
         let k = truths.partition_point(|(s, _)| s < stamp);
         let Some((_, truth)) = [k.checked_sub(1), Some(k)]
             .into_iter()
@@ -1008,9 +1055,10 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         }
         errors_m.push(error);
         errors_deg.push(wrap(pose.yaw_rad - truth.yaw_rad).abs().to_degrees());
+        nees.extend(covariance::nees(*pose, *truth, covariance));
     }
     let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
-    let accepted = estimates.iter().filter(|(_, _, a)| *a).count();
+    let accepted = estimates.iter().filter(|(_, _, a, _)| *a).count();
     let worst = errors_m.iter().copied().fold(0.0, f64::max);
     times_ms.sort_by(f64::total_cmp);
     let q = |v: &[f64], p: f64| lidarfleet_monitor::percentile(v, p);
@@ -1045,7 +1093,14 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         q(&times_ms, 0.5),
         q(&times_ms, 0.95)
     );
+    let consistency = Consistency::of(&nees);
+    print_consistency(
+        "the published covariance against the truth",
+        consistency.as_ref(),
+    );
     let mut figures = serde_json::json!({
+        "nees_mean": consistency.map(|c| c.mean),
+        "nees_within_95": consistency.map(|c| c.within_95),
         "distance_m": travelled,
         "scans": estimates.len(),
         "rmse_m": rms(&errors_m),

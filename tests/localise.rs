@@ -106,8 +106,8 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
 /// 4-5 deg a metre; with the prediction held to the 0.5 deg a scan at 40 Hz needs, 241 of the
 /// 338 poses published as tracking were wrong (over 0.3 m or 5 deg). Known to within the
 /// odometry's drift over each step, a pose neither matched nor fitting the scan published as
-/// degraded, not tracking, and lost after 3 m on odometry alone: 2 of 301 (2.75 cm median), and
-/// none of the 454 when every place is in the map.
+/// degraded, not tracking, and lost after 3 m on odometry alone: 2 of 314 (2.50 cm median), and
+/// none of the 455 when every place is in the map.
 #[test]
 fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
     let Some(figures) = intel(&["--split", "half", "--track"]) else {
@@ -122,6 +122,16 @@ fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
         figures["relocalisations_wrong"].as_u64().unwrap() == 0,
         "{figures}"
     );
+    // The covariance of a pose on odometry alone grows with its drift over the steps
+    // (measured: a mean NEES of 3.3, 90 % within the 95 % bound; carried from the match's
+    // covariance as it was, 457 and 38 %). Tracked poses are measured against reference poses
+    // that are themselves some 2-3 cm off: a mean of 16 (110 before), not asserted closer.
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    assert!(
+        f("nees_degraded_mean") < 6.0 && f("nees_degraded_within_95") > 0.8,
+        "{figures}"
+    );
+    assert!(f("nees_tracking_mean") < 30.0, "{figures}");
     let every_place = intel_interleaved(&["--track"]).unwrap();
     assert!(
         every_place["tracking_rate"].as_f64().unwrap() > 0.95,
@@ -497,6 +507,19 @@ fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
     assert!(f("worst_m") < 0.15, "worst {} m", f("worst_m"));
     assert!(f("relocalised_rate") >= 0.8, "{figures}");
     assert_eq!(figures["relocalise_confident_wrong"], 0, "{figures}");
+    assert_covariance_says_how_far_off(&figures);
+}
+
+/// The published covariance against the simulator's truth: a mean NEES near 3 and most poses
+/// within the 95 % bound (measured: Willow 2.6 and 95.7 %, the office 3.5 and 93.7 %; before
+/// the scan's points were counted as the fewer independent ones they are, 21.8 and 28.0, with
+/// 27.5 % within).
+fn assert_covariance_says_how_far_off(figures: &serde_json::Value) {
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    assert!(
+        (1.5..6.0).contains(&f("nees_mean")) && f("nees_within_95") > 0.88,
+        "{figures}"
+    );
 }
 
 #[test]
@@ -508,6 +531,7 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     assert!(f("rmse_m") < 0.05, "RMSE {} m", f("rmse_m"));
     assert!(f("worst_m") < 0.3, "worst {} m", f("worst_m"));
     assert!(f("accepted_rate") > 0.9);
+    assert_covariance_says_how_far_off(&figures);
 }
 
 #[test]

@@ -4,6 +4,7 @@ use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 use nalgebra::{Matrix3, Vector3};
 
+use crate::covariance;
 use crate::field::DistanceField;
 use crate::likelihood::log_likelihood;
 
@@ -37,8 +38,8 @@ pub struct Alignment {
     pub score: f64,
     pub inliers: usize,
     pub iterations: usize,
-    /// Approximate covariance of (x, y, yaw): inverse of the final normal matrix times the
-    /// residual variance.
+    /// Approximate covariance of (x, y, yaw), row-major: the inverse of the scan's information
+    /// (its final normal matrix over the residuals' variance) plus the prior's.
     pub covariance: [f64; 9],
 }
 
@@ -95,39 +96,13 @@ pub fn align_with_prior(
     });
     let mut pose = initial;
     let mut iterations = 0;
-    let mut normal = Matrix3::zeros();
-    let mut sum_squares = 0.0;
-    let mut used = 0usize;
     for _ in 0..params.iterations {
         iterations += 1;
-        let (s, c) = pose.yaw_rad.sin_cos();
         let (mut h, mut g) = (Matrix3::zeros(), Vector3::zeros());
-        (sum_squares, used) = (0.0, 0);
-        for p in points {
-            let (wx, wy) = (
-                pose.x_m + c * p[0] - s * p[1],
-                pose.y_m + s * p[0] + c * p[1],
-            );
-            let Some((d, grad)) = field.sample_surface(wx, wy) else {
-                continue;
-            };
-            if d > params.max_distance_m {
-                continue;
-            }
-            // d/d(yaw) of the world point: (-s px - c py, c px - s py).
-            let j = Vector3::new(
-                grad[0],
-                grad[1],
-                grad[0] * (-s * p[0] - c * p[1]) + grad[1] * (c * p[0] - s * p[1]),
-            );
-            let weight = if d <= params.huber_m {
-                1.0
-            } else {
-                params.huber_m / d
-            };
+        let mut used = 0usize;
+        for (j, d, weight) in residuals(field, points, pose, params) {
             h += j * j.transpose() * weight;
             g += j * (d * weight);
-            sum_squares += d * d;
             used += 1;
         }
         if let Some((at, weight)) = &prior_weight {
@@ -151,27 +126,25 @@ pub fn align_with_prior(
         pose.yaw_rad = (pose.yaw_rad + step.z + std::f64::consts::PI)
             .rem_euclid(std::f64::consts::TAU)
             - std::f64::consts::PI;
-        normal = h;
         if step.xy().norm() < 1e-5 && step.z.abs() < 1e-5 {
             break;
         }
     }
     let inliers = inliers(field, points, pose, params.inlier_m);
-    let variance = if used > 3 || prior.is_some() {
-        sum_squares / used.saturating_sub(3).max(1) as f64
-    } else {
-        f64::INFINITY
-    };
-    let covariance = normal
+    // What the scan says, and the prior at its deviations: the prior's weight in the solve
+    // above is how hard it pulls, not how much it knows.
+    let mut information = scan_covariance(field, points, pose, params)
+        .and_then(|c| c.try_inverse())
+        .unwrap_or_else(Matrix3::zeros);
+    if let Some(prior) = prior {
+        for (i, s) in prior.sigma.iter().enumerate() {
+            information[(i, i)] += s.max(1e-9).powi(-2);
+        }
+    }
+    let covariance = information
         .try_inverse()
-        .map(|m| m * variance)
-        .map_or([f64::INFINITY; 9], |m| {
-            let mut out = [0.0; 9];
-            for (k, v) in m.iter().enumerate() {
-                out[(k % 3) * 3 + k / 3] = *v; // nalgebra is column-major; row-major out
-            }
-            out
-        });
+        .filter(|m| m.iter().all(|v| v.is_finite()))
+        .map_or([f64::INFINITY; 9], |m| covariance::from_matrix(&m));
     Alignment {
         pose,
         score: inliers as f64 / points.len().max(1) as f64,
@@ -179,6 +152,80 @@ pub fn align_with_prior(
         iterations,
         covariance,
     }
+}
+
+/// Each of `points` (robot frame) within `max_distance_m` of a wall at `pose` (the rest are
+/// clutter, trimmed): its residual's derivative, the residual (its distance to the wall) and
+/// its Huber weight.
+fn residuals<'a>(
+    field: &'a DistanceField,
+    points: &'a [[f64; 2]],
+    pose: Pose2,
+    params: &'a IcpParams,
+) -> impl Iterator<Item = (Vector3<f64>, f64, f64)> + 'a {
+    let (s, c) = pose.yaw_rad.sin_cos();
+    points.iter().filter_map(move |p| {
+        let (d, grad) = field.sample_surface(
+            pose.x_m + c * p[0] - s * p[1],
+            pose.y_m + s * p[0] + c * p[1],
+        )?;
+        (d <= params.max_distance_m)
+            .then(|| (jacobian(grad, p, s, c), d, huber_weight(d, params.huber_m)))
+    })
+}
+
+/// d(residual) / d(x, y, yaw) of a point `p` (robot frame) whose world position's distance
+/// field has gradient `grad`, at a heading whose sine and cosine are `s` and `c`.
+fn jacobian(grad: [f64; 2], p: &[f64; 2], s: f64, c: f64) -> Vector3<f64> {
+    // d/d(yaw) of the world point: (-s px - c py, c px - s py).
+    Vector3::new(
+        grad[0],
+        grad[1],
+        grad[0] * (-s * p[0] - c * p[1]) + grad[1] * (c * p[0] - s * p[1]),
+    )
+}
+
+fn huber_weight(d: f64, huber_m: f64) -> f64 {
+    if d <= huber_m {
+        1.0
+    } else {
+        huber_m / d
+    }
+}
+
+/// Neighbouring points of a scan share their errors (the same stretch of wall, placed in the
+/// map to about a cell; the same interpolation of the distance field; in a push-broom scan the
+/// same floor under the robot), so a thousand of them know the pose far less well than a
+/// thousand independent ones would: in the simulated drives, whose truth is known, the pose
+/// was 4-5 times further off than the normal matrix said (a mean NEES of 21-25 where 3 is
+/// right). Summing the residuals' pull over runs of neighbouring points (a cluster-robust
+/// sandwich) did not find it: the shared error barely shows in the residuals (Willow 18.7,
+/// the office 27.3). So the scan's covariance is taken as if it held this many times fewer
+/// points: 9 brings both simulated worlds to a mean NEES of 2.4-2.7 with 95-97 % of poses
+/// within the 95 % bound.
+pub const COVARIANCE_INFLATION: f64 = 9.0;
+
+/// The covariance of the pose the scan alone gives at `pose` (row-major, x, y, yaw): the
+/// Gauss-Newton normal matrix's inverse times the residuals' variance, times
+/// [`COVARIANCE_INFLATION`]. `None` if fewer than four points reach a wall.
+fn scan_covariance(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    pose: Pose2,
+    params: &IcpParams,
+) -> Option<Matrix3<f64>> {
+    let mut h = Matrix3::zeros();
+    let (mut sum_squares, mut used) = (0.0, 0usize);
+    for (j, d, weight) in residuals(field, points, pose, params) {
+        h += j * j.transpose() * weight;
+        sum_squares += weight * d * d;
+        used += 1;
+    }
+    if used < 4 {
+        return None;
+    }
+    let variance = (sum_squares / (used - 3) as f64).max(1e-12);
+    Some(h.try_inverse()? * variance * COVARIANCE_INFLATION)
 }
 
 /// How many of `points` lie within `inlier_m` of a wall at `pose`.

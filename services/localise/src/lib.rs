@@ -23,6 +23,7 @@
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
 //! - [`odometry::OdometryHistory`]: wheel odometry at a scan's stamp, not at its arrival.
 
+pub mod covariance;
 pub mod field;
 pub mod global;
 pub mod icp;

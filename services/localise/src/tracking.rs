@@ -4,6 +4,7 @@
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
+use crate::covariance;
 use crate::field::DistanceField;
 use crate::icp::{align_turned, align_with_prior, inliers, turns_across, IcpParams, Prior};
 
@@ -71,6 +72,9 @@ impl Default for TrackerParams {
 pub struct OdometryDrift {
     /// Position error per metre driven (m/m).
     pub xy_per_m: f64,
+    /// Position error per radian turned (m/rad): wheels slip as the robot turns, even on
+    /// the spot.
+    pub xy_per_rad: f64,
     /// Heading error per radian turned (rad/rad).
     pub yaw_per_rad: f64,
     /// Heading error per metre driven (rad/m): wheels of unequal size, slip.
@@ -84,6 +88,7 @@ impl Default for OdometryDrift {
     fn default() -> Self {
         Self {
             xy_per_m: 0.1,
+            xy_per_rad: 0.1,
             yaw_per_rad: 0.1,
             yaw_per_m: 0.1,
         }
@@ -95,7 +100,7 @@ impl OdometryDrift {
     pub fn widen(&self, sigma: [f64; 3], step: Pose2) -> [f64; 3] {
         let driven = step.x_m.hypot(step.y_m);
         let turned = wrap(step.yaw_rad).abs();
-        let xy = self.xy_per_m * driven;
+        let xy = self.xy_per_m * driven + self.xy_per_rad * turned;
         let yaw = self.yaw_per_rad * turned + self.yaw_per_m * driven;
         [sigma[0].hypot(xy), sigma[1].hypot(xy), sigma[2].hypot(yaw)]
     }
@@ -111,20 +116,20 @@ pub struct Track {
     pub pose: Pose2,
     /// The match's score (0 when the scan was not matched).
     pub score: f64,
-    /// Row-major (x, y, yaw).
+    /// Row-major (x, y, yaw): the match's where one was accepted; otherwise the last one
+    /// carried through odometry's motion since, growing with its drift.
     pub covariance: [f64; 9],
     pub status: LocaliserStatus,
     /// Whether the match was accepted (otherwise the pose is the prediction).
     pub accepted: bool,
 }
 
-/// The covariance given to odometry's prediction when no match was accepted.
-pub const PREDICTED_COVARIANCE: [f64; 9] = [0.05, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.01];
-
 #[derive(Debug, Clone)]
 pub struct Tracker {
     params: TrackerParams,
     pose: Pose2,
+    /// The pose's covariance (row-major x, y, yaw).
+    covariance: [f64; 9],
     poor_in_a_row: u32,
     /// Driven (by odometry) since the last scan that supported the pose.
     unsupported_m: f64,
@@ -137,6 +142,7 @@ impl Tracker {
     /// Tracking from `pose`, known as well as one scan's match would know it (a fix).
     pub fn new(params: TrackerParams, pose: Pose2) -> Self {
         Self {
+            covariance: covariance::diagonal(params.prediction_sigma),
             params,
             pose,
             poor_in_a_row: 0,
@@ -152,6 +158,7 @@ impl Tracker {
     pub fn with_uncertainty(params: TrackerParams, pose: Pose2, sigma: [f64; 3]) -> Self {
         Self {
             settling: Some(sigma),
+            covariance: covariance::diagonal(sigma),
             ..Self::new(params, pose)
         }
     }
@@ -169,11 +176,16 @@ impl Tracker {
         odometry_step: Option<Pose2>,
     ) -> Track {
         let p = &self.params;
-        let predicted = self.pose.compose(&odometry_step.unwrap_or(Pose2::IDENTITY));
+        let step = odometry_step.unwrap_or(Pose2::IDENTITY);
+        let predicted = self.pose.compose(&step);
+        // Odometry's own error over the step; with none, as far as the robot may have moved.
+        let step_sigma = odometry_step.map_or(p.unpredicted_sigma, |step| {
+            p.odometry_drift.widen([0.0; 3], step)
+        });
         let mut track = Track {
             pose: predicted,
             score: 0.0,
-            covariance: PREDICTED_COVARIANCE,
+            covariance: covariance::propagate(&self.covariance, self.pose, step, step_sigma),
             status: LocaliserStatus::Degraded,
             accepted: false,
         };
@@ -262,6 +274,7 @@ impl Tracker {
         }
         track.pose.yaw_rad = wrap(track.pose.yaw_rad);
         self.pose = track.pose;
+        self.covariance = track.covariance;
         track
     }
 }
@@ -383,6 +396,57 @@ mod tests {
     }
 
     #[test]
+    fn on_odometry_alone_the_pose_grows_uncertain_with_the_driving_and_turning() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let start = Pose2 {
+            x_m: 2.0,
+            y_m: 3.0,
+            yaw_rad: 0.0,
+        };
+        let truth = Pose2 {
+            x_m: 2.02,
+            y_m: 3.01,
+            yaw_rad: 0.01,
+        };
+        let mut tracker = Tracker::new(TrackerParams::default(), start);
+        let matched = tracker.update(&field, &scan(&map, truth, 0.01, 1), None);
+        assert!(matched.accepted, "{matched:?}");
+        let sigma = |t: &Track| [0, 4, 8].map(|k| t.covariance[k].sqrt());
+        let known = sigma(&matched);
+        assert!(known[0] < 0.02 && known[2] < 1f64.to_radians(), "{known:?}");
+        // Too few points to match: half a metre ahead, then a quarter turn on the spot.
+        let ahead = Pose2 {
+            x_m: 0.5,
+            ..Pose2::IDENTITY
+        };
+        let turn = Pose2 {
+            yaw_rad: std::f64::consts::FRAC_PI_2,
+            ..Pose2::IDENTITY
+        };
+        let driven = tracker.update(&field, &[[1.0, 0.0]; 5], Some(ahead));
+        let turned = tracker.update(&field, &[[1.0, 0.0]; 5], Some(turn));
+        assert_eq!(turned.status, LocaliserStatus::Degraded);
+        let (driven, turned) = (sigma(&driven), sigma(&turned));
+        // 10 % of the half metre in position, 0.05 rad of heading; the turn adds 10 % of its
+        // angle to each.
+        assert!(
+            (driven[0] - known[0].hypot(0.05)).abs() < 1e-3,
+            "{driven:?}"
+        );
+        assert!(
+            driven[2] > 0.05 && turned[2] > driven[2] + 0.05,
+            "{turned:?}"
+        );
+        assert!(turned[0] > driven[0] + 0.1, "{turned:?}");
+        // The next matched scan knows the pose as a match does again.
+        let home = tracker.pose().between(&truth);
+        let back = tracker.update(&field, &scan(&map, truth, 0.01, 2), Some(home));
+        assert!(back.accepted, "{back:?}");
+        assert!(sigma(&back)[0] < 0.02, "{back:?}");
+    }
+
+    #[test]
     fn three_metres_on_odometry_alone_are_lost_however_few_the_scans() {
         let map = room();
         let field = DistanceField::new(&map, 1.0);
@@ -466,6 +530,7 @@ mod tests {
         let tight = drive(TrackerParams {
             odometry_drift: OdometryDrift {
                 xy_per_m: 0.0,
+                xy_per_rad: 0.0,
                 yaw_per_rad: 0.0,
                 yaw_per_m: 0.0,
             },
