@@ -106,7 +106,7 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
 /// 4-5 deg a metre; with the prediction held to the 0.5 deg a scan at 40 Hz needs, 241 of the
 /// 338 poses published as tracking were wrong (over 0.3 m or 5 deg). Known to within the
 /// odometry's drift over each step, a pose neither matched nor fitting the scan published as
-/// degraded, not tracking, and lost after 3 m on odometry alone: 2 of 314 (2.50 cm median), and
+/// degraded, not tracking, and lost after 3 m on odometry alone: 2 of 320 (2.52 cm median), and
 /// none of the 455 when every place is in the map.
 #[test]
 fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
@@ -123,9 +123,9 @@ fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
         "{figures}"
     );
     // The covariance of a pose on odometry alone grows with its drift over the steps
-    // (measured: a mean NEES of 3.3, 90 % within the 95 % bound; carried from the match's
+    // (measured: a mean NEES of 2.3, 100 % within the 95 % bound; carried from the match's
     // covariance as it was, 457 and 38 %). Tracked poses are measured against reference poses
-    // that are themselves some 2-3 cm off: a mean of 16 (110 before), not asserted closer.
+    // that are themselves some 2-3 cm off: a mean of 15.7 (110 before), not asserted closer.
     let f = |k: &str| figures[k].as_f64().unwrap();
     assert!(
         f("nees_degraded_mean") < 6.0 && f("nees_degraded_within_95") > 0.8,

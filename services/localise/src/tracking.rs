@@ -199,6 +199,13 @@ impl Tracker {
                 (None, Some(step)) => (p.odometry_drift.widen(p.prediction_sigma, step), true),
                 (None, None) => (p.unpredicted_sigma, false),
             };
+            // After scans that did not support the pose, odometry's drift has added up over
+            // several steps, not one: the carried covariance says by how much.
+            let sigma = if self.poor_in_a_row > 0 && gated_by_sigma {
+                std::array::from_fn(|i| sigma[i].max(track.covariance[4 * i].sqrt()))
+            } else {
+                sigma
+            };
             let prior = Prior {
                 pose: predicted,
                 sigma,
@@ -444,6 +451,38 @@ mod tests {
         let back = tracker.update(&field, &scan(&map, truth, 0.01, 2), Some(home));
         assert!(back.accepted, "{back:?}");
         assert!(sigma(&back)[0] < 0.02, "{back:?}");
+    }
+
+    #[test]
+    fn after_metres_on_odometry_alone_a_match_may_move_the_pose_as_far_as_the_drift_added_up() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let start = Pose2 {
+            x_m: 1.0,
+            y_m: 6.5,
+            yaw_rad: 0.0,
+        };
+        let mut tracker = Tracker::new(TrackerParams::default(), start);
+        // The robot drives three metres along the room; odometry says 0.8 m a metre. The
+        // first two scans have too few points to match.
+        let odometry = Pose2 {
+            x_m: 0.8,
+            ..Pose2::IDENTITY
+        };
+        for _ in 0..2 {
+            let track = tracker.update(&field, &[[1.0, 0.0]; 5], Some(odometry));
+            assert_eq!(track.status, LocaliserStatus::Degraded);
+        }
+        let truth = Pose2 { x_m: 4.0, ..start };
+        let track = tracker.update(&field, &scan(&map, truth, 0.01, 3), Some(odometry));
+        // 0.6 m from the prediction: beyond three of one step's deviations, within three of
+        // the three steps'.
+        let one_step = TrackerParams::default()
+            .odometry_drift
+            .widen(TrackerParams::default().prediction_sigma, odometry);
+        assert!(0.6 > 3.0 * one_step[0].hypot(one_step[1]));
+        let error = (track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m);
+        assert!(track.accepted && error < 0.02, "{error} m: {track:?}");
     }
 
     #[test]
