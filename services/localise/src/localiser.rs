@@ -205,7 +205,11 @@ impl Localiser {
         if fit_for_a_fix && self.confirm.offer(best.pose, at) {
             self.window.clear();
             self.confirm.reset();
-            self.mode = Mode::Tracking(Box::new(Tracker::new(p.tracker.clone(), best.pose)));
+            self.mode = Mode::Tracking(Box::new(Tracker::fixed(
+                p.tracker.clone(),
+                best.pose,
+                best.covariance,
+            )));
             return Update {
                 pose: best.pose,
                 quality: best.score,

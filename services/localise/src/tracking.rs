@@ -151,6 +151,21 @@ impl Tracker {
         }
     }
 
+    /// Tracking from a fix: `pose` known to within `covariance` (row-major x, y, yaw), which
+    /// the scans after it carry until one matches. A covariance that is not finite is taken as
+    /// one scan's match's.
+    pub fn fixed(params: TrackerParams, pose: Pose2, covariance: [f64; 9]) -> Self {
+        let tracker = Self::new(params, pose);
+        if covariance.iter().all(|v| v.is_finite()) {
+            Self {
+                covariance,
+                ..tracker
+            }
+        } else {
+            tracker
+        }
+    }
+
     /// Tracking from `pose` known only to within `sigma` (x, y in metres, yaw in radians): a
     /// pose measured by hand or picked on the map. The first scans are matched from several
     /// headings across that uncertainty, pulled towards `pose` with it, and a match may move
@@ -483,6 +498,30 @@ mod tests {
         assert!(0.6 > 3.0 * one_step[0].hypot(one_step[1]));
         let error = (track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m);
         assert!(track.accepted && error < 0.02, "{error} m: {track:?}");
+    }
+
+    #[test]
+    fn a_fix_is_carried_with_its_own_covariance_until_a_scan_matches() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let at = Pose2 {
+            x_m: 2.0,
+            y_m: 3.0,
+            yaw_rad: 0.0,
+        };
+        let fix = covariance::diagonal([0.1, 0.05, 0.02]);
+        let still = Some(Pose2::IDENTITY);
+        let mut tracker = Tracker::fixed(TrackerParams::default(), at, fix);
+        let track = tracker.update(&field, &[[1.0, 0.0]; 5], still);
+        assert_eq!(track.status, LocaliserStatus::Degraded);
+        assert_eq!(track.covariance, fix);
+        // A fix whose match gave no covariance is known as a match would know it.
+        let mut tracker = Tracker::fixed(TrackerParams::default(), at, [f64::INFINITY; 9]);
+        let track = tracker.update(&field, &[[1.0, 0.0]; 5], still);
+        assert_eq!(
+            track.covariance,
+            covariance::diagonal(TrackerParams::default().prediction_sigma)
+        );
     }
 
     #[test]
