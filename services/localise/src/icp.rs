@@ -201,8 +201,8 @@ fn huber_weight(d: f64, huber_m: f64) -> f64 {
 /// right). Summing the residuals' pull over runs of neighbouring points (a cluster-robust
 /// sandwich) did not find it: the shared error barely shows in the residuals (Willow 18.7,
 /// the office 27.3). So the scan's covariance is taken as if it held this many times fewer
-/// points: 9 brings both simulated worlds to a mean NEES of 2.4-2.7 with 95-97 % of poses
-/// within the 95 % bound.
+/// points: 9 brings Willow to a mean NEES of 2.6 and the office to 3.5, with 96 and 94 % of
+/// poses within the 95 % bound (`eval localise-sim`).
 pub const COVARIANCE_INFLATION: f64 = 9.0;
 
 /// The covariance of the pose the scan alone gives at `pose` (row-major, x, y, yaw): the
