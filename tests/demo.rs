@@ -19,7 +19,7 @@ fn the_demo_monitor_reports_every_simulator_stream() {
             .args([
                 "demo",
                 "--duration-s",
-                "12",
+                "20",
                 "--json",
                 "--metrics-base-port",
                 &base.to_string(),
