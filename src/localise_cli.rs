@@ -12,13 +12,19 @@ use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{
     Confirmation, GlobalMatcher, GlobalParams, ScanWindow, SPACING_TURN_DEG,
 };
-use lidarfleet_localise::icp::{align_multi_start, align_turned, turns_across, Alignment, Prior};
+use lidarfleet_localise::icp::{
+    align_multi_start, align_turned, turns_across, Alignment, IcpParams, Prior,
+    COVARIANCE_INFLATION,
+};
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
+
+use crate::nodes::localise::covariance_inflation;
 
 #[derive(Debug, Subcommand)]
 pub enum MapCommand {
@@ -71,6 +77,10 @@ pub struct EvalSimArgs {
     /// Track without wheel odometry (each scan predicted by the tracker's motion model).
     #[arg(long)]
     pub no_odometry: bool,
+    /// The tracker's `--covariance-inflation` (as the `localise` service's): the NEES printed
+    /// says how well the covariance it gives matches the errors.
+    #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
+    pub covariance_inflation: f64,
     #[arg(long)]
     pub json: bool,
 }
@@ -132,6 +142,16 @@ pub struct EvalLocaliseArgs {
     /// nowhere). The figures say how often the pose it gives as tracked is wrong.
     #[arg(long)]
     pub track: bool,
+    /// With `--track`: the tracker's `--covariance-inflation` (as the `localise` service's), so
+    /// that the NEES printed says whether another value suits this log's sensor.
+    #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
+    pub covariance_inflation: f64,
+    /// With `--track`: how far the log's reference poses are themselves off, xy_m,yaw_deg (one
+    /// deviation), added to each pose's covariance for the NEES: an error measured against
+    /// them holds theirs too. The Intel log's are about 0.025,0.2 (on Kuemmerle et al.'s
+    /// relations).
+    #[arg(long, default_value = "0,0", value_parser = reference_sigma, allow_hyphen_values = true)]
+    pub reference_sigma: [f64; 2],
     /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
     /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
     #[arg(long)]
@@ -139,6 +159,20 @@ pub struct EvalLocaliseArgs {
     /// The Python with open3d (default: the project's reference environment).
     #[arg(long, env = "LIDARFLEET_PYTHON")]
     pub python: Option<PathBuf>,
+}
+
+/// `--reference-sigma`: xy_m,yaw_deg, two finite numbers, zero or more.
+fn reference_sigma(text: &str) -> Result<[f64; 2], String> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{e}: {v:?}")))
+        .collect::<Result<_, _>>()?;
+    match values[..] {
+        [xy, yaw] if [xy, yaw].iter().all(|v| v.is_finite() && *v >= 0.0) => Ok([xy, yaw]),
+        _ => Err(format!(
+            "want xy_m,yaw_deg: two finite numbers, zero or more, got {text:?}"
+        )),
+    }
 }
 
 /// No-return ranges in CARMEN logs are the sensor's maximum (81.83 m in the Intel lab log).
@@ -359,6 +393,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                         initial,
                         &turns_across(prior.sigma[2]),
                         Some(&prior),
+                        &IcpParams::default(),
                     )
                 };
                 (result, 1.0)
@@ -715,7 +750,16 @@ fn eval_track(
     field: &DistanceField,
 ) -> anyhow::Result<()> {
     anyhow::ensure!(!args.peer, "--peer does not apply with --track");
-    let matcher = GlobalMatcher::new(map, field, GlobalParams::default());
+    let [xy, yaw] = args.reference_sigma;
+    let reference = covariance::diagonal([xy, xy, yaw.to_radians()]);
+    let matcher = GlobalMatcher::new(
+        map,
+        field,
+        GlobalParams {
+            covariance_inflation: args.covariance_inflation,
+            ..GlobalParams::default()
+        },
+    );
     let start = match test.first() {
         Some(_) if args.global => Start::Unknown,
         Some(&first) => Start::At {
@@ -729,6 +773,7 @@ fn eval_track(
         None => anyhow::bail!("no scans to localise"),
     };
     let params = LocaliserParams {
+        tracker: TrackerParams::with_covariance_inflation(args.covariance_inflation),
         relocalise_window: args.window,
         relocalise_spacing_m: args.spacing_m,
         ..LocaliserParams::default()
@@ -766,7 +811,8 @@ fn eval_track(
         let entry = by_status.entry(format!("{:?}", update.status)).or_default();
         entry.0 += 1;
         entry.1 += usize::from(wrong);
-        let nees = covariance::nees(update.pose, truth, &update.covariance);
+        let with_reference: [f64; 9] = std::array::from_fn(|i| update.covariance[i] + reference[i]);
+        let nees = covariance::nees(update.pose, truth, &with_reference);
         match update.status {
             LocaliserStatus::Tracking => nees_tracked.extend(nees),
             LocaliserStatus::Degraded => nees_degraded.extend(nees),
@@ -823,12 +869,17 @@ fn eval_track(
         Consistency::of(&nees_tracked),
         Consistency::of(&nees_degraded),
     );
+    let against = if xy > 0.0 || yaw > 0.0 {
+        format!("against the reference (its own {xy} m, {yaw} deg added)")
+    } else {
+        "against the reference".to_string()
+    };
     print_consistency(
-        "tracking poses' covariance against the reference",
+        &format!("tracking poses' covariance {against}"),
         tracked.as_ref(),
     );
     print_consistency(
-        "degraded poses' covariance against the reference",
+        &format!("degraded poses' covariance {against}"),
         degraded.as_ref(),
     );
     println!(
@@ -884,7 +935,7 @@ fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 /// The simulated drive: every push-broom scan projected as preprocess does, tracked from the
 /// true start pose with odometry's prediction, and compared with the true pose at its stamp.
 pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
-    use lidarfleet_localise::tracking::{Tracker, TrackerParams};
+    use lidarfleet_localise::tracking::Tracker;
     use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
     use lidarfleet_sim::{Event, SimConfig, Simulator};
 
@@ -929,7 +980,10 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     // The simulator casts its rays against the occupied cells' faces.
     let field = DistanceField::with_walls(&map, 1.0, Walls::AtFaces);
     let mut pushbroom = PushBroom::new(PushBroomConfig::default())?;
-    let mut tracker = Tracker::new(TrackerParams::default(), sim.true_pose(0));
+    let mut tracker = Tracker::new(
+        TrackerParams::with_covariance_inflation(args.covariance_inflation),
+        sim.true_pose(0),
+    );
     let started = Instant::now();
     let matcher = (args.relocalise_every_m > 0.0)
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));

@@ -98,8 +98,6 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
     );
 }
 
-/// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
-/// ones are localised), with `extra` arguments; `None` without the shared data.
 /// The second half of the log driven in order through what the localise service does with
 /// each scan, from the first one's perturbed pose, with the log's raw wheel odometry between
 /// scans half a metre apart. That odometry's heading disagrees with the corrected poses' by
@@ -110,7 +108,10 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
 /// none of the 455 when every place is in the map.
 #[test]
 fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
-    let Some(figures) = intel(&["--split", "half", "--track"]) else {
+    // The log's reference poses are themselves off, by about 2.5 cm and 0.2 deg (on Kuemmerle
+    // et al.'s relations): an error measured against them holds theirs too.
+    let reference = ["--reference-sigma", "0.025,0.2"];
+    let Some(figures) = intel(&[&["--split", "half", "--track"], &reference[..]].concat()) else {
         return;
     };
     let rate = figures["tracking_rate"].as_f64().unwrap();
@@ -124,15 +125,21 @@ fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
     );
     // The covariance of a pose on odometry alone grows with its drift over the steps
     // (measured: a mean NEES of 2.3, 100 % within the 95 % bound; carried from the match's
-    // covariance as it was, 457 and 38 %). Tracked poses are measured against reference poses
-    // that are themselves some 2-3 cm off: a mean of 15.7 (110 before), not asserted closer.
+    // covariance as it was, 457 and 38 %). Tracked poses, with the reference's own error
+    // allowed for: 4.8 and 84 % (110 and 9 % before the covariance was checked; 15.7 and 54 %
+    // without the reference's error).
     let f = |k: &str| figures[k].as_f64().unwrap();
     assert!(
         f("nees_degraded_mean") < 6.0 && f("nees_degraded_within_95") > 0.8,
         "{figures}"
     );
-    assert!(f("nees_tracking_mean") < 30.0, "{figures}");
-    let every_place = intel_interleaved(&["--track"]).unwrap();
+    assert!(
+        f("nees_tracking_mean") > 1.5
+            && f("nees_tracking_mean") < 6.5
+            && f("nees_tracking_within_95") > 0.8,
+        "{figures}"
+    );
+    let every_place = intel_interleaved(&[&["--track"], &reference[..]].concat()).unwrap();
     assert!(
         every_place["tracking_rate"].as_f64().unwrap() > 0.95,
         "{every_place}"
@@ -141,8 +148,18 @@ fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
         every_place["tracking_wrong"].as_u64().unwrap() <= 2,
         "{every_place}"
     );
+    // Measured: 3.6 and 89 %.
+    let g = |k: &str| every_place[k].as_f64().unwrap();
+    assert!(
+        g("nees_tracking_mean") > 1.5
+            && g("nees_tracking_mean") < 6.0
+            && g("nees_tracking_within_95") > 0.85,
+        "{every_place}"
+    );
 }
 
+/// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
+/// ones are localised), with `extra` arguments; `None` without the shared data.
 fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {
     intel(&[&["--split", "interleave"], extra].concat())
 }
@@ -180,7 +197,7 @@ fn office_map(prefix: &str) -> (std::path::PathBuf, std::path::PathBuf) {
 fn the_localiser_refuses_bad_options_naming_them() {
     let (dir, map) = office_map("lidarfleet-options");
     let pose = ["--initial-pose", "3,6,0"];
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 7] = [
         (&["--initial-pose", "3,6"], "--initial-pose"),
         (
             &[&pose[..], &["--initial-sigma", "0.2,90"]].concat(),
@@ -195,6 +212,8 @@ fn the_localiser_refuses_bad_options_naming_them() {
             "--initial-sigma",
         ),
         (&["--min-confidence", "2"], "--min-confidence"),
+        (&["--covariance-inflation", "0.5"], "--covariance-inflation"),
+        (&["--covariance-inflation", "inf"], "--covariance-inflation"),
     ];
     for (options, named) in cases {
         let output = lidarfleet()
@@ -209,6 +228,34 @@ fn the_localiser_refuses_bad_options_naming_them() {
         assert!(stderr.contains(named), "{options:?}: {stderr}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_evaluations_refuse_bad_options_naming_them() {
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["localise", "--log", "x", "--reference-sigma", "-0.1,0"],
+            "--reference-sigma",
+        ),
+        (
+            &["localise", "--log", "x", "--reference-sigma", "0.1"],
+            "--reference-sigma",
+        ),
+        (
+            &["localise", "--log", "x", "--covariance-inflation", "nan"],
+            "--covariance-inflation",
+        ),
+        (
+            &["localise-sim", "--covariance-inflation", "0"],
+            "--covariance-inflation",
+        ),
+    ];
+    for (options, named) in cases {
+        let output = lidarfleet().arg("eval").args(options).output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{options:?} was accepted");
+        assert!(stderr.contains(named), "{options:?}: {stderr}");
+    }
 }
 
 #[test]

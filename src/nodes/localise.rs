@@ -47,6 +47,7 @@ use lidarfleet_bus::{Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Relocalisation};
+use lidarfleet_localise::icp::COVARIANCE_INFLATION;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, Update};
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::TrackerParams;
@@ -126,6 +127,28 @@ pub struct LocaliseArgs {
     pub confirm_m: f64,
     #[arg(long, default_value_t = LocaliserParams::default().confirm_deg)]
     pub confirm_deg: f64,
+    /// How many times fewer independent points a scan is taken to hold than it has, for the
+    /// published covariance: neighbouring points share their errors (a stretch of wall, the
+    /// floor under the robot). The default is calibrated on the simulated drives (mean NEES 3
+    /// against the truth); measure another sensor's with `eval localise-sim` or `eval localise
+    /// --track` on its own log, which print the NEES for a value given them.
+    #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
+    pub covariance_inflation: f64,
+}
+
+/// `--covariance-inflation`: at least 1 (every point independent) and finite.
+pub fn covariance_inflation(text: &str) -> Result<f64, String> {
+    let value: f64 = text.parse().map_err(|e| format!("{e}: {text:?}"))?;
+    if !value.is_finite() {
+        Err(format!("{value} is not a finite number"))
+    } else if value < 1.0 {
+        Err(format!(
+            "{value} would claim a scan's points know the pose better than independent ones \
+             could: want 1 or more"
+        ))
+    } else {
+        Ok(value)
+    }
 }
 
 pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
@@ -168,7 +191,14 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         WallsArg::AtFaces => Walls::AtFaces,
     };
     let field = Arc::new(DistanceField::with_walls(&map, 1.0, walls));
-    let matcher = Arc::new(GlobalMatcher::new(&map, &field, GlobalParams::default()));
+    let matcher = Arc::new(GlobalMatcher::new(
+        &map,
+        &field,
+        GlobalParams {
+            covariance_inflation: args.covariance_inflation,
+            ..GlobalParams::default()
+        },
+    ));
     tracing::info!(
         "map {}: {} x {} cells at {} m, distance field and search pyramid in {:.0} ms",
         args.map.display(),
@@ -185,7 +215,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             min_points: args.min_points,
             lost_after: args.lost_after,
             lost_after_m: args.lost_after_m,
-            ..TrackerParams::default()
+            ..TrackerParams::with_covariance_inflation(args.covariance_inflation)
         },
         relocalise_window: args.relocalise_window,
         relocalise_spacing_m: args.relocalise_spacing_m,

@@ -56,6 +56,8 @@ pub struct GlobalParams {
     /// observed. A map made from part of a log has seen many rooms only through their doors; 0
     /// searches free cells alone.
     pub unknown_reach_m: f64,
+    /// The refined places' covariance, as the tracker's ([`IcpParams::covariance_inflation`]).
+    pub covariance_inflation: f64,
 }
 
 impl Default for GlobalParams {
@@ -73,6 +75,7 @@ impl Default for GlobalParams {
             min_match: 0.2,
             tempering: 0.1,
             unknown_reach_m: 2.0,
+            covariance_inflation: crate::icp::COVARIANCE_INFLATION,
         }
     }
 }
@@ -348,7 +351,10 @@ impl GlobalMatcher {
         kept: &[Pose2],
         evaluated: usize,
     ) -> Relocalisation {
-        let icp = IcpParams::default();
+        let icp = IcpParams {
+            covariance_inflation: self.params.covariance_inflation,
+            ..IcpParams::default()
+        };
         let refined: Vec<(Alignment, f64)> = kept
             .iter()
             .map(|start| {

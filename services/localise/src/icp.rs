@@ -17,6 +17,9 @@ pub struct IcpParams {
     pub huber_m: f64,
     /// A point within this of a wall counts as matching, for the score.
     pub inlier_m: f64,
+    /// How many times fewer independent points a scan is taken to hold than it has, for its
+    /// covariance ([`COVARIANCE_INFLATION`] unless told; 1: every point independent).
+    pub covariance_inflation: f64,
 }
 
 impl Default for IcpParams {
@@ -26,6 +29,7 @@ impl Default for IcpParams {
             max_distance_m: 0.5,
             huber_m: 0.05,
             inlier_m: 0.05,
+            covariance_inflation: COVARIANCE_INFLATION,
         }
     }
 }
@@ -202,12 +206,15 @@ fn huber_weight(d: f64, huber_m: f64) -> f64 {
 /// sandwich) did not find it: the shared error barely shows in the residuals (Willow 18.7,
 /// the office 27.3). So the scan's covariance is taken as if it held this many times fewer
 /// points: 9 brings Willow to a mean NEES of 2.6 and the office to 3.5, with 96 and 94 % of
-/// poses within the 95 % bound (`eval localise-sim`).
+/// poses within the 95 % bound (`eval localise-sim`). A sensor or map that errs otherwise wants
+/// its own: the `localise` service's `--covariance-inflation`, measured with `eval localise-sim
+/// --covariance-inflation` or on a log with `eval localise --track --covariance-inflation`,
+/// whose NEES should average 3.
 pub const COVARIANCE_INFLATION: f64 = 9.0;
 
 /// The covariance of the pose the scan alone gives at `pose` (row-major, x, y, yaw): the
 /// Gauss-Newton normal matrix's inverse times the residuals' variance, times
-/// [`COVARIANCE_INFLATION`]. `None` if fewer than four points reach a wall.
+/// `params.covariance_inflation`. `None` if fewer than four points reach a wall.
 fn scan_covariance(
     field: &DistanceField,
     points: &[[f64; 2]],
@@ -225,7 +232,7 @@ fn scan_covariance(
         return None;
     }
     let variance = (sum_squares / (used - 3) as f64).max(1e-12);
-    Some(h.try_inverse()? * variance * COVARIANCE_INFLATION)
+    Some(h.try_inverse()? * variance * params.covariance_inflation)
 }
 
 /// How many of `points` lie within `inlier_m` of a wall at `pose`.
@@ -248,7 +255,8 @@ pub fn inliers(field: &DistanceField, points: &[[f64; 2]], pose: Pose2, inlier_m
 /// most points ([`align_turned`]): a heading error of several degrees is what most often
 /// leaves a single ICP run in a wrong minimum.
 pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Pose2) -> Alignment {
-    align_turned(field, points, initial, &[0.0, 4.0, -4.0], None)
+    let params = IcpParams::default();
+    align_turned(field, points, initial, &[0.0, 4.0, -4.0], None, &params)
 }
 
 /// The turns (degrees) to start ICP from for a heading known to within `sigma_yaw_rad`: every
@@ -260,8 +268,8 @@ pub fn turns_across(sigma_yaw_rad: f64) -> Vec<f64> {
     (-reach..=reach).map(|k| 4.0 * f64::from(k)).collect()
 }
 
-/// ICP from `initial` turned by each of `turns_deg` (none: `initial` alone), pulled towards
-/// `prior` if given.
+/// ICP (with `params`) from `initial` turned by each of `turns_deg` (none: `initial` alone),
+/// pulled towards `prior` if given.
 ///
 /// With a prior, of the poses the runs reach the most likely is kept: the scan's
 /// [`log_likelihood`] there plus the prior's [`Prior::log_density`] (when every run reaches
@@ -281,8 +289,8 @@ pub fn align_turned(
     initial: Pose2,
     turns_deg: &[f64],
     prior: Option<&Prior>,
+    params: &IcpParams,
 ) -> Alignment {
-    let params = IcpParams::default();
     let runs: Vec<Alignment> = turns_deg
         .iter()
         .map(|turn| {
@@ -290,11 +298,11 @@ pub fn align_turned(
                 yaw_rad: initial.yaw_rad + turn.to_radians(),
                 ..initial
             };
-            align_with_prior(field, points, start, &params, prior)
+            align_with_prior(field, points, start, params, prior)
         })
         .collect();
     let Some(&first) = runs.first() else {
-        return align_with_prior(field, points, initial, &params, prior);
+        return align_with_prior(field, points, initial, params, prior);
     };
     let Some(prior) = prior else {
         return runs
@@ -395,6 +403,34 @@ pub(crate) mod tests {
         );
         assert!(a.score > 0.9, "{a:?}");
         assert!(a.covariance[0] > 0.0 && a.covariance[0] < 1e-3);
+    }
+
+    #[test]
+    fn the_covariance_widens_with_its_inflation_and_the_pose_does_not_move() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let truth = Pose2 {
+            x_m: 2.3,
+            y_m: 3.1,
+            yaw_rad: 0.4,
+        };
+        let points = scan(&map, truth, 0.01, 1);
+        let at = |inflation| {
+            let params = IcpParams {
+                covariance_inflation: inflation,
+                ..IcpParams::default()
+            };
+            align(&field, &points, truth, &params)
+        };
+        let (independent, default) = (at(1.0), at(COVARIANCE_INFLATION));
+        assert_eq!(independent.pose, default.pose);
+        // With no prior the scan's covariance is all there is: it scales with the inflation.
+        for (a, b) in independent.covariance.iter().zip(default.covariance) {
+            assert!(
+                (b - a * COVARIANCE_INFLATION).abs() <= 1e-9 * b.abs(),
+                "{independent:?} {default:?}"
+            );
+        }
     }
 
     #[test]

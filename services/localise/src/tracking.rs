@@ -65,6 +65,21 @@ impl Default for TrackerParams {
     }
 }
 
+impl TrackerParams {
+    /// The defaults with the scan's covariance taken as if it held `inflation` times fewer
+    /// independent points ([`IcpParams::covariance_inflation`]).
+    pub fn with_covariance_inflation(inflation: f64) -> Self {
+        let defaults = Self::default();
+        Self {
+            icp: IcpParams {
+                covariance_inflation: inflation,
+                ..defaults.icp
+            },
+            ..defaults
+        }
+    }
+}
+
 /// How odometry's error grows with the motion it measures (after the motion model of Thrun,
 /// Burgard and Fox's "Probabilistic Robotics", 5.4, that AMCL's `odom_alpha` parameters set):
 /// each deviation grows in proportion to the distance driven and the angle turned.
@@ -229,12 +244,19 @@ impl Tracker {
                 // From a pose given with its uncertainty, or after a long step of odometry:
                 // starts every 4 deg across two deviations of heading (a start several
                 // degrees off is what most often leaves ICP in a wrong minimum).
+                // Starts degrees off leave walls further from their returns than the
+                // clutter trimming at scan rate allows: ICP's default trimming there.
+                let wide = IcpParams {
+                    max_distance_m: IcpParams::default().max_distance_m,
+                    ..p.icp
+                };
                 align_turned(
                     field,
                     points,
                     predicted,
                     &turns_across(sigma[2]),
                     Some(&prior),
+                    &wide,
                 )
             } else {
                 // From odometry's prediction at scan rate one start suffices; extra starts
