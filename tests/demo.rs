@@ -32,13 +32,15 @@ fn the_demo_monitor_reports_every_simulator_stream() {
             .filter(|body| body.contains("lidarfleet_messages_out_total{stream=\"fleet/r1/imu\"}"))
     });
     assert!(sim_metrics.contains("lidarfleet_process_info{process=\"sim\",robot=\"r1\"} 1"));
-    // The monitor exports each localiser's error against the truth for Prometheus.
+    // The monitor exports each localiser's error against the truth for Prometheus, and how
+    // consistent its covariance is with that error.
     wait_for(
         "the monitor's localisation figure",
         Duration::from_secs(30),
         || {
             scrape(base).filter(|body| {
                 body.contains("lidarfleet_monitor_localisation_rmse_m{robot=\"r1\"}")
+                    && body.contains("lidarfleet_monitor_localisation_nees{robot=\"r1\"}")
             })
         },
     );
@@ -101,6 +103,11 @@ fn the_demo_monitor_reports_every_simulator_stream() {
     assert!(localiser["compared"].as_u64().unwrap() > 10, "{localiser}");
     let rmse = localiser["rmse_m"].as_f64().unwrap();
     assert!(rmse < 0.05, "{localiser}");
+    // And its published covariance says about how far off they are: a mean NEES of 3 where
+    // it is right (measured over 2 s windows of a release demo: 0.5 to 4.6); one claiming a
+    // third of the deviation it should (as before it was checked) gives about 27.
+    let nees = localiser["nees_mean"].as_f64().unwrap();
+    assert!(nees > 0.0 && nees < 20.0, "{localiser}");
     // The closing usage report names every child with a plausible resident size.
     for process in [
         "monitor",

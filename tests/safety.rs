@@ -190,7 +190,14 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
             received = truth.recv() => received.unwrap().message,
             estimate = estimates.recv() => {
                 let e = estimate.unwrap().message;
-                localisation.record_estimate("r1", now_s, e.header.stamp_ns, e.status, e.pose);
+                localisation.record_estimate(
+                    "r1",
+                    now_s,
+                    e.header.stamp_ns,
+                    e.status,
+                    e.pose,
+                    e.covariance,
+                );
                 continue;
             }
             _ = tokio::time::sleep(Duration::from_secs(5)) => continue,
@@ -244,6 +251,11 @@ async fn the_robot_stops_before_the_stair_and_the_box_and_never_enters_a_hazard(
     assert!(tracked.compared > 1500, "{tracked:?}");
     let (rmse, worst) = (tracked.rmse_m.unwrap(), tracked.worst_m.unwrap());
     assert!(rmse < 0.05 && worst < 0.3, "{tracked:?}");
+    // Its published covariance says about how far off the poses are (measured: a mean NEES of
+    // 4.2, 89 % within the 95 % bound, where 3 and 95 % are right; `eval localise-sim` in
+    // the same office gave 28 before the covariance was checked against the truth).
+    let (nees, within) = (tracked.nees_mean.unwrap(), tracked.nees_within_95.unwrap());
+    assert!(nees > 1.0 && nees < 10.0 && within > 0.75, "{tracked:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -64,6 +64,12 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
         "Root mean square distance of a robot's tracked poses from the simulator's ground truth, over the last window",
         localisation_rmse.clone(),
     );
+    let localisation_nees: Family<RobotLabel, Gauge<f64, AtomicU64>> = Family::default();
+    ctx.metrics.register(
+        "lidarfleet_monitor_localisation_nees",
+        "Mean normalised estimation error squared of a robot's tracked poses against the simulator's ground truth over the last window: 3 where their published covariance says how far off they are, more where it claims too much",
+        localisation_nees.clone(),
+    );
     let mut alive = BTreeSet::new();
     let started = Instant::now();
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(args.interval_s));
@@ -112,6 +118,10 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                         Some(rmse) => { localisation_rmse.get_or_create(&label).set(rmse); }
                         None => { localisation_rmse.remove(&label); }
                     }
+                    match l.nees_mean {
+                        Some(nees) => { localisation_nees.get_or_create(&label).set(nees); }
+                        None => { localisation_nees.remove(&label); }
+                    }
                 }
                 if args.json {
                     for r in &reports {
@@ -129,7 +139,8 @@ pub async fn run(ctx: NodeContext, args: MonitorArgs) -> anyhow::Result<()> {
                             serde_json::json!({
                                 "localiser": l.robot, "status": l.status_word(), "estimates": l.estimates,
                                 "compared": l.compared, "error_m": l.error_m, "rmse_m": l.rmse_m, "worst_m": l.worst_m,
-                                "heading_rmse_deg": l.heading_rmse_deg,
+                                "heading_rmse_deg": l.heading_rmse_deg, "nees_mean": l.nees_mean,
+                                "nees_within_95": l.nees_within_95,
                             })
                         );
                     }
@@ -181,6 +192,7 @@ fn compare_with_truth(
                 estimate.header.stamp_ns,
                 estimate.status,
                 estimate.pose,
+                estimate.covariance,
             );
         }
         _ => {}

@@ -8,9 +8,13 @@
 //! has passed its stamp waits for it. Only poses the localiser claims (tracking, or degraded:
 //! odometry's prediction) are scored; a relocalising pose is only the search's current guess
 //! and says so. A robot with no truth (a real one) is reported with its status alone.
+//!
+//! Each compared pose's covariance is checked against its error too (NEES: 3 on average where
+//! the covariance says how far off the pose is), since navigation fuses or gates on it.
 
 use std::collections::{BTreeMap, VecDeque};
 
+use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_proto::localisation::{wrap_angle, LocaliserStatus, Pose2};
 
@@ -34,18 +38,32 @@ pub struct LocalisationReport {
     pub rmse_m: Option<f64>,
     pub worst_m: Option<f64>,
     pub heading_rmse_deg: Option<f64>,
+    /// The compared poses' NEES against the truth (their published covariance's): the mean
+    /// and the share within the 95 % bound (3 and 95 % where the covariance is right).
+    pub nees_mean: Option<f64>,
+    pub nees_within_95: Option<f64>,
+}
+
+/// A claimed estimate compared with the truth at its stamp.
+#[derive(Debug, Clone, Copy)]
+struct Compared {
+    arrival_s: f64,
+    error_m: f64,
+    heading_deg: f64,
+    /// `None` where the covariance cannot be inverted.
+    nees: Option<f64>,
 }
 
 #[derive(Debug)]
 struct Robot {
     truth: OdometryHistory,
-    /// (stamp, pose) of claimed estimates the truth has not reached yet, oldest first.
-    pending: VecDeque<(u64, Pose2)>,
+    /// (stamp, pose, covariance) of claimed estimates the truth has not reached yet, oldest
+    /// first.
+    pending: VecDeque<(u64, Pose2, [f64; 9])>,
     status: LocaliserStatus,
     /// Arrival times of every estimate in the window.
     arrivals: VecDeque<f64>,
-    /// (arrival time, position error, heading error) of the compared ones.
-    errors: VecDeque<(f64, f64, f64)>,
+    errors: VecDeque<Compared>,
     last_seen_s: f64,
 }
 
@@ -86,7 +104,8 @@ impl LocalisationCheck {
         r.compare_pending(now_s);
     }
 
-    /// What `robot`'s localiser said of `stamp_ns`.
+    /// What `robot`'s localiser said of `stamp_ns`: `pose`, known to within `covariance`
+    /// (row-major x, y, yaw).
     pub fn record_estimate(
         &mut self,
         robot: &str,
@@ -94,6 +113,7 @@ impl LocalisationCheck {
         stamp_ns: u64,
         status: LocaliserStatus,
         pose: Pose2,
+        covariance: [f64; 9],
     ) {
         let r = self.robot(robot, now_s);
         r.status = status;
@@ -107,7 +127,7 @@ impl LocalisationCheck {
                 // No truth is coming (a real robot), or it is far behind: give up the oldest.
                 r.pending.pop_front();
             }
-            r.pending.push_back((stamp_ns, pose));
+            r.pending.push_back((stamp_ns, pose, covariance));
             r.compare_pending(now_s);
         }
     }
@@ -124,24 +144,32 @@ impl LocalisationCheck {
                 while r.arrivals.front().is_some_and(|t| now_s - t > window) {
                     r.arrivals.pop_front();
                 }
-                while r.errors.front().is_some_and(|(t, _, _)| now_s - t > window) {
+                while r
+                    .errors
+                    .front()
+                    .is_some_and(|c| now_s - c.arrival_s > window)
+                {
                     r.errors.pop_front();
                 }
                 let n = r.errors.len();
-                let rms = |of: fn(&(f64, f64, f64)) -> f64| {
+                let rms = |of: fn(&Compared) -> f64| {
                     (n > 0).then(|| {
                         (r.errors.iter().map(|e| of(e).powi(2)).sum::<f64>() / n as f64).sqrt()
                     })
                 };
+                let nees: Vec<f64> = r.errors.iter().filter_map(|c| c.nees).collect();
+                let consistency = Consistency::of(&nees);
                 LocalisationReport {
                     robot: name.clone(),
                     status: r.status,
                     estimates: r.arrivals.len(),
                     compared: n,
-                    error_m: r.errors.back().map(|e| e.1),
-                    rmse_m: rms(|e| e.1),
-                    worst_m: r.errors.iter().map(|e| e.1).reduce(f64::max),
-                    heading_rmse_deg: rms(|e| e.2),
+                    error_m: r.errors.back().map(|e| e.error_m),
+                    rmse_m: rms(|e| e.error_m),
+                    worst_m: r.errors.iter().map(|e| e.error_m).reduce(f64::max),
+                    heading_rmse_deg: rms(|e| e.heading_deg),
+                    nees_mean: consistency.as_ref().map(|c| c.mean),
+                    nees_within_95: consistency.as_ref().map(|c| c.within_95),
                 }
             })
             .collect()
@@ -154,18 +182,19 @@ impl Robot {
         let Some((newest, _)) = self.truth.newest() else {
             return;
         };
-        while let Some(&(stamp_ns, pose)) = self.pending.front() {
+        while let Some(&(stamp_ns, pose, covariance)) = self.pending.front() {
             if stamp_ns > newest {
                 break;
             }
             self.pending.pop_front();
             // None: older than the truth kept (or than the first truth seen).
             if let Some(truth) = self.truth.at(stamp_ns) {
-                self.errors.push_back((
-                    now_s,
-                    (pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m),
-                    wrap_angle(pose.yaw_rad - truth.yaw_rad).to_degrees(),
-                ));
+                self.errors.push_back(Compared {
+                    arrival_s: now_s,
+                    error_m: (pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m),
+                    heading_deg: wrap_angle(pose.yaw_rad - truth.yaw_rad).to_degrees(),
+                    nees: covariance::nees(pose, truth, &covariance),
+                });
             }
         }
     }
@@ -185,12 +214,19 @@ pub fn format_localisation(reports: &[LocalisationReport]) -> String {
     }
     let cm = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}", v * 100.0));
     let mut text = format!(
-        "{:<10}  {:<12}  {:>9}  {:>8}  {:>8}  {:>8}  {:>11}\n",
-        "localiser", "status", "estimates", "error_cm", "rmse_cm", "worst_cm", "heading_deg"
+        "{:<10}  {:<12}  {:>9}  {:>8}  {:>8}  {:>8}  {:>11}  {:>5}\n",
+        "localiser",
+        "status",
+        "estimates",
+        "error_cm",
+        "rmse_cm",
+        "worst_cm",
+        "heading_deg",
+        "nees"
     );
     for r in reports {
         text.push_str(&format!(
-            "{:<10}  {:<12}  {:>9}  {:>8}  {:>8}  {:>8}  {:>11}\n",
+            "{:<10}  {:<12}  {:>9}  {:>8}  {:>8}  {:>8}  {:>11}  {:>5}\n",
             r.robot,
             r.status_word(),
             r.estimates,
@@ -198,7 +234,8 @@ pub fn format_localisation(reports: &[LocalisationReport]) -> String {
             cm(r.rmse_m),
             cm(r.worst_m),
             r.heading_rmse_deg
-                .map_or("-".to_string(), |v| format!("{v:.2}"))
+                .map_or("-".to_string(), |v| format!("{v:.2}")),
+            r.nees_mean.map_or("-".to_string(), |v| format!("{v:.1}"))
         ));
     }
     text
@@ -214,6 +251,11 @@ mod tests {
             y_m: 0.0,
             yaw_rad: yaw_deg.to_radians(),
         }
+    }
+
+    /// A pose known to 2 cm and 1 deg.
+    fn known() -> [f64; 9] {
+        covariance::diagonal([0.02, 0.02, 1f64.to_radians()])
     }
 
     /// Truth of a robot driving along x at 1 m/s, every 20 ms from 0 to 2 s.
@@ -236,11 +278,15 @@ mod tests {
             510_000_000,
             LocaliserStatus::Tracking,
             at(0.53, 1.0),
+            known(),
         );
         let report = &check.report(1.0)[0];
         assert_eq!(report.compared, 1);
         assert!((report.error_m.unwrap() - 0.02).abs() < 1e-9, "{report:?}");
         assert!((report.heading_rmse_deg.unwrap() - 1.0).abs() < 1e-9);
+        // One deviation off in x and one in heading: e' P^-1 e = 1 + 1.
+        assert!((report.nees_mean.unwrap() - 2.0).abs() < 1e-9, "{report:?}");
+        assert_eq!(report.nees_within_95, Some(1.0));
     }
 
     #[test]
@@ -253,6 +299,7 @@ mod tests {
             550_000_000,
             LocaliserStatus::Tracking,
             at(0.55, 0.0),
+            known(),
         );
         assert_eq!(check.report(0.5)[0].compared, 0, "no truth at 0.55 s yet");
         drive(&mut check, 600);
@@ -271,6 +318,7 @@ mod tests {
             400_000_000,
             LocaliserStatus::Relocalising,
             at(9.0, 90.0),
+            known(),
         );
         check.record_estimate(
             "r1",
@@ -278,6 +326,7 @@ mod tests {
             500_000_000,
             LocaliserStatus::Tracking,
             at(0.6, 0.0),
+            known(),
         );
         check.record_estimate(
             "r1",
@@ -285,6 +334,7 @@ mod tests {
             1_700_000_000,
             LocaliserStatus::Tracking,
             at(1.7, 0.0),
+            known(),
         );
         let report = &check.report(1.8)[0];
         assert_eq!(report.status, LocaliserStatus::Tracking);
@@ -306,6 +356,7 @@ mod tests {
                 k * 25_000_000,
                 LocaliserStatus::Tracking,
                 at(0.0, 0.0),
+                known(),
             );
         }
         let report = &check.report(2.5)[0];
