@@ -390,6 +390,19 @@ mod tests {
     }
 
     #[test]
+    fn a_pose_with_a_negative_variance_is_refused_naming_it() {
+        let mut estimate = testutil::pose();
+        estimate.covariance[4] = -0.01;
+        let error = encode(&estimate).unwrap_err();
+        assert!(error.to_string().contains("covariance[4]"), "{error}");
+        estimate.covariance[4] = 0.0;
+        assert!(
+            encode(&estimate).is_ok(),
+            "a variance of zero is a pose taken as exact"
+        );
+    }
+
+    #[test]
     fn a_stop_with_a_speed_limit_is_refused() {
         let mut state = testutil::safety_state();
         state.decision = crate::safety::SafetyDecision::Stop;

@@ -94,6 +94,14 @@ impl Message for PoseEstimate {
         self.header.validate()?;
         finite("pose", &[self.pose.x_m, self.pose.y_m, self.pose.yaw_rad])?;
         finite("covariance", &self.covariance)?;
+        for (k, axis) in [(0, "x"), (4, "y"), (8, "yaw")] {
+            if self.covariance[k] < 0.0 {
+                return Err(format!(
+                    "covariance[{k}] ({axis}'s variance) is negative: {}",
+                    self.covariance[k]
+                ));
+            }
+        }
         if !(0.0..=1.0).contains(&self.match_quality) {
             return Err(format!(
                 "match_quality {} is outside [0, 1]",

@@ -56,7 +56,8 @@ pub fn diagonal(sigma: [f64; 3]) -> [f64; 9] {
 
 /// The normalised estimation error squared of `estimate` against `truth`: e' P^-1 e. Where the
 /// covariance says how far off the pose is, it averages 3 (the degrees of freedom) and exceeds
-/// [`NEES_95`] one time in twenty; `None` if the covariance cannot be inverted.
+/// [`NEES_95`] one time in twenty; `None` if the covariance cannot be inverted or is not
+/// positive along the error (a malformed one).
 pub fn nees(estimate: Pose2, truth: Pose2, covariance: &[f64; 9]) -> Option<f64> {
     let e = nalgebra::Vector3::new(
         estimate.x_m - truth.x_m,
@@ -65,7 +66,7 @@ pub fn nees(estimate: Pose2, truth: Pose2, covariance: &[f64; 9]) -> Option<f64>
     );
     let inverse = to_matrix(covariance).try_inverse()?;
     let v = (e.transpose() * inverse * e)[(0, 0)];
-    v.is_finite().then_some(v)
+    (v.is_finite() && v >= 0.0).then_some(v)
 }
 
 /// The 95th percentile of the chi-squared distribution with 3 degrees of freedom.
@@ -140,6 +141,22 @@ mod tests {
             .sum::<f64>()
             / 20_000.0;
         assert!((mean - 12.0).abs() < 0.4, "{mean}");
+    }
+
+    #[test]
+    fn a_covariance_that_is_not_positive_gives_no_nees() {
+        let off = Pose2 {
+            x_m: 0.1,
+            ..Pose2::IDENTITY
+        };
+        let mut negative = diagonal([0.1, 0.1, 0.1]);
+        negative[0] = -0.01;
+        assert_eq!(nees(off, Pose2::IDENTITY, &negative), None);
+        assert_eq!(nees(off, Pose2::IDENTITY, &[0.0; 9]), None, "singular");
+        assert_eq!(
+            nees(off, Pose2::IDENTITY, &diagonal([0.1, 0.1, 0.1])),
+            Some(1.0)
+        );
     }
 
     #[test]
