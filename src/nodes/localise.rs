@@ -43,7 +43,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use lidarfleet_bus::{Publisher, Subscriber};
+use lidarfleet_bus::{BusError, Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Relocalisation};
@@ -267,6 +267,14 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Odometry readings dropped: older than one already received, or not finite",
         reorders.clone(),
     );
+    let unpublishable: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_unpublishable",
+        "Pose estimates not published because they broke the message's invariants (a bug: a \
+         non-finite pose or covariance, a negative variance); the service goes on with the next \
+         scan",
+        unpublishable.clone(),
+    );
     let without_odometry: Counter = Counter::default();
     ctx.metrics.register(
         "lidarfleet_localise_scans_without_odometry",
@@ -367,23 +375,32 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             ..
         } = update;
         seq += 1;
-        out.put(&PoseEstimate {
-            header: Header::new(
-                robot.as_str(),
-                "localise".to_string(),
-                seq,
-                scan.header.stamp_ns,
-            ),
-            frame: Frame::Map,
-            pose: Pose2 {
-                yaw_rad: wrap(estimate.yaw_rad),
-                ..estimate
-            },
-            covariance,
-            match_quality: quality.clamp(0.0, 1.0) as f32,
-            status,
-        })
-        .await?;
+        let published = out
+            .put(&PoseEstimate {
+                header: Header::new(
+                    robot.as_str(),
+                    "localise".to_string(),
+                    seq,
+                    scan.header.stamp_ns,
+                ),
+                frame: Frame::Map,
+                pose: Pose2 {
+                    yaw_rad: wrap(estimate.yaw_rad),
+                    ..estimate
+                },
+                covariance,
+                match_quality: quality.clamp(0.0, 1.0) as f32,
+                status,
+            })
+            .await;
+        match published {
+            Ok(()) => {}
+            Err(BusError::Encode(e)) => {
+                unpublishable.inc();
+                tracing::error!("pose estimate {seq} not published: {e}");
+            }
+            Err(e) => return Err(e.into()),
+        }
     }
 }
 
