@@ -243,9 +243,9 @@ impl Tracker {
             let a = if self.settling.is_some() || (gated_by_sigma && sigma[2] >= TURNED_FROM_RAD) {
                 // From a pose given with its uncertainty, or after a long step of odometry:
                 // starts every 4 deg across two deviations of heading (a start several
-                // degrees off is what most often leaves ICP in a wrong minimum).
-                // Starts degrees off leave walls further from their returns than the
-                // clutter trimming at scan rate allows: ICP's default trimming there.
+                // degrees off is what most often leaves ICP in a wrong minimum). From starts
+                // degrees off, walls lie further from their returns than the clutter
+                // trimming at scan rate allows: ICP's default trimming there.
                 let wide = IcpParams {
                     max_distance_m: IcpParams::default().max_distance_m,
                     ..p.icp

@@ -50,7 +50,7 @@ struct Compared {
     arrival_s: f64,
     error_m: f64,
     heading_deg: f64,
-    /// `None` where the covariance cannot be inverted.
+    /// `None` where the covariance cannot be inverted or is not positive along the error.
     nees: Option<f64>,
 }
 
