@@ -109,37 +109,27 @@ mod tests {
     #[test]
     fn errors_drawn_from_the_covariance_average_three() {
         let sigma = [0.05, 0.02, 0.01];
-        let covariance = diagonal(sigma);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let unit = Normal::new(0.0, 1.0).unwrap();
-        let truth = Pose2::IDENTITY;
-        let values: Vec<f64> = (0..20_000)
-            .map(|_| {
-                let estimate = Pose2 {
-                    x_m: sigma[0] * unit.sample(&mut rng),
-                    y_m: sigma[1] * unit.sample(&mut rng),
-                    yaw_rad: sigma[2] * unit.sample(&mut rng),
-                };
-                nees(estimate, truth, &covariance).unwrap()
-            })
-            .collect();
-        let c = Consistency::of(&values).unwrap();
+        // The NEES, against `claimed`, of 20 000 errors drawn with `sigma`.
+        let drawn_against = |claimed: &[f64; 9]| -> Vec<f64> {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            (0..20_000)
+                .map(|_| {
+                    let estimate = Pose2 {
+                        x_m: sigma[0] * unit.sample(&mut rng),
+                        y_m: sigma[1] * unit.sample(&mut rng),
+                        yaw_rad: sigma[2] * unit.sample(&mut rng),
+                    };
+                    nees(estimate, Pose2::IDENTITY, claimed).unwrap()
+                })
+                .collect()
+        };
+        let c = Consistency::of(&drawn_against(&diagonal(sigma))).unwrap();
         assert!((c.mean - 3.0).abs() < 0.1, "{c:?}");
         assert!((c.within_95 - 0.95).abs() < 0.01, "{c:?}");
         // Claiming half the deviation quadruples it.
-        let halved = diagonal(sigma.map(|s| s / 2.0));
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let mean = (0..20_000)
-            .map(|_| {
-                let estimate = Pose2 {
-                    x_m: sigma[0] * unit.sample(&mut rng),
-                    y_m: sigma[1] * unit.sample(&mut rng),
-                    yaw_rad: sigma[2] * unit.sample(&mut rng),
-                };
-                nees(estimate, truth, &halved).unwrap()
-            })
-            .sum::<f64>()
-            / 20_000.0;
+        let halved = Consistency::of(&drawn_against(&diagonal(sigma.map(|s| s / 2.0)))).unwrap();
+        let mean = halved.mean;
         assert!((mean - 12.0).abs() < 0.4, "{mean}");
     }
 
