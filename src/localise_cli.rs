@@ -17,7 +17,7 @@ use lidarfleet_localise::icp::{
     COVARIANCE_INFLATION,
 };
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
-use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_localise::mapping::{build, GrowthParams, MapExtension, MapParams, PosedScan};
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
@@ -116,6 +116,13 @@ pub struct EvalLocaliseArgs {
     /// deviations and is pulled towards the start only in what the scan leaves open.
     #[arg(long)]
     pub no_prior: bool,
+    /// Grow the map with the scans localised in it, in the log's order, as the localise
+    /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
+    /// where the map is unknown is added (what the map observed is never changed), and the
+    /// map matched against is rebuilt every 0.5 m or 15 deg of the scans added. The figures
+    /// say how much of the map's unknown the log's later scans needed.
+    #[arg(long)]
+    pub extend_map: bool,
     #[arg(long)]
     pub json: bool,
     /// No initial pose: every scan is relocalised over the whole map (branch and bound).
@@ -257,6 +264,11 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "noise must not be negative"
     );
     anyhow::ensure!(args.window >= 1, "--window must be at least 1");
+    anyhow::ensure!(
+        !(args.extend_map && args.global && !args.track),
+        "--extend-map grows the map with the scans localised from their starting poses or \
+         tracked (--track); with --global, and no --track, each scan is searched for alone"
+    );
     let (scans, odometry) = read_scans(&args.log)?;
     // Which scans make the map; the others are localised.
     let in_map: Vec<bool> = match args.split {
@@ -280,6 +292,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     if args.track {
         return eval_track(&args, &scans, &odometry, &test, &map, &field);
     }
+    let mut growing = args.extend_map.then(|| Growing::new(&map, None));
     let global = args
         .global
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
@@ -384,11 +397,12 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
                 };
                 // As the localise service starts from `--initial-pose` with `--initial-sigma`:
                 // headings every 4 deg across two deviations, pulled towards the start.
+                let field = growing.as_ref().map_or(&field, |g| &g.field);
                 let result = if args.no_prior {
-                    align_multi_start(&field, &points, initial)
+                    align_multi_start(field, &points, initial)
                 } else {
                     align_turned(
-                        &field,
+                        field,
                         &points,
                         initial,
                         &turns_across(prior.sigma[2]),
@@ -404,20 +418,26 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
             times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         estimates.push((scan.stamp_s, result.pose));
+        let matched_on = growing.as_ref().map_or(&field, |g| &g.field);
+        let at_reference_matched =
+            lidarfleet_localise::icp::inliers(matched_on, &points, truth, 0.05);
+        if let Some(growing) = growing.as_mut() {
+            growing.offer(scan, result.pose, &result.covariance);
+        }
         let e_m = (result.pose.x_m - truth.x_m).hypot(result.pose.y_m - truth.y_m);
         let e_deg = wrap(result.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
         let failed = e_m > 0.3 || e_deg > 5.0;
         failures += usize::from(failed);
-        // A failure the map itself prefers: the scan fits it at least as well where we put it
-        // as at the reference pose (the map, made from other scans, or the reference disagrees
-        // with this scan there).
-        let at_reference = lidarfleet_localise::icp::inliers(&field, &points, truth, 0.05);
+        // A failure the map itself prefers: the scan fits it (as grown so far, with
+        // --extend-map) at least as well where we put it as at the reference pose (the map,
+        // made from other scans, or the reference disagrees with this scan there).
         if failed {
-            map_prefers += usize::from(result.inliers >= at_reference);
+            map_prefers += usize::from(result.inliers >= at_reference_matched);
         }
         // Scans the map explains at their reference pose: at least half their points within
         // 5 cm of it there (the others look at what the map's scans did not see, or saw
-        // elsewhere).
+        // elsewhere). The map as built, not as grown, so that the figure compares.
+        let at_reference = lidarfleet_localise::icp::inliers(&field, &points, truth, 0.05);
         if 2 * at_reference >= points.len() {
             covered.0 += 1;
             covered.1 += usize::from(failed);
@@ -499,6 +519,9 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         "covered_median_m": q(&covered_m, 0.5),
         "covered_median_deg": q(&covered_deg, 0.5),
     });
+    if let Some(growing) = &growing {
+        growing.report(&mut figures);
+    }
     if args.global {
         let n = test.len().max(1) as f64;
         println!(
@@ -704,6 +727,71 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--extend-map`: the map grown by the scans localised in it, and what is matched against
+/// (and, with `--track`, searched) rebuilt from it as it grows, as the service's
+/// `--extend-map` does.
+struct Growing {
+    extension: MapExtension,
+    field: DistanceField,
+    matcher_params: Option<GlobalParams>,
+    matcher: Option<GlobalMatcher>,
+    rebuild_ms: Vec<f64>,
+}
+
+impl Growing {
+    /// With `matcher_params`, the search's pyramid is rebuilt with the field.
+    fn new(
+        map: &lidarfleet_formats::rosmap::OccupancyMap,
+        matcher_params: Option<GlobalParams>,
+    ) -> Self {
+        Self {
+            extension: MapExtension::new(
+                map.clone(),
+                MapParams::default(),
+                GrowthParams::default(),
+            ),
+            field: DistanceField::new(map, 1.0),
+            matcher_params,
+            matcher: None,
+            rebuild_ms: Vec::new(),
+        }
+    }
+
+    /// `scan` localised at `pose` with `covariance`: added if that is known well enough, and
+    /// the map rebuilt once it is due.
+    fn offer(&mut self, scan: &PosedScan, pose: Pose2, covariance: &[f64; 9]) {
+        let localised = PosedScan {
+            pose,
+            ..scan.clone()
+        };
+        if !self.extension.offer(&localised, covariance) || !self.extension.rebuild_due() {
+            return;
+        }
+        let t0 = Instant::now();
+        let map = self.extension.map();
+        self.field = DistanceField::new(&map, 1.0);
+        if let Some(params) = &self.matcher_params {
+            self.matcher = Some(GlobalMatcher::new(&map, &self.field, params.clone()));
+        }
+        self.extension.rebuilt();
+        self.rebuild_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+
+    fn report(&self, figures: &mut serde_json::Value) {
+        let mut ms = self.rebuild_ms.clone();
+        ms.sort_by(f64::total_cmp);
+        let median = lidarfleet_monitor::percentile(&ms, 0.5);
+        println!(
+            "map grown by {} of the localised scans (what they saw where it was unknown), rebuilt {} times, {median:.1} ms a rebuild (median)",
+            self.extension.scans(),
+            ms.len(),
+        );
+        figures["map_scans_added"] = self.extension.scans().into();
+        figures["map_rebuilds"] = ms.len().into();
+        figures["ms_per_map_rebuild_median"] = median.into();
+    }
+}
+
 /// A scan's returns in the robot frame, as the eval localises them.
 fn robot_points(scan: &PosedScan) -> Vec<[f64; 2]> {
     scan.beams
@@ -752,14 +840,14 @@ fn eval_track(
     anyhow::ensure!(!args.peer, "--peer does not apply with --track");
     let [xy, yaw] = args.reference_sigma;
     let reference = covariance::diagonal([xy, xy, yaw.to_radians()]);
-    let matcher = GlobalMatcher::new(
-        map,
-        field,
-        GlobalParams {
-            covariance_inflation: args.covariance_inflation,
-            ..GlobalParams::default()
-        },
-    );
+    let matcher_params = GlobalParams {
+        covariance_inflation: args.covariance_inflation,
+        ..GlobalParams::default()
+    };
+    let matcher = GlobalMatcher::new(map, field, matcher_params.clone());
+    let mut growing = args
+        .extend_map
+        .then(|| Growing::new(map, Some(matcher_params)));
     let start = match test.first() {
         Some(_) if args.global => Start::Unknown,
         Some(&first) => Start::At {
@@ -791,8 +879,17 @@ fn eval_track(
         let scan = &scans[index];
         let points = robot_points(scan);
         let t0 = Instant::now();
-        let update = localiser.update(field, &matcher, points, Some(odometry[index]));
+        let (f, m) = match &growing {
+            Some(g) => (&g.field, g.matcher.as_ref().unwrap_or(&matcher)),
+            None => (field, &matcher),
+        };
+        let update = localiser.update(f, m, points, Some(odometry[index]));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        if let Some(growing) = growing.as_mut() {
+            if update.status == LocaliserStatus::Tracking && !update.poor {
+                growing.offer(scan, update.pose, &update.covariance);
+            }
+        }
         let truth = scan.pose;
         let e_m = (update.pose.x_m - truth.x_m).hypot(update.pose.y_m - truth.y_m);
         let e_deg = wrap(update.pose.yaw_rad - truth.yaw_rad).abs().to_degrees();
@@ -882,9 +979,7 @@ fn eval_track(
         &format!("degraded poses' covariance {against}"),
         degraded.as_ref(),
     );
-    println!(
-        "{}",
-        serde_json::json!({
+    let mut figures = serde_json::json!({
             "nees_tracking_mean": tracked.map(|c| c.mean),
             "nees_tracking_within_95": tracked.map(|c| c.within_95),
             "nees_degraded_mean": degraded.map(|c| c.mean),
@@ -900,8 +995,11 @@ fn eval_track(
             "relocalisations_wrong": fixes_wrong,
             "ms_per_scan_median": q(&match_ms, 0.5),
             "ms_per_search_median": q(&search_ms, 0.5),
-        })
-    );
+    });
+    if let Some(growing) = &growing {
+        growing.report(&mut figures);
+    }
+    println!("{figures}");
     Ok(())
 }
 

@@ -75,6 +75,34 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     );
 }
 
+/// The same split, the map grown as the localise service's `--extend-map` grows it: what each
+/// scan localised to within 5 cm and 1 deg saw where the map was unknown is added (the first
+/// half's observed cells never change) and the map rebuilt, so that the third and fourth laps
+/// find the rooms the first two saw only through their doors once a scan of theirs has looked
+/// in. Seed 1: 1.8 % failures, 3.05 cm and 0.32 deg (6.8 %, 3.39 cm, 0.39 deg not grown).
+#[test]
+fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_saw() {
+    let Some(figures) = intel(&["--split", "half", "--seed", "1", "--extend-map"]) else {
+        return;
+    };
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    assert!(f("fail_rate") < 0.025, "{figures}");
+    assert!(f("median_m") < 0.032, "{figures}");
+    assert!(f("median_deg") < 0.36, "{figures}");
+    assert!(f("covered_fail_rate") < 0.01, "{figures}");
+    assert!(f("map_scans_added") > 400.0, "{figures}");
+    assert!(f("map_rebuilds") > 400.0, "{figures}");
+    // Driven in order through the service's tracking, growing the map from what it tracks:
+    // 371 of the 455 poses published as tracking, 1 wrong (320, 2 wrong, not grown).
+    let Some(tracked) = intel(&["--split", "half", "--track", "--extend-map"]) else {
+        return;
+    };
+    let t = |k: &str| tracked[k].as_f64().unwrap();
+    assert!(t("tracking_rate") > 0.78, "{tracked}");
+    assert!(t("tracking_wrong") <= 2.0, "{tracked}");
+    assert!(t("map_scans_added") > 300.0, "{tracked}");
+}
+
 /// With no initial pose, on the split. The second half of the log often stands in
 /// rooms its first half saw only through their doors, and much of what it sees is where the
 /// map never looked: the search covers the floor the map did not observe within 2 m of floor
@@ -232,7 +260,11 @@ fn the_localiser_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
+        (
+            &["localise", "--log", "x", "--global", "--extend-map"],
+            "--extend-map",
+        ),
         (
             &["localise", "--log", "x", "--reference-sigma", "-0.1,0"],
             "--reference-sigma",
