@@ -292,7 +292,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     if args.track {
         return eval_track(&args, &scans, &odometry, &test, &map, &field);
     }
-    let mut growing = args.extend_map.then(|| Growing::new(&map, None));
+    let mut growing = args.extend_map.then(|| Growing::new(&map));
     let global = args
         .global
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
@@ -727,23 +727,19 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--extend-map`: the map grown by the scans localised in it, and what is matched against
-/// (and, with `--track`, searched) rebuilt from it as it grows, as the service's
-/// `--extend-map` does.
+/// `--extend-map`: the map grown by the scans localised in it, and the distance field matched
+/// against rebuilt from it as it grows, as the service's `--extend-map` does. The search over
+/// the whole map (`--track`'s relocalisation) keeps to the reference map: with its pyramid
+/// rebuilt from the grown map as well, `--track` on the half split took a wrong fix (3 of 351
+/// tracking poses wrong, against 1 of 349).
 struct Growing {
     extension: MapExtension,
     field: DistanceField,
-    matcher_params: Option<GlobalParams>,
-    matcher: Option<GlobalMatcher>,
     rebuild_ms: Vec<f64>,
 }
 
 impl Growing {
-    /// With `matcher_params`, the search's pyramid is rebuilt with the field.
-    fn new(
-        map: &lidarfleet_formats::rosmap::OccupancyMap,
-        matcher_params: Option<GlobalParams>,
-    ) -> Self {
+    fn new(map: &lidarfleet_formats::rosmap::OccupancyMap) -> Self {
         Self {
             extension: MapExtension::new(
                 map.clone(),
@@ -751,8 +747,6 @@ impl Growing {
                 GrowthParams::default(),
             ),
             field: DistanceField::new(map, 1.0),
-            matcher_params,
-            matcher: None,
             rebuild_ms: Vec::new(),
         }
     }
@@ -768,11 +762,7 @@ impl Growing {
             return;
         }
         let t0 = Instant::now();
-        let map = self.extension.map();
-        self.field = DistanceField::new(&map, 1.0);
-        if let Some(params) = &self.matcher_params {
-            self.matcher = Some(GlobalMatcher::new(&map, &self.field, params.clone()));
-        }
+        self.field = DistanceField::new(&self.extension.map(), 1.0);
         self.extension.rebuilt();
         self.rebuild_ms.push(t0.elapsed().as_secs_f64() * 1e3);
     }
@@ -840,14 +830,15 @@ fn eval_track(
     anyhow::ensure!(!args.peer, "--peer does not apply with --track");
     let [xy, yaw] = args.reference_sigma;
     let reference = covariance::diagonal([xy, xy, yaw.to_radians()]);
-    let matcher_params = GlobalParams {
-        covariance_inflation: args.covariance_inflation,
-        ..GlobalParams::default()
-    };
-    let matcher = GlobalMatcher::new(map, field, matcher_params.clone());
-    let mut growing = args
-        .extend_map
-        .then(|| Growing::new(map, Some(matcher_params)));
+    let matcher = GlobalMatcher::new(
+        map,
+        field,
+        GlobalParams {
+            covariance_inflation: args.covariance_inflation,
+            ..GlobalParams::default()
+        },
+    );
+    let mut growing = args.extend_map.then(|| Growing::new(map));
     let start = match test.first() {
         Some(_) if args.global => Start::Unknown,
         Some(&first) => Start::At {
@@ -879,11 +870,8 @@ fn eval_track(
         let scan = &scans[index];
         let points = robot_points(scan);
         let t0 = Instant::now();
-        let (f, m) = match &growing {
-            Some(g) => (&g.field, g.matcher.as_ref().unwrap_or(&matcher)),
-            None => (field, &matcher),
-        };
-        let update = localiser.update(f, m, points, Some(odometry[index]));
+        let field = growing.as_ref().map_or(field, |g| &g.field);
+        let update = localiser.update(field, &matcher, points, Some(odometry[index]));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         if let Some(growing) = growing.as_mut() {
             if update.status == LocaliserStatus::Tracking && !update.poor {

@@ -49,10 +49,11 @@ use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Relocalisation};
 use lidarfleet_localise::icp::COVARIANCE_INFLATION;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, Update};
+use lidarfleet_localise::mapping::{GrowthParams, MapExtension, MapParams, PosedScan};
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
-use lidarfleet_proto::localisation::{Pose2, PoseEstimate};
+use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::sensors::WheelOdometry;
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -134,6 +135,20 @@ pub struct LocaliseArgs {
     /// --track` on its own log, which print the NEES for a value given them.
     #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
     pub covariance_inflation: f64,
+    /// Grow the map with what the robot sees where it is unknown (rooms the map's own scans
+    /// saw only through their doors, or never): each scan published as tracking, its pose
+    /// known to within 5 cm and 1 deg, is ray cast into the map's unknown cells (those the map
+    /// observed, free or occupied, never change) once hit for a second (a person walking by is
+    /// not drawn), and the distance field is rebuilt on a blocking thread every 0.5 m or 15 deg
+    /// of the scans added; the search when lost keeps to the reference map. On the Intel log's
+    /// second half: 1.8 % of scans localised wrong instead of 6.8 % (`eval localise
+    /// --extend-map`).
+    #[arg(long)]
+    pub extend_map: bool,
+    /// With `--extend-map`: write the grown map here (ROS YAML + PGM beside it) with each
+    /// rebuild, to start from next time or to look at.
+    #[arg(long, requires = "extend_map")]
+    pub write_extended_map: Option<PathBuf>,
 }
 
 /// `--covariance-inflation`: at least 1 (every point independent) and finite.
@@ -185,12 +200,24 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "--relocalise-min-driven-m must be a distance of zero or more, got {}",
         args.relocalise_min_driven_m
     );
+    if let Some(path) = &args.write_extended_map {
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        anyhow::ensure!(
+            dir.is_dir(),
+            "--write-extended-map {}: no directory {} to write it in",
+            path.display(),
+            dir.display()
+        );
+    }
     let started = Instant::now();
     let walls = match args.walls {
         WallsArg::InCells => Walls::InCells,
         WallsArg::AtFaces => Walls::AtFaces,
     };
-    let field = Arc::new(DistanceField::with_walls(&map, 1.0, walls));
+    let mut field = Arc::new(DistanceField::with_walls(&map, 1.0, walls));
     let matcher = Arc::new(GlobalMatcher::new(
         &map,
         &field,
@@ -250,6 +277,9 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         }
     };
     let mut localiser = Localiser::new(params, start);
+    let mut growth = args
+        .extend_map
+        .then(|| Growth::new(map, walls, args.write_extended_map.clone(), &ctx.metrics));
     let mut scans = Subscriber::declare(
         &ctx.session,
         &topics::projected(&robot, &args.sensor),
@@ -302,6 +332,9 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             return odometry_task.await?.context("odometry");
         }
         let scan = scans.recv().await?.message;
+        if let Some(rebuilt) = growth.as_mut().and_then(Growth::finished) {
+            field = rebuilt.await?;
+        }
         let odom_now = odometry_at(&history, scan.header.stamp_ns).await?;
         if odom_now.is_none() {
             without_odometry.inc();
@@ -328,6 +361,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         // Matching and searching run on a blocking thread; scans that arrive meanwhile wait in
         // the subscriber's queue.
         let (f, m) = (field.clone(), matcher.clone());
+        let points_kept = growth.as_ref().map(|_| points.clone()).unwrap_or_default();
         let (back, update) = tokio::task::spawn_blocking(move || {
             let update = localiser.update(&f, &m, points, odom_now);
             (localiser, update)
@@ -367,6 +401,16 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             }
             None => {}
         }
+        if let Some(growth) = growth.as_mut() {
+            if update.status == LocaliserStatus::Tracking && !update.poor {
+                growth.offer(
+                    scan.header.stamp_ns,
+                    update.pose,
+                    &update.covariance,
+                    &points_kept,
+                );
+            }
+        }
         let Update {
             pose: estimate,
             quality,
@@ -401,6 +445,102 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             }
             Err(e) => return Err(e.into()),
         }
+    }
+}
+
+/// `--extend-map`: the map grown by the scans the localiser tracks, its distance field rebuilt
+/// on a blocking thread once [`MapExtension::rebuild_due`], at most one rebuild at a time. The
+/// search over the whole map keeps to the reference map: a place the robot drew itself could
+/// become a copy of another (on the Intel log, a wrong fix with the pyramid rebuilt too).
+struct Growth {
+    extension: MapExtension,
+    walls: Walls,
+    write_to: Option<PathBuf>,
+    rebuilding: Option<tokio::task::JoinHandle<Arc<DistanceField>>>,
+    added: Counter,
+    rebuilds: Counter,
+    unwritten: Counter,
+    metrics: lidarfleet_bus::Metrics,
+}
+
+impl Growth {
+    fn new(
+        map: OccupancyMap,
+        walls: Walls,
+        write_to: Option<PathBuf>,
+        metrics: &lidarfleet_bus::Metrics,
+    ) -> Self {
+        let counter = |name: &str, help: &str| {
+            let c = Counter::default();
+            metrics.register(name, help, c.clone());
+            c
+        };
+        Self {
+            extension: MapExtension::new(map, MapParams::default(), GrowthParams::default()),
+            walls,
+            write_to,
+            rebuilding: None,
+            added: counter(
+                "lidarfleet_localise_map_scans_added",
+                "Scans tracked to within 5 cm and 1 deg whose returns were added to the map's \
+                 unknown cells (--extend-map)",
+            ),
+            rebuilds: counter(
+                "lidarfleet_localise_map_rebuilds",
+                "Distance fields rebuilt from the grown map (--extend-map)",
+            ),
+            unwritten: counter(
+                "lidarfleet_localise_map_writes_failed",
+                "Grown maps that could not be written to --write-extended-map",
+            ),
+            metrics: metrics.clone(),
+        }
+    }
+
+    /// A scan tracked at `pose` with `covariance` (`points` in the robot frame, each a beam
+    /// from the robot's origin): added if the pose is known well enough, and a rebuild started
+    /// if one is due and none is running.
+    fn offer(&mut self, stamp_ns: u64, pose: Pose2, covariance: &[f64; 9], points: &[[f64; 2]]) {
+        let scan = PosedScan {
+            stamp_s: stamp_ns as f64 * 1e-9,
+            pose,
+            beams: points
+                .iter()
+                .map(|p| (p[1].atan2(p[0]), p[0].hypot(p[1])))
+                .collect(),
+        };
+        if self.extension.offer(&scan, covariance) {
+            self.added.inc();
+        }
+        if self.rebuilding.is_some() || !self.extension.rebuild_due() {
+            return;
+        }
+        self.extension.rebuilt();
+        let map = self.extension.map();
+        let (walls, write_to) = (self.walls, self.write_to.clone());
+        let (rebuilds, unwritten, metrics) = (
+            self.rebuilds.clone(),
+            self.unwritten.clone(),
+            self.metrics.clone(),
+        );
+        self.rebuilding = Some(tokio::task::spawn_blocking(move || {
+            let started = Instant::now();
+            let field = DistanceField::with_walls(&map, 1.0, walls);
+            metrics.observe_stage("map_rebuild", started);
+            rebuilds.inc();
+            if let Some(path) = write_to {
+                if let Err(e) = map.save(&path) {
+                    unwritten.inc();
+                    tracing::warn!("the grown map was not written: {e}");
+                }
+            }
+            Arc::new(field)
+        }));
+    }
+
+    /// The rebuild that has finished, if one has.
+    fn finished(&mut self) -> Option<tokio::task::JoinHandle<Arc<DistanceField>>> {
+        self.rebuilding.take_if(|handle| handle.is_finished())
     }
 }
 

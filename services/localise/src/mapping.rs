@@ -63,6 +63,17 @@ impl LogOdds {
     /// Each usable beam clears the cells it crosses and marks the cell it ends in; beams are
     /// cut where they leave the grid.
     fn cast(&mut self, scan: &PosedScan, params: &MapParams) {
+        self.cast_watched(scan, params, |_, _, _| {});
+    }
+
+    /// [`Self::cast`], telling `changed` each cell a beam changed, whether the beam ended there,
+    /// and the cell's log-odds now.
+    fn cast_watched(
+        &mut self,
+        scan: &PosedScan,
+        params: &MapParams,
+        mut changed: impl FnMut(usize, bool, f32),
+    ) {
         let res = self.resolution_m;
         let (sin, cos) = scan.pose.yaw_rad.sin_cos();
         for &(a, r) in scan.beams.iter().filter(|b| params.usable(b.1)) {
@@ -76,12 +87,14 @@ impl LogOdds {
                 if let Some(c) = self.cell(scan.pose.x_m + dx * t, scan.pose.y_m + dy * t) {
                     if c != last {
                         self.odds[c] = (self.odds[c] + MISS).max(-CLAMP);
+                        changed(c, false, self.odds[c]);
                         last = c;
                     }
                 }
             }
             if let Some(c) = self.cell(scan.pose.x_m + dx * r, scan.pose.y_m + dy * r) {
                 self.odds[c] = (self.odds[c] + HIT - MISS).min(CLAMP);
+                changed(c, true, self.odds[c]);
             }
         }
     }
@@ -168,6 +181,10 @@ pub struct MapExtension {
     params: MapParams,
     growth: GrowthParams,
     scans: usize,
+    /// When each cell was first and last hit since it was last seen empty (seconds after
+    /// `first_stamp_s`; NaN: not since).
+    hit_span: Vec<[f32; 2]>,
+    first_stamp_s: Option<f64>,
     /// The pose of the last scan added, and of the last one added before a rebuild.
     latest: Option<Pose2>,
     at_rebuild: Option<Pose2>,
@@ -181,6 +198,12 @@ pub struct GrowthParams {
     /// where it is.
     pub max_sigma_m: f64,
     pub max_sigma_deg: f64,
+    /// A cell the scans hit is drawn occupied only once it has been hit over at least this
+    /// long without being seen empty between: a wall stays where it is while the robot drives
+    /// past it, a person walking by does not. Drawn from one scan, a person walking along the
+    /// simulated corridor beside the robot became a wall that moved with it, and the robot's
+    /// pose was carried along with them, 12 m in 25 s.
+    pub min_seen_s: f64,
     pub rebuild_every_m: f64,
 }
 
@@ -189,6 +212,7 @@ impl Default for GrowthParams {
         Self {
             max_sigma_m: 0.05,
             max_sigma_deg: 1.0,
+            min_seen_s: 1.0,
             rebuild_every_m: 0.5,
         }
     }
@@ -208,12 +232,15 @@ impl MapExtension {
             origin: [base.origin_x_m, base.origin_y_m],
             odds: vec![0.0; base.width * base.height],
         };
+        let cells = base.width * base.height;
         Self {
             base,
             grid,
             params,
             growth,
             scans: 0,
+            hit_span: vec![[f32::NAN; 2]; cells],
+            first_stamp_s: None,
             latest: None,
             at_rebuild: None,
         }
@@ -254,7 +281,20 @@ impl MapExtension {
 
     /// Adds a scan at the pose it was localised at.
     pub fn add(&mut self, scan: &PosedScan) {
-        self.grid.cast(scan, &self.params);
+        let t = (scan.stamp_s - *self.first_stamp_s.get_or_insert(scan.stamp_s)) as f32;
+        let Self { grid, hit_span, .. } = self;
+        grid.cast_watched(scan, &self.params, |c, hit, odds| {
+            let span = &mut hit_span[c];
+            if hit {
+                if span[0].is_nan() {
+                    span[0] = t;
+                }
+                span[1] = t;
+            } else if odds < 0.0 {
+                // Seen empty: a hit from now on starts again.
+                *span = [f32::NAN; 2];
+            }
+        });
         self.scans += 1;
         self.latest = Some(scan.pose);
     }
@@ -270,10 +310,18 @@ impl MapExtension {
             .base
             .cells
             .iter()
-            .zip(&self.grid.odds)
-            .map(|(&cell, &l)| match cell {
-                Cell::Unknown => LogOdds::read(l),
-                observed => observed,
+            .zip(self.grid.odds.iter().zip(&self.hit_span))
+            .map(|(&cell, (&l, span))| match (cell, LogOdds::read(l)) {
+                // A span not yet long enough, or none (NaN), is not drawn.
+                (Cell::Unknown, Cell::Occupied)
+                    if f64::from(span[1] - span[0])
+                        .partial_cmp(&self.growth.min_seen_s)
+                        .is_none_or(|o| o.is_lt()) =>
+                {
+                    Cell::Unknown
+                }
+                (Cell::Unknown, seen) => seen,
+                (observed, _) => observed,
             })
             .collect();
         OccupancyMap {
@@ -346,9 +394,7 @@ mod tests {
             cells: (0..base.height)
                 .flat_map(|j| {
                     let row = &base.cells[j * base.width..(j + 1) * base.width];
-                    std::iter::repeat(Cell::Unknown)
-                        .take(grown)
-                        .chain(row.iter().copied())
+                    std::iter::repeat_n(Cell::Unknown, grown).chain(row.iter().copied())
                 })
                 .collect(),
             ..base
@@ -362,9 +408,13 @@ mod tests {
             MapExtension::new(base.clone(), MapParams::default(), GrowthParams::default());
         // Looking back (along -x) at a wall 3.02 m behind, and (wrongly placed) at a "wall" 1.5 m
         // ahead, in the middle of the reference's free floor.
-        for _ in 0..20 {
-            extension.add(&looking(0.0, 180.0, 3.02));
-            extension.add(&looking(0.0, 0.0, 1.5));
+        for k in 0..20 {
+            let at = |scan: PosedScan| PosedScan {
+                stamp_s: f64::from(k) * 0.1,
+                ..scan
+            };
+            extension.add(&at(looking(0.0, 180.0, 3.02)));
+            extension.add(&at(looking(0.0, 0.0, 1.5)));
         }
         assert_eq!(extension.scans(), 40);
         let map = extension.map();
@@ -423,5 +473,48 @@ mod tests {
         assert!(extension.offer(&scan(0.6, 20.0), &known(0.02, 0.5)));
         assert!(extension.rebuild_due(), "turned 20 deg since");
         assert_eq!(extension.scans(), 4);
+    }
+
+    #[test]
+    fn a_person_walking_past_is_not_drawn_and_a_wall_seen_for_a_second_is() {
+        // A laser at the origin looking along +x at a wall 1.52 m away, a beam every 0.1 s for
+        // `scans`; a person crosses the beam at 0.62 m for the scans in `person`.
+        let drawn = |scans: i32, person: std::ops::Range<i32>| {
+            let unknown = OccupancyMap {
+                cells: vec![Cell::Unknown; 80 * 80],
+                ..OccupancyMap::new_free(80, 80, 0.05, -2.0, -2.0)
+            };
+            let mut extension =
+                MapExtension::new(unknown, MapParams::default(), GrowthParams::default());
+            for k in 0..scans {
+                let range = if person.contains(&k) { 0.62 } else { 1.52 };
+                extension.add(&PosedScan {
+                    stamp_s: f64::from(k) * 0.1,
+                    pose: Pose2::IDENTITY,
+                    beams: vec![(0.0, range)],
+                });
+            }
+            let map = extension.map();
+            let at = |x: f64| {
+                let (i, j) = map.cell_of(x, 0.01).unwrap();
+                map.get(i, j) == Cell::Occupied
+            };
+            (at(1.52), at(0.62))
+        };
+        assert_eq!(
+            drawn(16, 3..6),
+            (true, false),
+            "the wall over 1.5 s, the person 0.3 s"
+        );
+        assert_eq!(
+            drawn(9, 0..0),
+            (false, false),
+            "the wall seen for 0.8 s only"
+        );
+        assert_eq!(
+            drawn(16, 3..15),
+            (true, true),
+            "someone standing there for 1.1 s"
+        );
     }
 }
