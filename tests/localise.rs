@@ -515,12 +515,7 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
     println!("status changes: {changes:?}");
     // What the localiser claims: poses published as tracking (a relocalising pose is only the
     // search's current guess, and says so).
-    let after: Vec<f64> = run[first..]
-        .iter()
-        .filter(|(s, _)| *s == LocaliserStatus::Tracking)
-        .map(|(_, e)| *e)
-        .collect();
-    let worst = after.iter().copied().fold(0.0, f64::max);
+    let (after, _, worst) = tracking_errors(&run[first..]);
     println!(
         "relocalised after {first} scans; then {} tracking poses, worst error {worst:.3} m",
         after.len()
@@ -536,8 +531,6 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::await_holding_lock)]
 async fn a_robot_turning_on_the_spot_is_not_placed_where_it_is_not() {
-    use lidarfleet_proto::localisation::LocaliserStatus;
-
     let _serial = common::serial();
     // The second robot's start, by the stair: it drives west, stops at the box (safety), waits,
     // gives up and turns round. With the localiser started 8 s late, its first window of scans
@@ -555,12 +548,7 @@ async fn a_robot_turning_on_the_spot_is_not_placed_where_it_is_not() {
         },
     )
     .await;
-    let tracked: Vec<f64> = run
-        .iter()
-        .filter(|(s, _)| *s == LocaliserStatus::Tracking)
-        .map(|(_, e)| *e)
-        .collect();
-    let worst = tracked.iter().copied().fold(0.0, f64::max);
+    let (tracked, _, worst) = tracking_errors(&run);
     println!(
         "{} poses, {} tracking, worst {worst:.3} m",
         run.len(),
@@ -576,8 +564,6 @@ async fn a_robot_turning_on_the_spot_is_not_placed_where_it_is_not() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::await_holding_lock)]
 async fn rooms_the_map_never_saw_are_drawn_from_what_the_robot_sees_through_their_doors() {
-    use lidarfleet_proto::localisation::LocaliserStatus;
-
     let _serial = common::serial();
     // The second rooms along the corridor, north and south, with their outer walls (not their
     // corridor walls, nor the walls they share with their neighbours).
@@ -603,13 +589,7 @@ async fn rooms_the_map_never_saw_are_drawn_from_what_the_robot_sees_through_thei
         },
     )
     .await;
-    let tracked: Vec<f64> = run
-        .iter()
-        .filter(|(s, _)| *s == LocaliserStatus::Tracking)
-        .map(|(_, e)| *e)
-        .collect();
-    let rmse = (tracked.iter().map(|e| e * e).sum::<f64>() / tracked.len().max(1) as f64).sqrt();
-    let worst = tracked.iter().copied().fold(0.0, f64::max);
+    let (tracked, rmse, worst) = tracking_errors(&run);
     let map = OccupancyMap::load(&grown).unwrap();
     let office = lidarfleet_sim::world::office_map();
     let inside = |i: usize, j: usize| {
@@ -658,6 +638,22 @@ async fn rooms_the_map_never_saw_are_drawn_from_what_the_robot_sees_through_thei
         "{astray} of {} astray",
         drawn.len()
     );
+}
+
+/// Of an [`office_run`], the errors of the poses published as tracking (what the localiser
+/// claims; a relocalising pose is only the search's current guess, and says so), their root
+/// mean square and the worst.
+fn tracking_errors(
+    run: &[(lidarfleet_proto::localisation::LocaliserStatus, f64)],
+) -> (Vec<f64>, f64, f64) {
+    let tracked: Vec<f64> = run
+        .iter()
+        .filter(|(s, _)| *s == lidarfleet_proto::localisation::LocaliserStatus::Tracking)
+        .map(|(_, e)| *e)
+        .collect();
+    let rmse = (tracked.iter().map(|e| e * e).sum::<f64>() / tracked.len().max(1) as f64).sqrt();
+    let worst = tracked.iter().copied().fold(0.0, f64::max);
+    (tracked, rmse, worst)
 }
 
 /// `eval localise-sim`'s JSON figures for a drive of `distance` metres.
