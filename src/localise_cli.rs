@@ -118,9 +118,10 @@ pub struct EvalLocaliseArgs {
     pub no_prior: bool,
     /// Grow the map with the scans localised in it, in the log's order, as the localise
     /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
-    /// where the map is unknown is added (what the map observed is never changed), and the
-    /// map matched against is rebuilt every 0.5 m or 15 deg of the scans added. The figures
-    /// say how much of the map's unknown the log's later scans needed.
+    /// where the map is unknown is added (drawn occupied once hit over a second; what the map
+    /// observed is never changed), and the map matched against is rebuilt every 0.5 m or
+    /// 15 deg of the scans added. The figures say how much the log's later scans gain from
+    /// what its earlier ones saw where the map could not say.
     #[arg(long)]
     pub extend_map: bool,
     #[arg(long)]

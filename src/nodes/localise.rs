@@ -141,8 +141,8 @@ pub struct LocaliseArgs {
     /// observed, free or occupied, never change) once hit for a second (a person walking by is
     /// not drawn), and the distance field is rebuilt on a blocking thread every 0.5 m or 15 deg
     /// of the scans added; the search when lost keeps to the reference map. On the Intel log's
-    /// second half: 1.8 % of scans localised wrong instead of 6.8 % (`eval localise
-    /// --extend-map`).
+    /// second half: 1.1-2.2 % of scans localised wrong instead of 6.6-6.8 % (seeds 1-3, `eval
+    /// localise --extend-map`).
     #[arg(long)]
     pub extend_map: bool,
     /// With `--extend-map`: write the grown map here (ROS YAML + PGM beside it) with each
