@@ -81,8 +81,36 @@ pub struct EvalSimArgs {
     /// says how well the covariance it gives matches the errors.
     #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
     pub covariance_inflation: f64,
+    /// A rectangle of the localiser's map, x0,y0,x1,y1 in metres, made unknown (as if its
+    /// scans had never looked there; the simulated world keeps it); may be given again.
+    #[arg(long, value_parser = rectangle, allow_hyphen_values = true)]
+    pub unmapped: Vec<[f64; 4]>,
+    /// Grow the localiser's map from the scans it tracks, as the `localise` service's
+    /// `--extend-map` does.
+    #[arg(long)]
+    pub extend_map: bool,
     #[arg(long)]
     pub json: bool,
+}
+
+/// The numbers of an option's comma-separated value.
+fn comma_separated(text: &str) -> Result<Vec<f64>, String> {
+    text.split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{e}: {v:?}")))
+        .collect()
+}
+
+/// `--unmapped`: x0,y0,x1,y1, four finite numbers, x0 < x1 and y0 < y1.
+fn rectangle(text: &str) -> Result<[f64; 4], String> {
+    let values = comma_separated(text)?;
+    match values[..] {
+        [x0, y0, x1, y1] if values.iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1 => {
+            Ok([x0, y0, x1, y1])
+        }
+        _ => Err(format!(
+            "want x0,y0,x1,y1 in metres, four finite numbers with x0 < x1 and y0 < y1, got {text:?}"
+        )),
+    }
 }
 
 /// Bins of `eval localise --global`'s calibration table (0.2 wide).
@@ -171,11 +199,7 @@ pub struct EvalLocaliseArgs {
 
 /// `--reference-sigma`: xy_m,yaw_deg, two finite numbers, zero or more.
 fn reference_sigma(text: &str) -> Result<[f64; 2], String> {
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{e}: {v:?}")))
-        .collect::<Result<_, _>>()?;
-    match values[..] {
+    match comma_separated(text)?[..] {
         [xy, yaw] if [xy, yaw].iter().all(|v| v.is_finite() && *v >= 0.0) => Ok([xy, yaw]),
         _ => Err(format!(
             "want xy_m,yaw_deg: two finite numbers, zero or more, got {text:?}"
@@ -293,7 +317,7 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
     if args.track {
         return eval_track(&args, &scans, &odometry, &test, &map, &field);
     }
-    let mut growing = args.extend_map.then(|| Growing::new(&map));
+    let mut growing = args.extend_map.then(|| Growing::new(&map, Walls::InCells));
     let global = args
         .global
         .then(|| GlobalMatcher::new(&map, &field, GlobalParams::default()));
@@ -735,19 +759,24 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
 /// tracking poses wrong, against 1 of 349).
 struct Growing {
     extension: MapExtension,
+    walls: Walls,
     field: DistanceField,
+    /// Milliseconds to offer a scan (ray cast when taken), and to rebuild the field.
+    offer_ms: Vec<f64>,
     rebuild_ms: Vec<f64>,
 }
 
 impl Growing {
-    fn new(map: &lidarfleet_formats::rosmap::OccupancyMap) -> Self {
+    fn new(map: &lidarfleet_formats::rosmap::OccupancyMap, walls: Walls) -> Self {
         Self {
             extension: MapExtension::new(
                 map.clone(),
                 MapParams::default(),
                 GrowthParams::default(),
             ),
-            field: DistanceField::new(map, 1.0),
+            walls,
+            field: DistanceField::with_walls(map, 1.0, walls),
+            offer_ms: Vec::new(),
             rebuild_ms: Vec::new(),
         }
     }
@@ -759,27 +788,34 @@ impl Growing {
             pose,
             ..scan.clone()
         };
-        if !self.extension.offer(&localised, covariance) || !self.extension.rebuild_due() {
+        let t0 = Instant::now();
+        let taken = self.extension.offer(&localised, covariance);
+        self.offer_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        if !taken || !self.extension.rebuild_due() {
             return;
         }
         let t0 = Instant::now();
-        self.field = DistanceField::new(&self.extension.map(), 1.0);
+        self.field = DistanceField::with_walls(&self.extension.map(), 1.0, self.walls);
         self.extension.rebuilt();
         self.rebuild_ms.push(t0.elapsed().as_secs_f64() * 1e3);
     }
 
     fn report(&self, figures: &mut serde_json::Value) {
-        let mut ms = self.rebuild_ms.clone();
-        ms.sort_by(f64::total_cmp);
-        let median = lidarfleet_monitor::percentile(&ms, 0.5);
+        let median = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            lidarfleet_monitor::percentile(&v, 0.5)
+        };
+        let (offer, rebuild) = (median(&self.offer_ms), median(&self.rebuild_ms));
         println!(
-            "map grown by {} of the localised scans (what they saw where it was unknown), rebuilt {} times, {median:.1} ms a rebuild (median)",
+            "map grown by {} of the localised scans (what they saw where it was unknown), {offer:.3} ms a scan offered, rebuilt {} times, {rebuild:.1} ms a rebuild (medians)",
             self.extension.scans(),
-            ms.len(),
+            self.rebuild_ms.len(),
         );
         figures["map_scans_added"] = self.extension.scans().into();
-        figures["map_rebuilds"] = ms.len().into();
-        figures["ms_per_map_rebuild_median"] = median.into();
+        figures["map_rebuilds"] = self.rebuild_ms.len().into();
+        figures["ms_per_map_offer_median"] = offer.into();
+        figures["ms_per_map_rebuild_median"] = rebuild.into();
     }
 }
 
@@ -839,7 +875,7 @@ fn eval_track(
             ..GlobalParams::default()
         },
     );
-    let mut growing = args.extend_map.then(|| Growing::new(map));
+    let mut growing = args.extend_map.then(|| Growing::new(map, Walls::InCells));
     let start = match test.first() {
         Some(_) if args.global => Start::Unknown,
         Some(&first) => Start::At {
@@ -1063,9 +1099,13 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     }
     let robot: lidarfleet_proto::RobotId = "e1".parse()?;
     let mut sim = Simulator::new(config, &[robot], 0)?;
-    let map = sim.world().map.clone();
+    let mut map = sim.world().map.clone();
+    for &[x0, y0, x1, y1] in &args.unmapped {
+        map.fill_rect(x0, y0, x1, y1, lidarfleet_formats::rosmap::Cell::Unknown);
+    }
     // The simulator casts its rays against the occupied cells' faces.
     let field = DistanceField::with_walls(&map, 1.0, Walls::AtFaces);
+    let mut growing = args.extend_map.then(|| Growing::new(&map, Walls::AtFaces));
     let mut pushbroom = PushBroom::new(PushBroomConfig::default())?;
     let mut tracker = Tracker::new(
         TrackerParams::with_covariance_inflation(args.covariance_inflation),
@@ -1158,8 +1198,14 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         }
                     }
                     let t0 = Instant::now();
-                    let track = tracker.update(&field, &points, step);
+                    let field = growing.as_ref().map_or(&field, |g| &g.field);
+                    let track = tracker.update(field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    if let Some(growing) = growing.as_mut().filter(|_| track.accepted) {
+                        let stamp_s = scan.header.stamp_ns as f64 * 1e-9;
+                        let scan = PosedScan::from_points(stamp_s, track.pose, &points);
+                        growing.offer(&scan, track.pose, &track.covariance);
+                    }
                     estimates.push((
                         scan.header.stamp_ns,
                         track.pose,
@@ -1286,6 +1332,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
             object.insert("relocalise_confirmed_wrong".into(), confirmed_wrong.into());
             object.insert("ms_per_relocalisation_median".into(), q(&ms, 0.5).into());
         }
+    }
+    if let Some(growing) = &growing {
+        growing.report(&mut figures);
     }
     if args.json {
         println!("{figures}");

@@ -80,21 +80,21 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
 /// scan localised to within 5 cm and 1 deg saw where the map was unknown is added (the first
 /// half's observed cells never change) and the map rebuilt, so that the third and fourth laps
 /// find the rooms the first two saw only through their doors once a scan of theirs has looked
-/// in. Seed 1: 1.1 % failures, 2.97 cm and 0.33 deg (6.8 %, 3.39 cm, 0.39 deg not grown).
+/// in. Seed 1: 2.9 % failures, 3.03 cm and 0.35 deg (6.8 %, 3.39 cm, 0.39 deg not grown).
 #[test]
 fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_saw() {
     let Some(figures) = intel(&["--split", "half", "--seed", "1", "--extend-map"]) else {
         return;
     };
     let f = |k: &str| figures[k].as_f64().unwrap();
-    assert!(f("fail_rate") < 0.025, "{figures}");
+    assert!(f("fail_rate") < 0.035, "{figures}");
     assert!(f("median_m") < 0.032, "{figures}");
-    assert!(f("median_deg") < 0.36, "{figures}");
+    assert!(f("median_deg") < 0.37, "{figures}");
     assert!(f("covered_fail_rate") < 0.01, "{figures}");
     assert!(f("map_scans_added") > 400.0, "{figures}");
     assert!(f("map_rebuilds") > 400.0, "{figures}");
     // Driven in order through the service's tracking, growing the map from what it tracks:
-    // 349 of the 455 poses published as tracking, 1 wrong (320, 2 wrong, not grown).
+    // 359 of the 455 poses published as tracking, 2 wrong (320, 2 wrong, not grown).
     let Some(tracked) = intel(&["--split", "half", "--track", "--extend-map"]) else {
         return;
     };
@@ -270,11 +270,13 @@ fn the_localiser_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 7] = [
         (
             &["localise", "--log", "x", "--global", "--extend-map"],
             "--extend-map",
         ),
+        (&["localise-sim", "--unmapped", "1,2,3"], "--unmapped"),
+        (&["localise-sim", "--unmapped", "5,0,1,4"], "--unmapped"),
         (
             &["localise", "--log", "x", "--reference-sigma", "-0.1,0"],
             "--reference-sigma",
@@ -667,24 +669,19 @@ fn simulated_drive(extra: &[&str], distance: &str) -> serde_json::Value {
     last_json(&text)
 }
 
+/// [`simulated_drive`] in the Willow Garage world and map; `None` without the shared data.
+fn willow_drive(extra: &[&str], distance: &str) -> Option<serde_json::Value> {
+    let map = shared_data_dir()?.join("maps/willow-full-0.05.yaml");
+    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
+    let args = [&["--world", world, "--map", map.to_str().unwrap()], extra].concat();
+    Some(simulated_drive(&args, distance))
+}
+
 #[test]
 fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
-    let Some(data) = shared_data_dir() else {
+    let Some(figures) = willow_drive(&["--relocalise-every-m", "10"], "100") else {
         return;
     };
-    let map = data.join("maps/willow-full-0.05.yaml");
-    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
-    let figures = simulated_drive(
-        &[
-            "--world",
-            world,
-            "--map",
-            map.to_str().unwrap(),
-            "--relocalise-every-m",
-            "10",
-        ],
-        "100",
-    );
     let f = |k: &str| figures[k].as_f64().unwrap();
     // Measured: RMSE 1.0 cm, worst 4.1 cm over 100 m; one scan relocalised with no pose every
     // 10 m, 11 of 11 found, none confidently wrong (the goals: RMSE 5 cm, no
@@ -695,6 +692,21 @@ fn the_default_robot_is_tracked_over_100_m_of_the_willow_garage_map() {
     assert!(f("relocalised_rate") >= 0.8, "{figures}");
     assert_eq!(figures["relocalise_confident_wrong"], 0, "{figures}");
     assert_covariance_says_how_far_off(&figures);
+}
+
+/// Grown from its scans, a map that already holds every wall the robot sees tracks as well as
+/// before: the unknown cells next to the Willow map's walls once took returns from them and
+/// thickened them by a cell (RMSE 10.8 mm and NEES 5.7 over 100 m, against 6.8 mm and 2.6).
+/// Measured over 40 m: 6.2 mm, NEES 2.0, grown or not.
+#[test]
+fn growing_the_willow_map_from_its_own_walls_leaves_the_tracking_as_it_was() {
+    let Some(figures) = willow_drive(&["--extend-map"], "40") else {
+        return;
+    };
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    assert!(f("map_scans_added") > 1000.0, "{figures}");
+    assert!(f("rmse_m") < 0.008, "{figures}");
+    assert!(f("nees_mean") < 3.0, "{figures}");
 }
 
 /// The published covariance against the simulator's truth: a mean NEES near 3 and most poses
@@ -723,13 +735,9 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
 
 #[test]
 fn without_odometry_the_willow_map_is_tracked_and_the_office_corridor_is_not() {
-    let Some(data) = shared_data_dir() else {
+    let Some(willow) = willow_drive(&["--no-odometry"], "30") else {
         return;
     };
-    let map = data.join("maps/willow-full-0.05.yaml");
-    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/worlds/willow.toml");
-    let map = map.to_str().unwrap();
-    let willow = simulated_drive(&["--world", world, "--map", map, "--no-odometry"], "30");
     // Measured over 100 m: RMSE 7.0 mm, worst 3.9 cm (with odometry 6.8 mm).
     let rmse = willow["rmse_m"].as_f64().unwrap();
     assert!(rmse < 0.05 && willow["diverged"] == false, "{willow}");

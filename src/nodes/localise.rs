@@ -139,10 +139,10 @@ pub struct LocaliseArgs {
     /// saw only through their doors, or never): each scan published as tracking, its pose
     /// known to within 5 cm and 1 deg, is ray cast into the map's unknown cells (those the map
     /// observed, free or occupied, never change) once hit for a second (a person walking by is
-    /// not drawn), and the distance field is rebuilt on a blocking thread every 0.5 m or 15 deg
-    /// of the scans added; the search when lost keeps to the reference map. On the Intel log's
-    /// second half: 1.1-2.2 % of scans localised wrong instead of 6.6-6.8 % (seeds 1-3, `eval
-    /// localise --extend-map`).
+    /// not drawn) and away from the map's own walls, and the distance field is rebuilt on a
+    /// blocking thread every 0.5 m or 15 deg of the scans added; the search when lost keeps to
+    /// the reference map. On the Intel log's second half: 1.3-2.9 % of scans localised wrong
+    /// instead of 6.6-6.8 % (seeds 1-3, `eval localise --extend-map`).
     #[arg(long)]
     pub extend_map: bool,
     /// With `--extend-map`: write the grown map here (ROS YAML + PGM beside it) with each
@@ -401,16 +401,10 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             }
             None => {}
         }
-        if let Some(growth) = growth.as_mut() {
-            if update.status == LocaliserStatus::Tracking && !update.poor {
-                growth.offer(
-                    scan.header.stamp_ns,
-                    update.pose,
-                    &update.covariance,
-                    &points_kept,
-                );
-            }
-        }
+        // Offered once the pose is out (below): ray casting a 1081-beam scan takes about
+        // 0.5 ms, which the pose need not wait for.
+        let grow = (update.status == LocaliserStatus::Tracking && !update.poor)
+            .then_some((update.pose, update.covariance));
         let Update {
             pose: estimate,
             quality,
@@ -444,6 +438,9 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 tracing::error!("pose estimate {seq} not published: {e}");
             }
             Err(e) => return Err(e.into()),
+        }
+        if let (Some(growth), Some((pose, covariance))) = (growth.as_mut(), grow) {
+            growth.offer(scan.header.stamp_ns, pose, &covariance, &points_kept);
         }
     }
 }
@@ -501,14 +498,7 @@ impl Growth {
     /// from the robot's origin): added if the pose is known well enough, and a rebuild started
     /// if one is due and none is running.
     fn offer(&mut self, stamp_ns: u64, pose: Pose2, covariance: &[f64; 9], points: &[[f64; 2]]) {
-        let scan = PosedScan {
-            stamp_s: stamp_ns as f64 * 1e-9,
-            pose,
-            beams: points
-                .iter()
-                .map(|p| (p[1].atan2(p[0]), p[0].hypot(p[1])))
-                .collect(),
-        };
+        let scan = PosedScan::from_points(stamp_ns as f64 * 1e-9, pose, points);
         if self.extension.offer(&scan, covariance) {
             self.added.inc();
         }

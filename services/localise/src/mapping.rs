@@ -15,6 +15,21 @@ pub struct PosedScan {
     pub beams: Vec<(f64, f64)>,
 }
 
+impl PosedScan {
+    /// A scan from `points` (x, y in the robot frame at `pose`), each taken as a beam from the
+    /// robot's origin: a projected push-broom scan or a level LiDAR's returns.
+    pub fn from_points(stamp_s: f64, pose: Pose2, points: &[[f64; 2]]) -> Self {
+        Self {
+            stamp_s,
+            pose,
+            beams: points
+                .iter()
+                .map(|p| (p[1].atan2(p[0]), p[0].hypot(p[1])))
+                .collect(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapParams {
     pub resolution_m: f64,
@@ -185,6 +200,8 @@ pub struct MapExtension {
     /// `first_stamp_s`; NaN: not since).
     hit_span: Vec<[f32; 2]>,
     first_stamp_s: Option<f64>,
+    /// Cells within [`WALL_CLEARANCE`] cells of one the map has occupied: not drawn occupied.
+    by_a_wall: Vec<bool>,
     /// The pose of the last scan added, and of the last one added before a rebuild.
     latest: Option<Pose2>,
     at_rebuild: Option<Pose2>,
@@ -218,6 +235,13 @@ impl Default for GrowthParams {
     }
 }
 
+/// Cells of the map's unknown next to a wall it has (this many cells or fewer) are not drawn
+/// occupied: returns from that wall fall there as often as in it (range noise, and a return at
+/// a cell's face lands in the cell in front of it half the time), and drawn, they thickened
+/// the wall towards the robot by a cell. In the simulated Willow Garage map, whose walls often
+/// stand next to cells the map never observed, that doubled the tracking RMSE (6.8 to 10.8 mm).
+const WALL_CLEARANCE: usize = 2;
+
 /// A turn since the last rebuild that makes one due, whatever the driving.
 const REBUILD_TURN_DEG: f64 = 15.0;
 
@@ -233,7 +257,23 @@ impl MapExtension {
             odds: vec![0.0; base.width * base.height],
         };
         let cells = base.width * base.height;
+        let mut by_a_wall = vec![false; cells];
+        let reach = WALL_CLEARANCE as isize;
+        for (k, _) in base
+            .cells
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| **c == Cell::Occupied)
+        {
+            let (i, j) = ((k % base.width) as isize, (k / base.width) as isize);
+            for b in (j - reach).max(0)..=(j + reach).min(base.height as isize - 1) {
+                for a in (i - reach).max(0)..=(i + reach).min(base.width as isize - 1) {
+                    by_a_wall[b as usize * base.width + a as usize] = true;
+                }
+            }
+        }
         Self {
+            by_a_wall,
             base,
             grid,
             params,
@@ -311,18 +351,23 @@ impl MapExtension {
             .cells
             .iter()
             .zip(self.grid.odds.iter().zip(&self.hit_span))
-            .map(|(&cell, (&l, span))| match (cell, LogOdds::read(l)) {
-                // A span not yet long enough, or none (NaN), is not drawn.
-                (Cell::Unknown, Cell::Occupied)
-                    if f64::from(span[1] - span[0])
-                        .partial_cmp(&self.growth.min_seen_s)
-                        .is_none_or(|o| o.is_lt()) =>
-                {
-                    Cell::Unknown
-                }
-                (Cell::Unknown, seen) => seen,
-                (observed, _) => observed,
-            })
+            .zip(&self.by_a_wall)
+            .map(
+                |((&cell, (&l, span)), &by_a_wall)| match (cell, LogOdds::read(l)) {
+                    // The map's own walls are not thickened.
+                    (Cell::Unknown, Cell::Occupied) if by_a_wall => Cell::Unknown,
+                    // A span not yet long enough, or none (NaN), is not drawn.
+                    (Cell::Unknown, Cell::Occupied)
+                        if f64::from(span[1] - span[0])
+                            .partial_cmp(&self.growth.min_seen_s)
+                            .is_none_or(|o| o.is_lt()) =>
+                    {
+                        Cell::Unknown
+                    }
+                    (Cell::Unknown, seen) => seen,
+                    (observed, _) => observed,
+                },
+            )
             .collect();
         OccupancyMap {
             width: self.base.width,
@@ -516,5 +561,36 @@ mod tests {
             (true, true),
             "someone standing there for 1.1 s"
         );
+    }
+
+    #[test]
+    fn the_maps_own_walls_are_not_thickened_by_returns_falling_just_in_front_of_them() {
+        // A wall of the map at x in [1.5, 1.55), everything else unknown; returns from it, range
+        // noise and all, fall in the unknown cell in front of it for two seconds.
+        let mut map = OccupancyMap {
+            cells: vec![Cell::Unknown; 80 * 80],
+            ..OccupancyMap::new_free(80, 80, 0.05, -2.0, -2.0)
+        };
+        map.fill_rect(1.5, -2.0, 1.55, 2.0, Cell::Occupied);
+        let mut extension = MapExtension::new(map, MapParams::default(), GrowthParams::default());
+        for k in 0..20 {
+            extension.add(&PosedScan {
+                stamp_s: f64::from(k) * 0.1,
+                pose: Pose2::IDENTITY,
+                beams: vec![(0.0, 1.48), (0.3, 1.48 / 0.3f64.cos())],
+            });
+        }
+        let grown = extension.map();
+        let at = |x: f64, y: f64| {
+            let (i, j) = grown.cell_of(x, y).unwrap();
+            grown.get(i, j)
+        };
+        assert_eq!(
+            at(1.47, 0.01),
+            Cell::Unknown,
+            "not drawn in front of the wall"
+        );
+        assert_eq!(at(1.52, 0.01), Cell::Occupied, "the wall");
+        assert_eq!(at(0.7, 0.01), Cell::Free, "the floor on the way");
     }
 }
