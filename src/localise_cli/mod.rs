@@ -1,0 +1,400 @@
+//! `lidarfleet map build` and `lidarfleet eval localise[-sim]`: reference maps from scan logs
+//! with poses, and the localiser measured on real laser data (CARMEN logs) and in the
+//! simulator.
+//!
+//! - [`each_scan`]: each localised scan on its own, from a perturbed pose or (`--global`) from
+//!   none; [`relations`] and [`peer`] add Kuemmerle et al.'s relations and Open3D's figures;
+//! - [`track`]: the scans driven in order through the service's own tracking (`--track`);
+//! - [`sim`]: the simulated drive against ground truth (`eval localise-sim`);
+//! - [`growing`]: `--extend-map` for all three.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Args, Subcommand, ValueEnum};
+use lidarfleet_formats::carmen::{self, Record};
+use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::icp::COVARIANCE_INFLATION;
+use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_proto::localisation::wrap_angle as wrap;
+use lidarfleet_proto::localisation::Pose2;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+use crate::nodes::localise::covariance_inflation;
+
+mod each_scan;
+mod growing;
+mod peer;
+mod relations;
+mod sim;
+mod track;
+
+pub use sim::eval_localise_sim;
+
+#[derive(Debug, Subcommand)]
+pub enum MapCommand {
+    /// An occupancy grid (ROS map_server YAML + PGM) from a scan log with poses, by ray casting.
+    Build(MapBuildArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct MapBuildArgs {
+    /// A CARMEN log (FLASER or ROBOTLASER1 lines; their poses are used).
+    #[arg(long)]
+    pub log: PathBuf,
+    /// The map's YAML (the PGM is written beside it).
+    #[arg(long)]
+    pub output: PathBuf,
+    #[arg(long, default_value_t = 0.05)]
+    pub resolution_m: f64,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Localise every other scan of a log in a map made from the rest, from perturbed poses.
+    Localise(EvalLocaliseArgs),
+    /// Track the simulated default robot (push-broom LiDAR, wheel odometry) along its route in
+    /// the map its world is made of, against ground truth.
+    LocaliseSim(EvalSimArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalSimArgs {
+    /// A world file (TOML; `worlds/willow.toml`); the built-in office otherwise.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// A ROS map whose occupied cells are the world's walls (replaces the world file's `map`).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// How far the robot drives.
+    #[arg(long, default_value_t = 100.0)]
+    pub distance_m: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Also relocalise one scan from scratch (no pose, one scan) every this many metres, and
+    /// report how often and how fast the whole map search finds the true pose (0: never).
+    #[arg(long, default_value_t = 0.0)]
+    pub relocalise_every_m: f64,
+    /// Relocalise from the last this many scans, taken `--relocalise-every-m` apart and linked
+    /// by odometry, as the `localise` service does (1: each scan alone).
+    #[arg(long, default_value_t = 1)]
+    pub relocalise_window: usize,
+    /// Track without wheel odometry (each scan predicted by the tracker's motion model).
+    #[arg(long)]
+    pub no_odometry: bool,
+    /// The tracker's `--covariance-inflation` (as the `localise` service's): the NEES printed
+    /// says how well the covariance it gives matches the errors.
+    #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
+    pub covariance_inflation: f64,
+    /// A rectangle of the localiser's map, x0,y0,x1,y1 in metres, made unknown (as if its
+    /// scans had never looked there; the simulated world keeps it); may be given again.
+    #[arg(long, value_parser = rectangle, allow_hyphen_values = true)]
+    pub unmapped: Vec<[f64; 4]>,
+    /// Grow the localiser's map from the scans it tracks, as the `localise` service's
+    /// `--extend-map` does.
+    #[arg(long)]
+    pub extend_map: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The numbers of an option's comma-separated value.
+fn comma_separated(text: &str) -> Result<Vec<f64>, String> {
+    text.split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{e}: {v:?}")))
+        .collect()
+}
+
+/// `--unmapped`: x0,y0,x1,y1, four finite numbers, x0 < x1 and y0 < y1.
+fn rectangle(text: &str) -> Result<[f64; 4], String> {
+    let values = comma_separated(text)?;
+    match values[..] {
+        [x0, y0, x1, y1] if values.iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1 => {
+            Ok([x0, y0, x1, y1])
+        }
+        _ => Err(format!(
+            "want x0,y0,x1,y1 in metres, four finite numbers with x0 < x1 and y0 < y1, got {text:?}"
+        )),
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Split {
+    /// The map from the first `--map-fraction` of the scans, the rest localised.
+    Half,
+    /// Even scans make the map, odd scans are localised.
+    Interleave,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalLocaliseArgs {
+    #[arg(long)]
+    pub log: PathBuf,
+    #[arg(long, value_enum, default_value_t = Split::Half)]
+    pub split: Split,
+    #[arg(long, default_value_t = 0.5)]
+    pub map_fraction: f64,
+    #[arg(long, default_value_t = 0.2)]
+    pub noise_xy_m: f64,
+    #[arg(long, default_value_t = 5.0)]
+    pub noise_deg: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Start from the perturbed pose without its uncertainty (ICP from it and turned +-4 deg).
+    /// By default the matcher is told it, as the localise service is by `--initial-sigma`
+    /// (N(0, S) per axis and N(0, D)): it starts from headings every 4 deg across two
+    /// deviations and is pulled towards the start only in what the scan leaves open.
+    #[arg(long)]
+    pub no_prior: bool,
+    /// Grow the map with the scans localised in it, in the log's order, as the localise
+    /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
+    /// where the map is unknown is added (drawn occupied once hit over a second; what the map
+    /// observed is never changed), and the map matched against is rebuilt every 0.5 m or
+    /// 15 deg of the scans added. The figures say how much the log's later scans gain from
+    /// what its earlier ones saw where the map could not say.
+    #[arg(long)]
+    pub extend_map: bool,
+    #[arg(long)]
+    pub json: bool,
+    /// No initial pose: every scan is relocalised over the whole map (branch and bound).
+    #[arg(long)]
+    pub global: bool,
+    /// With `--global`: how many scans are relocalised together (the localised one and those
+    /// localised just before it, linked by the log's wheel odometry; 1: each scan alone). The
+    /// default is the localise service's `--relocalise-window`.
+    #[arg(long, default_value_t = 6)]
+    pub window: usize,
+    /// With `--global`: driving between two scans of the window (or a 15 deg turn), as the
+    /// service's `--relocalise-spacing-m`. A scan nearer the window's latest is not searched
+    /// for; as in the service, the last search's place carried by odometry is its pose (0:
+    /// every scan searched for, the window its consecutive scans).
+    #[arg(long, default_value_t = 1.0)]
+    pub spacing_m: f64,
+    /// With `--global`: a relocalisation at or above this confidence counts as claimed; the
+    /// figures say how many claimed poses were wrong.
+    #[arg(long, default_value_t = 0.5)]
+    pub confidence: f64,
+    /// Drive the localised scans in order through what the `localise` service does with each
+    /// (tracking with the log's odometry, and when lost a search of the whole map until two
+    /// confident windows agree), from the first one's perturbed pose (with `--global`: from
+    /// nowhere). The figures say how often the pose it gives as tracked is wrong.
+    #[arg(long)]
+    pub track: bool,
+    /// With `--track`: the tracker's `--covariance-inflation` (as the `localise` service's), so
+    /// that the NEES printed says whether another value suits this log's sensor.
+    #[arg(long, default_value_t = COVARIANCE_INFLATION, value_parser = covariance_inflation)]
+    pub covariance_inflation: f64,
+    /// With `--track`: how far the log's reference poses are themselves off, xy_m,yaw_deg (one
+    /// deviation), added to each pose's covariance for the NEES: an error measured against
+    /// them holds theirs too. The Intel log's are about 0.025,0.2 (on Kuemmerle et al.'s
+    /// relations).
+    #[arg(long, default_value = "0,0", value_parser = reference_sigma, allow_hyphen_values = true)]
+    pub reference_sigma: [f64; 2],
+    /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
+    /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
+    #[arg(long)]
+    pub peer: bool,
+    /// The Python with open3d (default: the project's reference environment).
+    #[arg(long, env = "LIDARFLEET_PYTHON")]
+    pub python: Option<PathBuf>,
+}
+
+/// `--reference-sigma`: xy_m,yaw_deg, two finite numbers, zero or more.
+fn reference_sigma(text: &str) -> Result<[f64; 2], String> {
+    match comma_separated(text)?[..] {
+        [xy, yaw] if [xy, yaw].iter().all(|v| v.is_finite() && *v >= 0.0) => Ok([xy, yaw]),
+        _ => Err(format!(
+            "want xy_m,yaw_deg: two finite numbers, zero or more, got {text:?}"
+        )),
+    }
+}
+
+/// No-return ranges in CARMEN logs are the sensor's maximum (81.83 m in the Intel lab log).
+const NO_RETURN_M: f64 = 80.0;
+
+/// The log's laser scans with their reference poses, and the raw wheel odometry of each.
+fn read_scans(path: &Path) -> anyhow::Result<(Vec<PosedScan>, Vec<Pose2>)> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let (mut scans, mut odometry) = (Vec::new(), Vec::new());
+    let mut bad = 0;
+    for record in carmen::read(std::io::BufReader::new(file)) {
+        match record {
+            Ok(Record::Laser(l)) => {
+                odometry.push(Pose2 {
+                    x_m: l.odometry.x_m,
+                    y_m: l.odometry.y_m,
+                    yaw_rad: l.odometry.theta_rad,
+                });
+                scans.push(PosedScan {
+                    stamp_s: l.timestamp_s,
+                    pose: Pose2 {
+                        x_m: l.pose.x_m,
+                        y_m: l.pose.y_m,
+                        yaw_rad: l.pose.theta_rad,
+                    },
+                    beams: l
+                        .ranges_m
+                        .iter()
+                        .enumerate()
+                        .map(|(k, r)| (l.angle_min_rad + k as f64 * l.angle_increment_rad, *r))
+                        .filter(|(_, r)| *r < l.max_range_m.unwrap_or(NO_RETURN_M))
+                        .collect(),
+                });
+            }
+            Ok(_) => {}
+            Err(e) => {
+                bad += 1;
+                tracing::warn!("{}: {e}", path.display());
+            }
+        }
+    }
+    if bad > 0 {
+        eprintln!("{}: {bad} malformed lines skipped", path.display());
+    }
+    anyhow::ensure!(!scans.is_empty(), "{} holds no laser scans", path.display());
+    Ok((scans, odometry))
+}
+
+pub fn map_build(args: MapBuildArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.resolution_m > 0.001 && args.resolution_m.is_finite(),
+        "--resolution-m must be above 1 mm"
+    );
+    let (scans, _) = read_scans(&args.log)?;
+    let map = build(
+        &scans,
+        &MapParams {
+            resolution_m: args.resolution_m,
+            ..MapParams::default()
+        },
+    )
+    .context("no usable beams")?;
+    map.save(&args.output)?;
+    println!(
+        "{}: {} x {} cells at {} m from {} scans",
+        args.output.display(),
+        map.width,
+        map.height,
+        map.resolution_m,
+        scans.len()
+    );
+    Ok(())
+}
+
+pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.map_fraction > 0.0 && args.map_fraction < 1.0,
+        "--map-fraction must be in (0, 1)"
+    );
+    anyhow::ensure!(
+        args.noise_xy_m >= 0.0 && args.noise_deg >= 0.0,
+        "noise must not be negative"
+    );
+    anyhow::ensure!(args.window >= 1, "--window must be at least 1");
+    anyhow::ensure!(
+        !(args.extend_map && args.global && !args.track),
+        "--extend-map grows the map with the scans localised from their starting poses or \
+         tracked (--track); with --global, and no --track, each scan is searched for alone"
+    );
+    let log = Log::split(&args)?;
+    let mapping: Vec<PosedScan> = log
+        .scans
+        .iter()
+        .zip(&log.in_map)
+        .filter(|(_, m)| **m)
+        .map(|(s, _)| s.clone())
+        .collect();
+    let started = Instant::now();
+    let map =
+        build(&mapping, &MapParams::default()).context("no usable beams in the map's scans")?;
+    let field = DistanceField::new(&map, 1.0);
+    if args.track {
+        return track::eval_track(&args, &log, &map, &field);
+    }
+    each_scan::localise_each(&args, &log, &map, &field, started)
+}
+
+/// A log's scans with their reference poses and wheel odometry, which of them make the map
+/// and which are localised in it.
+struct Log {
+    scans: Vec<PosedScan>,
+    odometry: Vec<Pose2>,
+    in_map: Vec<bool>,
+    /// The indices of the scans localised, in the log's order.
+    test: Vec<usize>,
+}
+
+impl Log {
+    fn split(args: &EvalLocaliseArgs) -> anyhow::Result<Self> {
+        let (scans, odometry) = read_scans(&args.log)?;
+        let in_map: Vec<bool> = match args.split {
+            Split::Half => {
+                let cut = (scans.len() as f64 * args.map_fraction) as usize;
+                (0..scans.len()).map(|i| i < cut).collect()
+            }
+            Split::Interleave => (0..scans.len()).map(|i| i % 2 == 0).collect(),
+        };
+        let test = (0..scans.len()).filter(|&i| !in_map[i]).collect();
+        Ok(Self {
+            scans,
+            odometry,
+            in_map,
+            test,
+        })
+    }
+}
+
+/// A pose's error against the reference: (metres, degrees).
+fn pose_error(pose: Pose2, truth: Pose2) -> (f64, f64) {
+    (
+        (pose.x_m - truth.x_m).hypot(pose.y_m - truth.y_m),
+        wrap(pose.yaw_rad - truth.yaw_rad).abs().to_degrees(),
+    )
+}
+
+fn sorted(mut values: Vec<f64>) -> Vec<f64> {
+    values.sort_by(f64::total_cmp);
+    values
+}
+
+/// The `q` quantile of `sorted` values.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    lidarfleet_monitor::percentile(sorted, q)
+}
+
+/// A scan's returns in the robot frame, as the eval localises them.
+fn robot_points(scan: &PosedScan) -> Vec<[f64; 2]> {
+    scan.beams
+        .iter()
+        .filter(|(_, r)| *r > 0.05 && *r < 40.0)
+        .map(|(a, r)| [r * a.cos(), r * a.sin()])
+        .collect()
+}
+
+/// `--noise-xy-m` and `--noise-deg` drawn from `--seed`: where a scan's localisation starts.
+struct StartNoise {
+    rng: rand_chacha::ChaCha8Rng,
+    xy: Normal<f64>,
+    yaw: Normal<f64>,
+}
+
+impl StartNoise {
+    fn new(args: &EvalLocaliseArgs) -> anyhow::Result<Self> {
+        Ok(Self {
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(args.seed),
+            xy: Normal::new(0.0, args.noise_xy_m.max(1e-12))?,
+            yaw: Normal::new(0.0, args.noise_deg.to_radians().max(1e-12))?,
+        })
+    }
+
+    /// `truth` moved by N(0, S) per axis and turned by N(0, D).
+    fn perturb(&mut self, truth: Pose2) -> Pose2 {
+        Pose2 {
+            x_m: truth.x_m + self.xy.sample(&mut self.rng),
+            y_m: truth.y_m + self.xy.sample(&mut self.rng),
+            yaw_rad: truth.yaw_rad + self.yaw.sample(&mut self.rng),
+        }
+    }
+}
