@@ -50,7 +50,7 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
 /// The split: the first half of the log makes the map, the second is localised, and
 /// it sees much the first half never did. Those returns, in cells the map never observed, are
 /// left unmatched; pulled to the nearest mapped wall, as they were, the median was 4.4 cm and
-/// 0.53 deg with 14.5 % failures (seed 1; now 3.4 cm, 0.39 deg, 6.8 %). Told how uncertain
+/// 0.53 deg with 14.5 % failures (seed 1; now 3.3 cm, 0.39 deg, 5.5 %). Told how uncertain
 /// its start is, the matcher holds it where the scan says little and starts from headings
 /// across that uncertainty, keeping the most likely fit: 9.7 % failures without; 8.1 % when
 /// it kept the best-fitting of three headings.
@@ -62,9 +62,16 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     let unheld = intel(&["--split", "half", "--seed", "1", "--no-prior"]).unwrap();
     let failures = |f: &serde_json::Value| f["fail_rate"].as_f64().unwrap();
     assert!(failures(&figures) < failures(&unheld), "{figures} {unheld}");
-    assert!(figures["median_m"].as_f64().unwrap() < 0.037, "{figures}");
+    // The walls it sees where the map never looked, held to the directions the map's walls
+    // run in: 5.5 % failures, 6.8 % without.
+    let undirected = intel(&["--split", "half", "--seed", "1", "--no-wall-directions"]).unwrap();
+    assert!(
+        failures(&figures) + 0.008 < failures(&undirected),
+        "{figures} {undirected}"
+    );
+    assert!(figures["median_m"].as_f64().unwrap() < 0.035, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.47, "{figures}");
-    assert!(figures["fail_rate"].as_f64().unwrap() < 0.075, "{figures}");
+    assert!(figures["fail_rate"].as_f64().unwrap() < 0.062, "{figures}");
     // The scans the map does explain at their reference pose: 2.6 cm, 1.2 % failures.
     assert!(
         figures["covered_median_m"].as_f64().unwrap() < 0.03,
@@ -80,21 +87,23 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
 /// scan localised to within 5 cm and 1 deg saw where the map was unknown is added (the first
 /// half's observed cells never change) and the map rebuilt, so that the third and fourth laps
 /// find the rooms the first two saw only through their doors once a scan of theirs has looked
-/// in. Seed 1: 2.9 % failures, 3.03 cm and 0.35 deg (6.8 %, 3.39 cm, 0.39 deg not grown).
+/// in. Seed 1: 1.3 % failures, 3.02 cm and 0.37 deg (5.5 %, 3.32 cm, 0.39 deg not grown;
+/// 2.9 % grown, before the walls seen where the map never looked were held to its wall
+/// directions).
 #[test]
 fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_saw() {
     let Some(figures) = intel(&["--split", "half", "--seed", "1", "--extend-map"]) else {
         return;
     };
     let f = |k: &str| figures[k].as_f64().unwrap();
-    assert!(f("fail_rate") < 0.035, "{figures}");
+    assert!(f("fail_rate") < 0.02, "{figures}");
     assert!(f("median_m") < 0.032, "{figures}");
     assert!(f("median_deg") < 0.37, "{figures}");
     assert!(f("covered_fail_rate") < 0.01, "{figures}");
     assert!(f("map_scans_added") > 400.0, "{figures}");
     assert!(f("map_rebuilds") > 400.0, "{figures}");
     // Driven in order through the service's tracking, growing the map from what it tracks:
-    // 359 of the 455 poses published as tracking, 2 wrong (320, 2 wrong, not grown).
+    // 351 of the 455 poses published as tracking, 1 wrong (317, none wrong, not grown).
     let Some(tracked) = intel(&["--split", "half", "--track", "--extend-map"]) else {
         return;
     };
@@ -110,14 +119,15 @@ fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_
 /// it saw free, and counts returns where it never looked as the likelihood does, about half a
 /// return on a wall. Searching only free floor with such returns counted as nothing, 68.6 % of
 /// the scans were found, and 7 of the 115 fixes the localise service would take were wrong;
-/// now 80.7 %, 3 of 118 (the goal is 90 %).
+/// then 80.9 %, 3 of 113; with the walls seen where the map never looked held to its wall
+/// directions, 82.9 %, 2 of 112 (the goal is 90 %).
 #[test]
 fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors() {
     let Some(figures) = intel(&["--split", "half", "--global"]) else {
         return;
     };
     assert!(
-        figures["success_rate"].as_f64().unwrap() >= 0.78,
+        figures["success_rate"].as_f64().unwrap() >= 0.81,
         "{figures}"
     );
     assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");

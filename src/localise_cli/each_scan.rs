@@ -9,9 +9,7 @@ use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{
     Confirmation, GlobalMatcher, GlobalParams, ScanWindow, SPACING_TURN_DEG,
 };
-use lidarfleet_localise::icp::{
-    align_multi_start, align_turned, inliers, turns_across, Alignment, IcpParams, Prior,
-};
+use lidarfleet_localise::icp::{align_turned, inliers, turns_across, Alignment, IcpParams, Prior};
 use lidarfleet_proto::localisation::Pose2;
 
 use super::growing::Growing;
@@ -55,6 +53,14 @@ pub(super) fn localise_each(
         args.noise_xy_m.max(1e-3),
         args.noise_deg.max(0.05).to_radians(),
     ];
+    let icp = IcpParams {
+        orientation_lever_m: if args.no_wall_directions {
+            0.0
+        } else {
+            IcpParams::default().orientation_lever_m
+        },
+        ..IcpParams::default()
+    };
     let mut tally = Tally::default();
     let mut problems = Vec::new();
     let mut estimates: Vec<(f64, Pose2)> = Vec::new();
@@ -77,7 +83,8 @@ pub(super) fn localise_each(
                 // headings every 4 deg across two deviations, pulled towards the start.
                 let field = growing.as_ref().map_or(field, |g| &g.field);
                 let result = if args.no_prior {
-                    align_multi_start(field, &points, initial)
+                    // As `align_multi_start`, with these parameters.
+                    align_turned(field, &points, initial, &[0.0, 4.0, -4.0], None, &icp)
                 } else {
                     let prior = Prior {
                         pose: initial,
@@ -89,7 +96,7 @@ pub(super) fn localise_each(
                         initial,
                         &turns_across(prior.sigma[2]),
                         Some(&prior),
-                        &IcpParams::default(),
+                        &icp,
                     )
                 };
                 (result, 1.0, true)

@@ -148,6 +148,12 @@ pub struct EvalLocaliseArgs {
     /// deviations and is pulled towards the start only in what the scan leaves open.
     #[arg(long)]
     pub no_prior: bool,
+    /// Match without the map's wall directions: where a scan sees walls in the map's unknown
+    /// cells, their directions are by default held to those the map's walls run in (if they
+    /// keep to a few), which says the heading where nothing in the map can. Per-scan
+    /// localisation only (not `--global` or `--track`).
+    #[arg(long)]
+    pub no_wall_directions: bool,
     /// Grow the map with the scans localised in it, in the log's order, as the localise
     /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
     /// where the map is unknown is added (drawn occupied once hit over a second; what the map

@@ -2,6 +2,8 @@
 
 use lidarfleet_formats::rosmap::{distance_field, Cell, OccupancyMap};
 
+use crate::orientation::WallOrientations;
+
 /// Where a map's walls are, within its occupied cells.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Walls {
@@ -35,6 +37,18 @@ pub struct DistanceField {
     unobserved: Vec<bool>,
     /// How far from a wall a point in an unobserved cell may still be matched to it.
     unobserved_margin_m: f64,
+    /// The directions the map's walls run in, if they keep to a few.
+    orientations: Option<WallOrientations>,
+}
+
+/// What the map says of a point: how far the nearest wall's surface is and its gradient, or
+/// that it cannot say (a cell it never observed, beyond the margin from its walls), or that
+/// the point is outside it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Surface {
+    At(f64, [f64; 2]),
+    CannotSay,
+    Outside,
 }
 
 /// A point in a cell the map never observed, further than this from a wall, is not matched:
@@ -69,6 +83,7 @@ impl DistanceField {
             cap_m: cap_m as f32,
             unobserved: map.cells.iter().map(|c| *c == Cell::Unknown).collect(),
             unobserved_margin_m: UNOBSERVED_MARGIN_M.max(map.resolution_m),
+            orientations: WallOrientations::of_map(map),
         }
     }
 
@@ -86,21 +101,29 @@ impl DistanceField {
     /// shut); pulled to the nearest mapped wall, those returns bias the fit, and on the Intel
     /// log's half split they were a quarter of its failures.
     pub fn sample_surface(&self, x_m: f64, y_m: f64) -> Option<(f64, [f64; 2])> {
-        let (d, g) = match self.walls {
-            Walls::InCells => self.sample(x_m, y_m)?,
-            Walls::AtFaces => {
-                let (d, g) = self.bilinear(x_m, y_m, |d| d)?;
+        match self.surface(x_m, y_m) {
+            Surface::At(d, g) => Some((d, g)),
+            Surface::CannotSay | Surface::Outside => None,
+        }
+    }
+
+    /// [`Self::sample_surface`], saying why there is no distance where there is none.
+    pub fn surface(&self, x_m: f64, y_m: f64) -> Surface {
+        let sampled = match self.walls {
+            Walls::InCells => self.sample(x_m, y_m),
+            Walls::AtFaces => self.bilinear(x_m, y_m, |d| d).map(|(d, g)| {
                 if d < 0.0 {
                     (-d, [-g[0], -g[1]])
                 } else {
                     (d, g)
                 }
-            }
+            }),
         };
-        if self.cannot_say(x_m, y_m, d) {
-            return None;
+        match sampled {
+            None => Surface::Outside,
+            Some((d, _)) if self.cannot_say(x_m, y_m, d) => Surface::CannotSay,
+            Some((d, g)) => Surface::At(d, g),
         }
-        Some((d, g))
     }
 
     /// Whether a point at (x, y), `distance_m` from the nearest wall, lies where the map cannot
@@ -151,6 +174,11 @@ impl DistanceField {
     /// The distance at cell (column, row)'s centre (0 in occupied cells).
     pub fn at_cell(&self, column: usize, row: usize) -> f64 {
         f64::from(self.distance_m[row * self.width + column]).max(0.0)
+    }
+
+    /// The directions the map's walls run in, if they keep to a few.
+    pub fn orientations(&self) -> Option<&WallOrientations> {
+        self.orientations.as_ref()
     }
 
     pub fn resolution_m(&self) -> f64 {

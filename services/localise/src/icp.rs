@@ -5,8 +5,9 @@ use lidarfleet_proto::localisation::Pose2;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::covariance;
-use crate::field::DistanceField;
+use crate::field::{DistanceField, Surface};
 use crate::likelihood::log_likelihood;
+use crate::orientation::{scan_directions, WallOrientations};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IcpParams {
@@ -20,6 +21,18 @@ pub struct IcpParams {
     /// How many times fewer independent points a scan is taken to hold than it has, for its
     /// covariance ([`COVARIANCE_INFLATION`] unless told; 1: every point independent).
     pub covariance_inflation: f64,
+    /// Where a scan sees a wall the map cannot match (in its unknown cells), the wall's
+    /// direction against the map's wall directions ([`crate::orientation`]) pulls the heading:
+    /// a degree off weighs as a point this many metres times a degree off its wall would
+    /// (0: not used). On the Intel log's half split (seeds 1-3) 1 m took the failures from
+    /// 6.8, 6.6 and 6.8 % to 5.5, 4.8 and 6.4 % (76 failures over the three seeds, 92
+    /// without; 0.7 m: 82, 1.5 m: 74, in an earlier build). The
+    /// pose's covariance does not count what this term says: it is an assumption about the
+    /// building, not a measurement of the map.
+    pub orientation_lever_m: f64,
+    /// A scan wall turned further than this from every map direction is not pulled (it runs
+    /// its own way: furniture, a slanted wall).
+    pub orientation_trim_rad: f64,
 }
 
 impl Default for IcpParams {
@@ -30,6 +43,8 @@ impl Default for IcpParams {
             huber_m: 0.05,
             inlier_m: 0.05,
             covariance_inflation: COVARIANCE_INFLATION,
+            orientation_lever_m: 1.0,
+            orientation_trim_rad: 10f64.to_radians(),
         }
     }
 }
@@ -100,14 +115,43 @@ pub fn align_with_prior(
     });
     let mut pose = initial;
     let mut iterations = 0;
+    // The directions of the walls the scan's points lie on, worked out the first time a point
+    // falls where the map cannot say (never, in a map that looked everywhere the robot does).
+    let orientations = field
+        .orientations()
+        .filter(|_| params.orientation_lever_m > 0.0);
+    let mut directions: Option<Vec<Option<f64>>> = None;
     for _ in 0..params.iterations {
         iterations += 1;
         let (mut h, mut g) = (Matrix3::zeros(), Vector3::zeros());
         let mut used = 0usize;
-        for (j, d, weight) in residuals(field, points, pose, params) {
+        let (s, c) = pose.yaw_rad.sin_cos();
+        for (k, p) in points.iter().enumerate() {
+            let (x, y) = (
+                pose.x_m + c * p[0] - s * p[1],
+                pose.y_m + s * p[0] + c * p[1],
+            );
+            let (j, d, weight) = match field.surface(x, y) {
+                Surface::At(d, grad) if d <= params.max_distance_m => {
+                    used += 1;
+                    (jacobian(grad, p, s, c), d, huber_weight(d, params.huber_m))
+                }
+                Surface::CannotSay => {
+                    let Some(orientations) = orientations else {
+                        continue;
+                    };
+                    let directions = directions.get_or_insert_with(|| scan_directions(points));
+                    let Some(term) = directions[k].and_then(|direction| {
+                        orientation_residual(orientations, direction + pose.yaw_rad, params)
+                    }) else {
+                        continue;
+                    };
+                    term
+                }
+                _ => continue,
+            };
             h += j * j.transpose() * weight;
             g += j * (d * weight);
-            used += 1;
         }
         if let Some((at, weight)) = &prior_weight {
             let error = Vector3::new(
@@ -175,6 +219,27 @@ fn residuals<'a>(
         )?;
         (d <= params.max_distance_m)
             .then(|| (jacobian(grad, p, s, c), d, huber_weight(d, params.huber_m)))
+    })
+}
+
+/// A scan's wall seen where the map cannot say (running `direction_rad` in the map's frame):
+/// its turn from the nearest of the map's wall directions as a residual of
+/// `orientation_lever_m` per radian on the heading alone, and its Huber weight; `None` for a
+/// wall turned beyond `orientation_trim_rad`, which runs its own way.
+fn orientation_residual(
+    orientations: &WallOrientations,
+    direction_rad: f64,
+    params: &IcpParams,
+) -> Option<(Vector3<f64>, f64, f64)> {
+    let turn = orientations.offset(direction_rad);
+    (turn.abs() <= params.orientation_trim_rad).then(|| {
+        let lever = params.orientation_lever_m;
+        let r = lever * turn;
+        (
+            Vector3::new(0.0, 0.0, lever),
+            r,
+            huber_weight(r.abs(), params.huber_m),
+        )
     })
 }
 
@@ -571,5 +636,79 @@ pub(crate) mod tests {
             matched > 4.0 * masked,
             "had the shelf's returns been matched to the wall behind it: {matched} m against {masked} m"
         );
+    }
+
+    #[test]
+    fn walls_the_map_never_saw_still_say_the_heading_by_their_directions() {
+        // The map: a room of the building on the left, its walls along x and y; all from
+        // x = 4.5 m on unknown. The robot stands in another room there, whose walls the map
+        // never saw, and sees nothing else.
+        let mut map = OccupancyMap::new_free(200, 160, 0.05, 0.0, 0.0);
+        for (x0, y0, x1, y1) in [
+            (0.0, 0.0, 4.0, 0.1),
+            (0.0, 7.9, 4.0, 8.0),
+            (0.0, 0.0, 0.1, 8.0),
+            (3.9, 0.0, 4.0, 8.0),
+        ] {
+            map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
+        }
+        map.fill_rect(4.5, 0.0, 10.0, 8.0, Cell::Unknown);
+        let field = DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces);
+        let room_turned_by = |turn_deg: f64| {
+            let mut world = OccupancyMap::new_free(200, 160, 0.05, 0.0, 0.0);
+            let (s, c) = turn_deg.to_radians().sin_cos();
+            for step in 0..4000 {
+                // The outline of a 4 x 4 m room about (7.2, 4), turned.
+                let t = f64::from(step) / 1000.0;
+                let (side, along) = (t as usize, t.fract() * 4.0 - 2.0);
+                let [x, y] = [[along, -2.0], [2.0, along], [along, 2.0], [-2.0, along]][side];
+                if let Some((i, j)) = world.cell_of(7.2 + c * x - s * y, 4.0 + s * x + c * y) {
+                    // Two cells thick, so that no ray slips between two touching corners.
+                    for (di, dj) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                        world.set(i + di, j + dj, Cell::Occupied);
+                    }
+                }
+            }
+            world
+        };
+        let truth = Pose2 {
+            x_m: 7.0,
+            y_m: 4.2,
+            yaw_rad: 0.3,
+        };
+        let start = Pose2 {
+            yaw_rad: truth.yaw_rad + 6f64.to_radians(),
+            ..truth
+        };
+        let prior = Prior {
+            pose: start,
+            sigma: [0.2, 0.2, 5f64.to_radians()],
+        };
+        let heading_error = |world: &OccupancyMap, lever: f64| {
+            let points = scan(world, truth, 0.005, 9);
+            let params = IcpParams {
+                orientation_lever_m: lever,
+                ..IcpParams::default()
+            };
+            let a = align_with_prior(&field, &points, start, &params, Some(&prior));
+            assert!(
+                (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 1e-6,
+                "nothing says where along them: the position stays the start's"
+            );
+            wrap(a.pose.yaw_rad - truth.yaw_rad).to_degrees()
+        };
+        let square = room_turned_by(0.0);
+        let (with, without) = (heading_error(&square, 1.0), heading_error(&square, 0.0));
+        assert!(
+            with.abs() < 0.3,
+            "its walls turned to the map's: {with} deg off"
+        );
+        assert!(
+            (without - 6.0).abs() < 0.01,
+            "without them: {without} deg off"
+        );
+        // A room that runs its own way (20 deg from the building's) says nothing.
+        let askew = heading_error(&room_turned_by(20.0), 1.0);
+        assert!((askew - 6.0).abs() < 0.01, "a room askew: {askew} deg off");
     }
 }

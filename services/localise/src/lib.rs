@@ -32,4 +32,5 @@ pub mod likelihood;
 pub mod localiser;
 pub mod mapping;
 pub mod odometry;
+pub mod orientation;
 pub mod tracking;
