@@ -38,26 +38,19 @@ impl WallOrientations {
                     continue;
                 }
                 // The occupied cells around this one: a stretch of wall if they lie on a line.
-                let (mut n, mut sx, mut sy, mut sxx, mut syy, mut sxy) =
-                    (0.0f64, 0.0, 0.0, 0.0, 0.0, 0.0);
+                let mut spread = Spread::default();
                 for dj in -reach..=reach {
                     for di in -reach..=reach {
                         if occupied(i + di, j + dj) {
-                            let (x, y) = (di as f64, dj as f64);
-                            n += 1.0;
-                            sx += x;
-                            sy += y;
-                            sxx += x * x;
-                            syy += y * y;
-                            sxy += x * y;
+                            spread.add(di as f64, dj as f64);
                         }
                     }
                 }
                 // A wall through the neighbourhood holds at least its width in cells.
-                if n < (2 * reach + 1) as f64 {
+                if spread.n < (2 * reach + 1) as f64 {
                     continue;
                 }
-                if let Some(direction) = line_direction(n, sx, sy, sxx, syy, sxy, 0.1) {
+                if let Some(direction) = spread.line_direction(0.1) {
                     let degrees = direction.rem_euclid(std::f64::consts::PI).to_degrees();
                     let k = (degrees as usize).min(BINS - 1);
                     histogram[k] += 1.0;
@@ -121,28 +114,51 @@ fn half_turn(a: f64) -> f64 {
     }
 }
 
-/// The direction of the line through points with these sums, if they lie along one: the
-/// spread across it at most `flatness` of that along it (variances).
-fn line_direction(
+/// The sums over some points that say how they spread: whether along a line, and which way.
+#[derive(Debug, Default)]
+struct Spread {
     n: f64,
     sx: f64,
     sy: f64,
     sxx: f64,
     syy: f64,
     sxy: f64,
-    flatness: f64,
-) -> Option<f64> {
-    let (mx, my) = (sx / n, sy / n);
-    let (cxx, cyy, cxy) = (sxx / n - mx * mx, syy / n - my * my, sxy / n - mx * my);
-    let mean = 0.5 * (cxx + cyy);
-    let spread = (0.25 * (cxx - cyy).powi(2) + cxy * cxy).sqrt();
-    let (major, minor) = (mean + spread, mean - spread);
-    (major > 0.0 && minor <= flatness * major).then(|| 0.5 * (2.0 * cxy).atan2(cxx - cyy))
+}
+
+impl Spread {
+    fn add(&mut self, x: f64, y: f64) {
+        self.n += 1.0;
+        self.sx += x;
+        self.sy += y;
+        self.sxx += x * x;
+        self.syy += y * y;
+        self.sxy += x * y;
+    }
+
+    /// The variances about the points' mean, along x, along y, and across.
+    fn covariance(&self) -> (f64, f64, f64) {
+        let (mx, my) = (self.sx / self.n, self.sy / self.n);
+        (
+            self.sxx / self.n - mx * mx,
+            self.syy / self.n - my * my,
+            self.sxy / self.n - mx * my,
+        )
+    }
+
+    /// The direction of the line through the points, if they lie along one: the variance
+    /// across it at most `flatness` of that along it.
+    fn line_direction(&self, flatness: f64) -> Option<f64> {
+        let (cxx, cyy, cxy) = self.covariance();
+        let mean = 0.5 * (cxx + cyy);
+        let spread = (0.25 * (cxx - cyy).powi(2) + cxy * cxy).sqrt();
+        let (major, minor) = (mean + spread, mean - spread);
+        (major > 0.0 && minor <= flatness * major).then(|| 0.5 * (2.0 * cxy).atan2(cxx - cyy))
+    }
 }
 
 /// The direction (robot frame, radians) of the wall each of a scan's points lies on, where
-/// its neighbours in the scan (three either side, all within `reach_m` of it) lie along a line
-/// to within a few millimetres: `None` for points on corners, clutter and edges.
+/// its neighbours in the scan (three either side, all within 0.3 m of it) lie along a line to
+/// within a few millimetres: `None` for points on corners, clutter and edges.
 pub fn scan_directions(points: &[[f64; 2]]) -> Vec<Option<f64>> {
     const SIDE: usize = 3;
     const REACH_M: f64 = 0.3;
@@ -159,23 +175,16 @@ pub fn scan_directions(points: &[[f64; 2]]) -> Vec<Option<f64>> {
             {
                 return None;
             }
-            let (mut n, mut sx, mut sy, mut sxx, mut syy, mut sxy) =
-                (0.0f64, 0.0, 0.0, 0.0, 0.0, 0.0);
+            let mut spread = Spread::default();
             for q in around {
-                let (x, y) = (q[0] - p[0], q[1] - p[1]);
-                n += 1.0;
-                sx += x;
-                sy += y;
-                sxx += x * x;
-                syy += y * y;
-                sxy += x * y;
+                spread.add(q[0] - p[0], q[1] - p[1]);
             }
             // Long enough to have a direction (a few centimetres), and flat.
-            let extent2 = sxx / n - (sx / n).powi(2) + syy / n - (sy / n).powi(2);
-            if extent2 < 0.03f64.powi(2) {
+            let (cxx, cyy, _) = spread.covariance();
+            if cxx + cyy < 0.03f64.powi(2) {
                 return None;
             }
-            line_direction(n, sx, sy, sxx, syy, sxy, 0.01)
+            spread.line_direction(0.01)
         })
         .collect()
 }
