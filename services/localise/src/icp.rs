@@ -26,9 +26,9 @@ pub struct IcpParams {
     /// a degree off weighs as a point this many metres times a degree off its wall would
     /// (0: not used). On the Intel log's half split (seeds 1-3) 1 m took the failures from
     /// 6.8, 6.6 and 6.8 % to 5.5, 4.8 and 6.4 % (76 failures over the three seeds, 92
-    /// without; 0.7 m: 82, 1.5 m: 74, in an earlier build). The
-    /// pose's covariance does not count what this term says: it is an assumption about the
-    /// building, not a measurement of the map.
+    /// without; 0.7 m: 82, 1.5 m: 74, in an earlier build). The pose's covariance does not
+    /// count what this term says: it is an assumption about the building, not a measurement
+    /// of the map.
     pub orientation_lever_m: f64,
     /// A scan wall turned further than this from every map direction is not pulled (it runs
     /// its own way: furniture, a slanted wall).
