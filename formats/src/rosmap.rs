@@ -190,30 +190,29 @@ impl OccupancyMap {
     }
 
     /// Writes `<stem>.yaml` and `<stem>.pgm` (trinary: 0 occupied, 254 free, 205 unknown, as
-    /// map_saver does).
+    /// map_saver does): a binary PGM (`P5`), which every map_server reads. The image crate's
+    /// PNM encoder would write a grey image as PAM (`P7`), which ROS 1's map_server (through
+    /// SDL_image) cannot read.
     pub fn save(&self, yaml_path: &Path) -> Result<(), MapError> {
         let pgm_path = yaml_path.with_extension("pgm");
-        let mut image = image::GrayImage::new(self.width as u32, self.height as u32);
-        for row in 0..self.height {
-            for column in 0..self.width {
-                let value = match self.get(column, row) {
-                    Cell::Occupied => 0,
-                    Cell::Free => 254,
-                    Cell::Unknown => 205,
-                };
-                image.put_pixel(
-                    column as u32,
-                    (self.height - 1 - row) as u32,
-                    image::Luma([value]),
-                );
-            }
+        let header = format!(
+            "P5\n# CREATOR: lidarfleet {:.3} m/pix\n{} {}\n255\n",
+            self.resolution_m, self.width, self.height
+        );
+        let mut pgm = Vec::with_capacity(header.len() + self.width * self.height);
+        pgm.extend_from_slice(header.as_bytes());
+        // The image's first row is the map's top (its highest y).
+        for row in (0..self.height).rev() {
+            pgm.extend((0..self.width).map(|column| match self.get(column, row) {
+                Cell::Occupied => 0u8,
+                Cell::Free => 254,
+                Cell::Unknown => 205,
+            }));
         }
-        image
-            .save_with_format(&pgm_path, image::ImageFormat::Pnm)
-            .map_err(|source| MapError::Image {
-                path: pgm_path.clone(),
-                source,
-            })?;
+        std::fs::write(&pgm_path, pgm).map_err(|source| MapError::Io {
+            path: pgm_path.clone(),
+            source,
+        })?;
         let image_name = pgm_path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -454,6 +453,11 @@ mod tests {
         let yaml = dir.join("m.yaml");
         map.save(&yaml).unwrap();
         assert_eq!(OccupancyMap::load(&yaml).unwrap(), map);
+        // A binary PGM, as map_saver writes and every map_server reads (not PAM's `P7`), its
+        // first row the map's top: the unknown cell at (0, 0) is the last row's first pixel.
+        let pgm = std::fs::read(dir.join("m.pgm")).unwrap();
+        assert!(pgm.starts_with(b"P5\n"), "{:?}", &pgm[..8]);
+        assert_eq!(pgm[pgm.len() - 40..pgm.len() - 38], [205, 254]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
