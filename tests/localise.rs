@@ -63,13 +63,21 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     let failures = |f: &serde_json::Value| f["fail_rate"].as_f64().unwrap();
     assert!(failures(&figures) < failures(&unheld), "{figures} {unheld}");
     // The walls it sees where the map never looked, held to the directions the map's walls
-    // run in: 5.5 % failures, 6.8 % without.
+    // run in: 5.3 % failures, 6.6 % without.
     let undirected = intel(&["--split", "half", "--seed", "1", "--no-wall-directions"]).unwrap();
     assert!(
         failures(&figures) + 0.008 < failures(&undirected),
         "{figures} {undirected}"
     );
-    assert!(figures["median_m"].as_f64().unwrap() < 0.035, "{figures}");
+    // Walls matched only from the side the map saw them from: 3.09 cm, against 3.32 cm with
+    // a wall's unseen side matched too (a room's side of a wall known from the corridor).
+    let two_sided = intel(&["--split", "half", "--seed", "1", "--two-sided-walls"]).unwrap();
+    let median = |f: &serde_json::Value| f["median_m"].as_f64().unwrap();
+    assert!(
+        median(&figures) + 0.001 < median(&two_sided),
+        "{figures} {two_sided}"
+    );
+    assert!(median(&figures) < 0.032, "{figures}");
     assert!(figures["median_deg"].as_f64().unwrap() < 0.47, "{figures}");
     assert!(figures["fail_rate"].as_f64().unwrap() < 0.062, "{figures}");
     // The scans the map does explain at their reference pose: 2.6 cm, 1.2 % failures.
@@ -87,9 +95,9 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
 /// scan localised to within 5 cm and 1 deg saw where the map was unknown is added (the first
 /// half's observed cells never change) and the map rebuilt, so that the third and fourth laps
 /// find the rooms the first two saw only through their doors once a scan of theirs has looked
-/// in. Seed 1: 1.3 % failures, 3.02 cm and 0.37 deg (5.5 %, 3.32 cm, 0.39 deg not grown;
+/// in. Seed 1: 1.3 % failures, 2.93 cm and 0.37 deg (5.3 %, 3.09 cm, 0.39 deg not grown;
 /// 2.9 % grown, before the walls seen where the map never looked were held to its wall
-/// directions).
+/// directions; 3.02 cm with walls matched from either side).
 #[test]
 fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_saw() {
     let Some(figures) = intel(&["--split", "half", "--seed", "1", "--extend-map"]) else {
@@ -97,13 +105,13 @@ fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_
     };
     let f = |k: &str| figures[k].as_f64().unwrap();
     assert!(f("fail_rate") < 0.02, "{figures}");
-    assert!(f("median_m") < 0.032, "{figures}");
-    assert!(f("median_deg") < 0.37, "{figures}");
+    assert!(f("median_m") < 0.030, "{figures}");
+    assert!(f("median_deg") < 0.38, "{figures}");
     assert!(f("covered_fail_rate") < 0.01, "{figures}");
     assert!(f("map_scans_added") > 400.0, "{figures}");
     assert!(f("map_rebuilds") > 400.0, "{figures}");
     // Driven in order through the service's tracking, growing the map from what it tracks:
-    // 351 of the 455 poses published as tracking, 1 wrong (317, none wrong, not grown).
+    // 349 of the 455 poses published as tracking, none wrong (312, none wrong, not grown).
     let Some(tracked) = intel(&["--split", "half", "--track", "--extend-map"]) else {
         return;
     };

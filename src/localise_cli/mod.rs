@@ -154,6 +154,12 @@ pub struct EvalLocaliseArgs {
     /// localisation only (not `--global` or `--track`).
     #[arg(long)]
     pub no_wall_directions: bool,
+    /// Match a return to a wall whichever side of it the beam strikes: by default a wall is
+    /// matched only from the side the map saw it from (a wall between a corridor the map's
+    /// scans drove and a room they never entered is known from the corridor). Per scan and
+    /// with `--track`; the search over the whole map matches both sides always.
+    #[arg(long)]
+    pub two_sided_walls: bool,
     /// Grow the map with the scans localised in it, in the log's order, as the localise
     /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
     /// where the map is unknown is added (drawn occupied once hit over a second; what the map

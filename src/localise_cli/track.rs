@@ -7,6 +7,7 @@ use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams};
+use lidarfleet_localise::icp::IcpParams;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::LocaliserStatus;
@@ -52,8 +53,15 @@ pub(super) fn eval_track(
         },
         None => anyhow::bail!("no scans to localise"),
     };
+    let tracker = TrackerParams::with_covariance_inflation(args.covariance_inflation);
     let params = LocaliserParams {
-        tracker: TrackerParams::with_covariance_inflation(args.covariance_inflation),
+        tracker: TrackerParams {
+            icp: IcpParams {
+                one_sided_walls: !args.two_sided_walls,
+                ..tracker.icp
+            },
+            ..tracker
+        },
         relocalise_window: args.window,
         relocalise_spacing_m: args.spacing_m,
         ..LocaliserParams::default()

@@ -39,6 +39,9 @@ pub struct DistanceField {
     unobserved_margin_m: f64,
     /// The directions the map's walls run in, if they keep to a few.
     orientations: Option<WallOrientations>,
+    /// Per cell on or beside a wall: which way the wall's side the map saw faces
+    /// ([`facing`]); zero elsewhere.
+    facing: Vec<[i8; 2]>,
 }
 
 /// What the map says of a point: how far the nearest wall's surface is and its gradient, or
@@ -55,6 +58,14 @@ pub enum Surface {
 /// the map does not know what is there. Two cells at the usual 0.05 m, which keeps returns
 /// from a wall's far side (range noise, a pose a little off) pulling towards it.
 const UNOBSERVED_MARGIN_M: f64 = 0.1;
+
+/// A wall's free cells must lie this much to one side of it ([`facing`]'s length) for it to
+/// count as seen from that side only.
+const FACING_STRENGTH: f64 = 0.5;
+
+/// A beam strikes a wall's unseen side where it runs within 73 deg of the way the seen side
+/// faces (the cosine); at grazing angles the side is left undecided.
+const FACING_COSINE: f64 = 0.3;
 
 impl DistanceField {
     /// From a map built from laser hits ([`Walls::InCells`]); distances are capped at `cap_m`
@@ -84,7 +95,41 @@ impl DistanceField {
             unobserved: map.cells.iter().map(|c| *c == Cell::Unknown).collect(),
             unobserved_margin_m: UNOBSERVED_MARGIN_M.max(map.resolution_m),
             orientations: WallOrientations::of_map(map),
+            facing: facing(map),
         }
+    }
+
+    /// Whether a return at (x, y), `distance_m` from the nearest wall's surface (whose field
+    /// has `gradient` there), reached by a beam running along the unit vector `beam`, would
+    /// have struck that wall on a side the map never saw: the side it saw faces the way the
+    /// beam runs. A wall between a corridor the map's scans drove and a room they never
+    /// entered is known from the corridor only; a return from its room side, a wall's width
+    /// away, matched to it pulls the pose that width towards the corridor.
+    pub fn strikes_unseen_side(
+        &self,
+        x_m: f64,
+        y_m: f64,
+        distance_m: f64,
+        gradient: [f64; 2],
+        beam: [f64; 2],
+    ) -> bool {
+        let norm = (gradient[0] * gradient[0] + gradient[1] * gradient[1]).sqrt();
+        if norm < 1e-6 {
+            return false;
+        }
+        // Half a cell into the wall from its surface, where its occupied cells are.
+        let depth = (distance_m + 0.5 * self.resolution_m) / norm;
+        let (u, v) = (
+            (x_m - gradient[0] * depth - self.origin[0]) * self.inverse_resolution,
+            (y_m - gradient[1] * depth - self.origin[1]) * self.inverse_resolution,
+        );
+        if !(u >= 0.0 && v >= 0.0) || u as usize >= self.width || v as usize >= self.height {
+            return false;
+        }
+        let [fx, fy] = self.facing[v as usize * self.width + u as usize].map(f64::from);
+        let (fx, fy) = (fx / 127.0, fy / 127.0);
+        let strength = (fx * fx + fy * fy).sqrt();
+        strength > FACING_STRENGTH && fx * beam[0] + fy * beam[1] > FACING_COSINE * strength
     }
 
     /// The distance to the nearest wall at (x, y) and its gradient, bilinear between cell
@@ -188,4 +233,56 @@ impl DistanceField {
     pub fn cap_m(&self) -> f64 {
         f64::from(self.cap_m)
     }
+}
+
+/// Which way each wall faces in `map`: for an occupied cell, the mean of the unit directions
+/// from it to the free cells within 3 cells (zero where none is free; short where they lie on
+/// both sides, a wall seen from both), spread to the cells around it (the strongest of their
+/// 3 x 3), so that a point near a wall's surface finds it in one lookup; in 127ths, two bytes a
+/// cell.
+fn facing(map: &OccupancyMap) -> Vec<[i8; 2]> {
+    let (width, height) = (map.width, map.height);
+    let at = |i: isize, j: isize| -> Option<Cell> {
+        (i >= 0 && j >= 0 && (i as usize) < width && (j as usize) < height)
+            .then(|| map.get(i as usize, j as usize))
+    };
+    let mut own = Vec::new();
+    const REACH: isize = 3;
+    for j in 0..height as isize {
+        for i in 0..width as isize {
+            if at(i, j) != Some(Cell::Occupied) {
+                continue;
+            }
+            let (mut sx, mut sy, mut free) = (0.0f64, 0.0f64, 0usize);
+            for dj in -REACH..=REACH {
+                for di in -REACH..=REACH {
+                    if at(i + di, j + dj) == Some(Cell::Free) {
+                        let r = ((di * di + dj * dj) as f64).sqrt();
+                        sx += di as f64 / r;
+                        sy += dj as f64 / r;
+                        free += 1;
+                    }
+                }
+            }
+            if free > 0 {
+                let scaled = |v: f64| (127.0 * v / free as f64).round() as i8;
+                own.push((i, j, [scaled(sx), scaled(sy)]));
+            }
+        }
+    }
+    let mut out = vec![[0i8; 2]; width * height];
+    let strength = |f: [i8; 2]| i32::from(f[0]).pow(2) + i32::from(f[1]).pow(2);
+    for (i, j, f) in own {
+        for dj in -1..=1 {
+            for di in -1..=1 {
+                if at(i + di, j + dj).is_some() {
+                    let k = (j + dj) as usize * width + (i + di) as usize;
+                    if strength(f) > strength(out[k]) {
+                        out[k] = f;
+                    }
+                }
+            }
+        }
+    }
+    out
 }

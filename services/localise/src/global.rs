@@ -351,10 +351,7 @@ impl GlobalMatcher {
         kept: &[Pose2],
         evaluated: usize,
     ) -> Relocalisation {
-        let icp = IcpParams {
-            covariance_inflation: self.params.covariance_inflation,
-            ..IcpParams::default()
-        };
+        let icp = self.icp();
         let refined: Vec<(Alignment, f64)> = kept
             .iter()
             .map(|start| {
@@ -364,6 +361,19 @@ impl GlobalMatcher {
             .collect();
         // One entry per place: ICP may bring two candidates to the same pose.
         rank(self.merge_near(refined), self.params.tempering, evaluated)
+    }
+
+    /// How the places found are refined: ICP as the tracker's, but matching a wall whichever
+    /// side of it a return strikes ([`IcpParams::one_sided_walls`] off). The places start up
+    /// to half a search cell and a heading step off, and the window's walk a few degrees of
+    /// odometry off; on the Intel log's half split one-sided walls here found 81.5 % against
+    /// 82.9 %, 7 more claimed wrong.
+    fn icp(&self) -> IcpParams {
+        IcpParams {
+            covariance_inflation: self.params.covariance_inflation,
+            one_sided_walls: false,
+            ..IcpParams::default()
+        }
     }
 
     /// Of `places`, the most likely of each group nearer than `distinct_m` and
@@ -594,8 +604,9 @@ impl ScanWindow {
                 scan.places.iter().map(move |place| place.compose(&carried))
             })
             .collect();
+        let icp = matcher.icp();
         for a in map_in_parallel(&carried, |start| {
-            align_multi_start(field, &latest.points, *start)
+            align_multi_start(field, &latest.points, *start, &icp)
         }) {
             add(a);
         }
@@ -605,7 +616,7 @@ impl ScanWindow {
             for pair in (0..self.scans.len() - 1).rev() {
                 let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
                 let back = later.odometry.between(&earlier.odometry);
-                let b = align_multi_start(field, &earlier.points, pose.compose(&back));
+                let b = align_multi_start(field, &earlier.points, pose.compose(&back), &icp);
                 total += log_likelihood(field, &earlier.points, b.pose);
                 pose = b.pose;
             }

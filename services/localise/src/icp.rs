@@ -33,6 +33,13 @@ pub struct IcpParams {
     /// A scan wall turned further than this from every map direction is not pulled (it runs
     /// its own way: furniture, a slanted wall).
     pub orientation_trim_rad: f64,
+    /// A return is matched to a wall only if its beam strikes the side the map saw the wall
+    /// from ([`DistanceField::strikes_unseen_side`]); otherwise it is treated as where the map
+    /// cannot say. On the Intel log's half split (seeds 1-3) this took the medians from
+    /// 3.32, 3.31 and 3.29 cm to 3.09, 3.25 and 3.23 cm (76 failures to 74); with the map
+    /// grown (`--extend-map`) from 2.93-3.02 cm to 2.83-2.93 cm. The search over the whole
+    /// map refines its places with both sides matched ([`crate::global`]).
+    pub one_sided_walls: bool,
 }
 
 impl Default for IcpParams {
@@ -45,6 +52,7 @@ impl Default for IcpParams {
             covariance_inflation: COVARIANCE_INFLATION,
             orientation_lever_m: 1.0,
             orientation_trim_rad: 10f64.to_radians(),
+            one_sided_walls: true,
         }
     }
 }
@@ -121,8 +129,21 @@ pub fn align_with_prior(
         .orientations()
         .filter(|_| params.orientation_lever_m > 0.0);
     let mut directions: Option<Vec<Option<f64>>> = None;
-    for _ in 0..params.iterations {
+    // Per point, whether its beam strikes a wall's unseen side: worked out when first matched
+    // and again every few iterations, as the pose moves.
+    let mut unseen: Vec<Option<bool>> = vec![
+        None;
+        if params.one_sided_walls {
+            points.len()
+        } else {
+            0
+        }
+    ];
+    for iteration in 0..params.iterations {
         iterations += 1;
+        if iteration > 0 && iteration % UNSEEN_SIDES_EVERY == 0 {
+            unseen.fill(None);
+        }
         let (mut h, mut g) = (Matrix3::zeros(), Vector3::zeros());
         let mut used = 0usize;
         let (s, c) = pose.yaw_rad.sin_cos();
@@ -131,7 +152,19 @@ pub fn align_with_prior(
                 pose.x_m + c * p[0] - s * p[1],
                 pose.y_m + s * p[0] + c * p[1],
             );
-            let (j, d, weight) = match field.surface(x, y) {
+            let surface = match field.surface(x, y) {
+                Surface::At(d, grad)
+                    if params.one_sided_walls
+                        && d <= params.max_distance_m
+                        && *unseen[k].get_or_insert_with(|| {
+                            strikes_unseen_side(field, pose, x, y, d, grad)
+                        }) =>
+                {
+                    Surface::CannotSay
+                }
+                other => other,
+            };
+            let (j, d, weight) = match surface {
                 Surface::At(d, grad) if d <= params.max_distance_m => {
                     used += 1;
                     (jacobian(grad, p, s, c), d, huber_weight(d, params.huber_m))
@@ -243,6 +276,24 @@ fn orientation_residual(
     })
 }
 
+/// How many iterations apart ICP works out again which returns strike a wall's unseen side.
+const UNSEEN_SIDES_EVERY: usize = 5;
+
+/// Whether the return at (x, y) in the map, seen from `pose`, `d` from a wall whose field has
+/// gradient `grad` there, strikes a side of that wall the map never saw.
+fn strikes_unseen_side(
+    field: &DistanceField,
+    pose: Pose2,
+    x: f64,
+    y: f64,
+    d: f64,
+    grad: [f64; 2],
+) -> bool {
+    let (bx, by) = (x - pose.x_m, y - pose.y_m);
+    let range = (bx * bx + by * by).sqrt();
+    range > 0.0 && field.strikes_unseen_side(x, y, d, grad, [bx / range, by / range])
+}
+
 /// d(residual) / d(x, y, yaw) of a point `p` (robot frame) whose world position's distance
 /// field has gradient `grad`, at a heading whose sine and cosine are `s` and `c`.
 fn jacobian(grad: [f64; 2], p: &[f64; 2], s: f64, c: f64) -> Vector3<f64> {
@@ -319,9 +370,13 @@ pub fn inliers(field: &DistanceField, points: &[[f64; 2]], pose: Pose2, inlier_m
 /// ICP from `initial` and from `initial` turned by +-4 deg, keeping the alignment that fits the
 /// most points ([`align_turned`]): a heading error of several degrees is what most often
 /// leaves a single ICP run in a wrong minimum.
-pub fn align_multi_start(field: &DistanceField, points: &[[f64; 2]], initial: Pose2) -> Alignment {
-    let params = IcpParams::default();
-    align_turned(field, points, initial, &[0.0, 4.0, -4.0], None, &params)
+pub fn align_multi_start(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    initial: Pose2,
+    params: &IcpParams,
+) -> Alignment {
+    align_turned(field, points, initial, &[0.0, 4.0, -4.0], None, params)
 }
 
 /// The turns (degrees) to start ICP from for a heading known to within `sigma_yaw_rad`: every
@@ -636,6 +691,51 @@ pub(crate) mod tests {
             matched > 4.0 * masked,
             "had the shelf's returns been matched to the wall behind it: {matched} m against {masked} m"
         );
+    }
+
+    #[test]
+    fn a_wall_known_only_from_the_corridor_is_not_matched_from_the_room_behind_it() {
+        // A room (y from 0 to 3 m) below a corridor (y from 3 to 5 m), the wall between them
+        // 0.13 m thick. The map's scans drove the corridor and looked into the room's south
+        // end: they saw the wall between only from the corridor, and the room's floor only
+        // below y = 1 m.
+        let mut world = OccupancyMap::new_free(200, 102, 0.05, 0.0, 0.0);
+        for (x0, y0, x1, y1) in [
+            (0.0, 0.0, 10.0, 0.1),
+            (0.0, 2.87, 10.0, 3.0),
+            (0.0, 5.0, 10.0, 5.1),
+            (0.0, 0.0, 0.1, 5.1),
+            (9.9, 0.0, 10.0, 5.1),
+        ] {
+            world.fill_rect(x0, y0, x1, y1, Cell::Occupied);
+        }
+        let mut map = world.clone();
+        map.fill_rect(0.0, 1.0, 10.0, 2.95, Cell::Unknown);
+        map.fill_rect(0.0, 2.95, 10.0, 3.0, Cell::Occupied);
+        let field = DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces);
+        assert!(
+            field.surface(5.0, 2.88) != Surface::CannotSay,
+            "the room's side of the wall, within the margin of its corridor side"
+        );
+        let truth = Pose2 {
+            x_m: 5.0,
+            y_m: 0.6,
+            yaw_rad: 0.3,
+        };
+        let points = scan(&world, truth, 0.005, 9);
+        let error = |one_sided_walls: bool| {
+            let params = IcpParams {
+                one_sided_walls,
+                ..IcpParams::default()
+            };
+            let a = align(&field, &points, truth, &params);
+            (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m)
+        };
+        let (one_sided, two_sided) = (error(true), error(false));
+        // The room's face of the wall, matched to the corridor's face 8 cm beyond it, pulls
+        // the pose towards the corridor; the south wall holds it back.
+        assert!(two_sided > 0.02, "both sides matched: {two_sided} m off");
+        assert!(one_sided < 0.005, "one side: {one_sided} m off");
     }
 
     #[test]

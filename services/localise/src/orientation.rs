@@ -169,10 +169,10 @@ pub fn scan_directions(points: &[[f64; 2]]) -> Vec<Option<f64>> {
             }
             let p = points[k];
             let around = &points[k - SIDE..=k + SIDE];
-            if around
-                .iter()
-                .any(|q| (q[0] - p[0]).hypot(q[1] - p[1]) > REACH_M)
-            {
+            if around.iter().any(|q| {
+                let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+                dx * dx + dy * dy > REACH_M * REACH_M
+            }) {
                 return None;
             }
             let mut spread = Spread::default();
