@@ -474,6 +474,16 @@ pub(crate) mod tests {
         map
     }
 
+    /// A map of `width` x `height` free 5 cm cells with these rectangles (x0, y0, x1, y1)
+    /// occupied.
+    fn walled(width: usize, height: usize, walls: &[(f64, f64, f64, f64)]) -> OccupancyMap {
+        let mut map = OccupancyMap::new_free(width, height, 0.05, 0.0, 0.0);
+        for &(x0, y0, x1, y1) in walls {
+            map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
+        }
+        map
+    }
+
     /// A 360-beam scan from `pose` by marching rays through the map, with range noise.
     pub(crate) fn scan(map: &OccupancyMap, pose: Pose2, sigma: f64, seed: u64) -> Vec<[f64; 2]> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -699,16 +709,17 @@ pub(crate) mod tests {
         // 0.13 m thick. The map's scans drove the corridor and looked into the room's south
         // end: they saw the wall between only from the corridor, and the room's floor only
         // below y = 1 m.
-        let mut world = OccupancyMap::new_free(200, 102, 0.05, 0.0, 0.0);
-        for (x0, y0, x1, y1) in [
-            (0.0, 0.0, 10.0, 0.1),
-            (0.0, 2.87, 10.0, 3.0),
-            (0.0, 5.0, 10.0, 5.1),
-            (0.0, 0.0, 0.1, 5.1),
-            (9.9, 0.0, 10.0, 5.1),
-        ] {
-            world.fill_rect(x0, y0, x1, y1, Cell::Occupied);
-        }
+        let world = walled(
+            200,
+            102,
+            &[
+                (0.0, 0.0, 10.0, 0.1),
+                (0.0, 2.87, 10.0, 3.0),
+                (0.0, 5.0, 10.0, 5.1),
+                (0.0, 0.0, 0.1, 5.1),
+                (9.9, 0.0, 10.0, 5.1),
+            ],
+        );
         let mut map = world.clone();
         map.fill_rect(0.0, 1.0, 10.0, 2.95, Cell::Unknown);
         map.fill_rect(0.0, 2.95, 10.0, 3.0, Cell::Occupied);
@@ -743,15 +754,16 @@ pub(crate) mod tests {
         // The map: a room of the building on the left, its walls along x and y; all from
         // x = 4.5 m on unknown. The robot stands in another room there, whose walls the map
         // never saw, and sees nothing else.
-        let mut map = OccupancyMap::new_free(200, 160, 0.05, 0.0, 0.0);
-        for (x0, y0, x1, y1) in [
-            (0.0, 0.0, 4.0, 0.1),
-            (0.0, 7.9, 4.0, 8.0),
-            (0.0, 0.0, 0.1, 8.0),
-            (3.9, 0.0, 4.0, 8.0),
-        ] {
-            map.fill_rect(x0, y0, x1, y1, Cell::Occupied);
-        }
+        let mut map = walled(
+            200,
+            160,
+            &[
+                (0.0, 0.0, 4.0, 0.1),
+                (0.0, 7.9, 4.0, 8.0),
+                (0.0, 0.0, 0.1, 8.0),
+                (3.9, 0.0, 4.0, 8.0),
+            ],
+        );
         map.fill_rect(4.5, 0.0, 10.0, 8.0, Cell::Unknown);
         let field = DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces);
         let room_turned_by = |turn_deg: f64| {
