@@ -131,14 +131,7 @@ pub fn align_with_prior(
     let mut directions: Option<Vec<Option<f64>>> = None;
     // Per point, whether its beam strikes a wall's unseen side: worked out when first matched
     // and again every few iterations, as the pose moves.
-    let mut unseen: Vec<Option<bool>> = vec![
-        None;
-        if params.one_sided_walls {
-            points.len()
-        } else {
-            0
-        }
-    ];
+    let mut unseen: Vec<Option<bool>> = vec![None; points.len()];
     for iteration in 0..params.iterations {
         iterations += 1;
         if iteration > 0 && iteration % UNSEEN_SIDES_EVERY == 0 {
