@@ -159,9 +159,24 @@ fn a_crashed_preprocess_stops_the_robot_until_it_is_restarted() {
 /// A client of the router on the host's loopback, as an operator's tool on the base would be:
 /// it holds the base station's identity.
 async fn router_client() -> zenoh::Session {
-    lidarfleet_bus::open_session(&client_options(Some("base")))
-        .await
-        .unwrap()
+    client_of_router(Some("base")).await
+}
+
+/// A client of the router holding `identity`, tried again each second for up to 30 s: on a
+/// loaded host the TLS handshake can outlast zenoh's time to open a session (a CI run once
+/// failed so, with the scans' latency at 0.7 s), and an operator's tool would try again.
+async fn client_of_router(identity: Option<&str>) -> zenoh::Session {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        match lidarfleet_bus::open_session(&client_options(identity)).await {
+            Ok(session) => return session,
+            Err(e) if Instant::now() < deadline => {
+                eprintln!("opening a session with the router as {identity:?}, again: {e}");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            Err(e) => panic!("no session with the router as {identity:?} in 30 s: {e}"),
+        }
+    }
 }
 
 /// Options of a client of the router on the host's loopback holding `identity` (a folder of
@@ -206,9 +221,7 @@ fn the_router_refuses_strangers_and_impersonators() {
         );
 
         let base = router_client().await;
-        let r2 = lidarfleet_bus::open_session(&client_options(Some("r2")))
-            .await
-            .unwrap();
+        let r2 = client_of_router(Some("r2")).await;
         common::assert_r2_cannot_speak_for_r1(&base, &r2).await;
     });
 }
