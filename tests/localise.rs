@@ -50,7 +50,7 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
 /// The split: the first half of the log makes the map, the second is localised, and
 /// it sees much the first half never did. Those returns, in cells the map never observed, are
 /// left unmatched; pulled to the nearest mapped wall, as they were, the median was 4.4 cm and
-/// 0.53 deg with 14.5 % failures (seed 1; now 3.3 cm, 0.39 deg, 5.5 %). Told how uncertain
+/// 0.53 deg with 14.5 % failures (seed 1; now 3.1 cm, 0.39 deg, 5.1 %). Told how uncertain
 /// its start is, the matcher holds it where the scan says little and starts from headings
 /// across that uncertainty, keeping the most likely fit: 9.7 % failures without; 8.1 % when
 /// it kept the best-fitting of three headings.
@@ -63,13 +63,13 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     let failures = |f: &serde_json::Value| f["fail_rate"].as_f64().unwrap();
     assert!(failures(&figures) < failures(&unheld), "{figures} {unheld}");
     // The walls it sees where the map never looked, held to the directions the map's walls
-    // run in: 5.3 % failures, 6.6 % without.
+    // run in: 5.1 % failures, 6.6 % without.
     let undirected = intel(&["--split", "half", "--seed", "1", "--no-wall-directions"]).unwrap();
     assert!(
         failures(&figures) + 0.008 < failures(&undirected),
         "{figures} {undirected}"
     );
-    // Walls matched only from the side the map saw them from: 3.09 cm, against 3.32 cm with
+    // Walls matched only from the side the map saw them from: 3.09 cm, against 3.33 cm with
     // a wall's unseen side matched too (a room's side of a wall known from the corridor).
     let two_sided = intel(&["--split", "half", "--seed", "1", "--two-sided-walls"]).unwrap();
     let median = |f: &serde_json::Value| f["median_m"].as_f64().unwrap();
@@ -91,11 +91,34 @@ fn what_the_map_never_saw_does_not_pull_the_second_half_of_the_log_off() {
     );
 }
 
+/// Where a scan's walls turn from the map's wall directions unevenly (a room's cubicles not
+/// square, a shelf set askew), those turned a few degrees further than the rest hardly pull
+/// once ICP has settled: Huber's kernel brings the heading near, then Geman-McClure's weighs
+/// the turns. Seed 3: 24 failures and 2.96 cm, against 28 and 3.23 cm with Huber's throughout
+/// (seeds 1-3: 67 failures against 74).
+#[test]
+fn walls_turned_further_than_the_rest_hardly_pull_the_heading() {
+    let Some(figures) = intel(&["--split", "half", "--seed", "3"]) else {
+        return;
+    };
+    let huber = intel(&["--split", "half", "--seed", "3", "--huber-wall-turns"]).unwrap();
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    // At least two scans of the 455 fewer.
+    assert!(
+        f(&figures, "fail_rate") + 0.004 < f(&huber, "fail_rate"),
+        "{figures} {huber}"
+    );
+    assert!(
+        f(&figures, "median_m") + 0.001 < f(&huber, "median_m"),
+        "{figures} {huber}"
+    );
+}
+
 /// The same split, the map grown as the localise service's `--extend-map` grows it: what each
 /// scan localised to within 5 cm and 1 deg saw where the map was unknown is added (the first
 /// half's observed cells never change) and the map rebuilt, so that the third and fourth laps
 /// find the rooms the first two saw only through their doors once a scan of theirs has looked
-/// in. Seed 1: 1.3 % failures, 2.93 cm and 0.37 deg (5.3 %, 3.09 cm, 0.39 deg not grown;
+/// in. Seed 1: 0.9 % failures, 2.85 cm and 0.37 deg (5.1 %, 3.09 cm, 0.39 deg not grown;
 /// 2.9 % grown, before the walls seen where the map never looked were held to its wall
 /// directions; 3.02 cm with walls matched from either side).
 #[test]

@@ -59,8 +59,7 @@ pub(super) fn localise_each(
         } else {
             IcpParams::default().orientation_lever_m
         },
-        one_sided_walls: !args.two_sided_walls,
-        ..IcpParams::default()
+        ..args.matching(IcpParams::default())
     };
     let mut tally = Tally::default();
     let mut problems = Vec::new();

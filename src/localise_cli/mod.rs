@@ -15,7 +15,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::DistanceField;
-use lidarfleet_localise::icp::COVARIANCE_INFLATION;
+use lidarfleet_localise::icp::{IcpParams, Kernel, COVARIANCE_INFLATION};
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
@@ -160,6 +160,12 @@ pub struct EvalLocaliseArgs {
     /// with `--track`; the search over the whole map matches both sides always.
     #[arg(long)]
     pub two_sided_walls: bool,
+    /// Weigh how far a scan's walls turn from the map's wall directions by Huber's kernel
+    /// throughout: by default by Huber's only until ICP settles, then by Geman-McClure's, under
+    /// which a wall turned a few degrees further than the others hardly pulls. Per scan and
+    /// with `--track`; the search over the whole map weighs by Huber's always.
+    #[arg(long)]
+    pub huber_wall_turns: bool,
     /// Grow the map with the scans localised in it, in the log's order, as the localise
     /// service's `--extend-map` does: what a scan localised to within 5 cm and 1 deg sees
     /// where the map is unknown is added (drawn occupied once hit over a second; what the map
@@ -211,6 +217,21 @@ pub struct EvalLocaliseArgs {
     /// The Python with open3d (default: the project's reference environment).
     #[arg(long, env = "LIDARFLEET_PYTHON")]
     pub python: Option<PathBuf>,
+}
+
+impl EvalLocaliseArgs {
+    /// `icp` as `--two-sided-walls` and `--huber-wall-turns` say to match.
+    fn matching(&self, icp: IcpParams) -> IcpParams {
+        IcpParams {
+            one_sided_walls: !self.two_sided_walls,
+            orientation_kernel: if self.huber_wall_turns {
+                Kernel::Huber
+            } else {
+                icp.orientation_kernel
+            },
+            ..icp
+        }
+    }
 }
 
 /// `--reference-sigma`: xy_m,yaw_deg, two finite numbers, zero or more.

@@ -7,7 +7,6 @@ use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams};
-use lidarfleet_localise::icp::IcpParams;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::LocaliserStatus;
@@ -56,10 +55,7 @@ pub(super) fn eval_track(
     let tracker = TrackerParams::with_covariance_inflation(args.covariance_inflation);
     let params = LocaliserParams {
         tracker: TrackerParams {
-            icp: IcpParams {
-                one_sided_walls: !args.two_sided_walls,
-                ..tracker.icp
-            },
+            icp: args.matching(tracker.icp),
             ..tracker
         },
         relocalise_window: args.window,

@@ -26,7 +26,7 @@ use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 
 use crate::field::DistanceField;
-use crate::icp::{align, align_multi_start, Alignment, IcpParams};
+use crate::icp::{align, align_multi_start, Alignment, IcpParams, Kernel};
 use crate::likelihood::{log_likelihood, unknown_share};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -367,11 +367,13 @@ impl GlobalMatcher {
     /// side of it a return strikes ([`IcpParams::one_sided_walls`] off). The places start up
     /// to half a search cell and a heading step off, and the window's walk a few degrees of
     /// odometry off; on the Intel log's half split one-sided walls here found 81.5 % against
-    /// 82.9 %, 7 more claimed wrong.
+    /// 82.9 %, 7 more claimed wrong. For the same reason the scan's walls are held to the
+    /// map's directions under Huber's kernel ([`Kernel`]): under Geman-McClure's, 82.0 %.
     fn icp(&self) -> IcpParams {
         IcpParams {
             covariance_inflation: self.params.covariance_inflation,
             one_sided_walls: false,
+            orientation_kernel: Kernel::Huber,
             ..IcpParams::default()
         }
     }

@@ -33,6 +33,9 @@ pub struct IcpParams {
     /// A scan wall turned further than this from every map direction is not pulled (it runs
     /// its own way: furniture, a slanted wall).
     pub orientation_trim_rad: f64,
+    /// How a scan wall's turn from the map's nearest direction is weighed, at `huber_m`,
+    /// once Huber's kernel has brought the heading near ([`Kernel::GemanMcClure`]).
+    pub orientation_kernel: Kernel,
     /// A return is matched to a wall only if its beam strikes the side the map saw the wall
     /// from ([`DistanceField::strikes_unseen_side`]); otherwise it is treated as where the map
     /// cannot say. On the Intel log's half split (seeds 1-3) this took the medians from
@@ -52,7 +55,35 @@ impl Default for IcpParams {
             covariance_inflation: COVARIANCE_INFLATION,
             orientation_lever_m: 1.0,
             orientation_trim_rad: 10f64.to_radians(),
+            orientation_kernel: Kernel::GemanMcClure,
             one_sided_walls: true,
+        }
+    }
+}
+
+/// A robust kernel: how a residual's weight falls as it grows past the kernel's width.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// The weight falls as 1/r past the width: every outlier still pulls, as hard as a
+    /// residual at the width does.
+    Huber,
+    /// The weight falls as 1/r^4: a residual a few widths out hardly pulls at all, so that where
+    /// residuals disagree those that agree decide. For the scan's walls against the map's
+    /// directions: a room whose cubicles are not square, or whose furniture is set a few
+    /// degrees askew, has walls 5-10 deg off the building's beside walls that run with it,
+    /// and under Huber both pulled alike. Used after Huber's has brought the heading near
+    /// ([`HUBER_TURNS_AT_MOST`]): on the Intel log's half split (seeds 1-3) the failures went
+    /// from 74 to 67, the medians from 3.09, 3.25 and 3.23 cm to 3.09, 3.21 and 2.96 cm; with
+    /// the map grown (`--extend-map`), from 16 failures to 14.
+    GemanMcClure,
+}
+
+impl Kernel {
+    /// The weight of a residual of `r` (its magnitude) for a kernel `width` wide.
+    fn weight(self, r: f64, width: f64) -> f64 {
+        match self {
+            Kernel::Huber => huber_weight(r, width),
+            Kernel::GemanMcClure => 1.0 / (1.0 + (r / width).powi(2)).powi(2),
         }
     }
 }
@@ -132,7 +163,20 @@ pub fn align_with_prior(
     // Per point, whether its beam strikes a wall's unseen side: worked out when first matched
     // and again every few iterations, as the pose moves.
     let mut unseen: Vec<Option<bool>> = vec![None; points.len()];
+    // The scan's walls' turns are weighed by Huber's kernel until the steps settle, then by
+    // `orientation_kernel` ([`Kernel::GemanMcClure`]'s basin is a few degrees wide).
+    let mut huber_until = if params.orientation_kernel == Kernel::Huber {
+        0
+    } else {
+        HUBER_TURNS_AT_MOST
+    };
     for iteration in 0..params.iterations {
+        let kernel = if iteration < huber_until {
+            Kernel::Huber
+        } else {
+            params.orientation_kernel
+        };
+        let mut turned = false;
         iterations += 1;
         if iteration > 0 && iteration % UNSEEN_SIDES_EVERY == 0 {
             unseen.fill(None);
@@ -168,10 +212,11 @@ pub fn align_with_prior(
                     };
                     let directions = directions.get_or_insert_with(|| scan_directions(points));
                     let Some(term) = directions[k].and_then(|direction| {
-                        orientation_residual(orientations, direction + pose.yaw_rad, params)
+                        orientation_residual(orientations, direction + pose.yaw_rad, kernel, params)
                     }) else {
                         continue;
                     };
+                    turned = true;
                     term
                 }
                 _ => continue,
@@ -201,6 +246,11 @@ pub fn align_with_prior(
             .rem_euclid(std::f64::consts::TAU)
             - std::f64::consts::PI;
         if step.xy().norm() < 1e-5 && step.z.abs() < 1e-5 {
+            if turned && iteration + 1 < huber_until {
+                // Settled under Huber's kernel: now under the final one.
+                huber_until = iteration + 1;
+                continue;
+            }
             break;
         }
     }
@@ -250,11 +300,13 @@ fn residuals<'a>(
 
 /// A scan's wall seen where the map cannot say (running `direction_rad` in the map's frame):
 /// its turn from the nearest of the map's wall directions as a residual of
-/// `orientation_lever_m` per radian on the heading alone, and its Huber weight; `None` for a
-/// wall turned beyond `orientation_trim_rad`, which runs its own way.
+/// `orientation_lever_m` per radian on the heading alone, and its weight by
+/// `orientation_kernel`; `None` for a wall turned beyond `orientation_trim_rad`, which runs its
+/// own way.
 fn orientation_residual(
     orientations: &WallOrientations,
     direction_rad: f64,
+    kernel: Kernel,
     params: &IcpParams,
 ) -> Option<(Vector3<f64>, f64, f64)> {
     let turn = orientations.offset(direction_rad);
@@ -264,10 +316,16 @@ fn orientation_residual(
         (
             Vector3::new(0.0, 0.0, lever),
             r,
-            huber_weight(r.abs(), params.huber_m),
+            kernel.weight(r.abs(), params.huber_m),
         )
     })
 }
+
+/// At most this many of ICP's iterations weigh the scan's walls' turns by Huber's kernel
+/// before [`IcpParams::orientation_kernel`] takes over: Geman-McClure's alone hardly pulls a
+/// heading 8 deg off, and the Intel log driven through the tracker (`eval localise --track`)
+/// published one pose as tracking 8.8 deg off (none with Huber's, or with Huber's first).
+const HUBER_TURNS_AT_MOST: usize = 10;
 
 /// How many iterations apart ICP works out again which returns strike a wall's unseen side.
 const UNSEEN_SIDES_EVERY: usize = 5;
@@ -742,11 +800,9 @@ pub(crate) mod tests {
         assert!(one_sided < 0.005, "one side: {one_sided} m off");
     }
 
-    #[test]
-    fn walls_the_map_never_saw_still_say_the_heading_by_their_directions() {
-        // The map: a room of the building on the left, its walls along x and y; all from
-        // x = 4.5 m on unknown. The robot stands in another room there, whose walls the map
-        // never saw, and sees nothing else.
+    /// A map of a room of the building on the left, its walls along x and y, and from x =
+    /// 4.5 m on nothing seen (unknown).
+    fn map_with_an_unseen_half() -> DistanceField {
         let mut map = walled(
             200,
             160,
@@ -758,51 +814,74 @@ pub(crate) mod tests {
             ],
         );
         map.fill_rect(4.5, 0.0, 10.0, 8.0, Cell::Unknown);
-        let field = DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces);
-        let room_turned_by = |turn_deg: f64| {
-            let mut world = OccupancyMap::new_free(200, 160, 0.05, 0.0, 0.0);
-            let (s, c) = turn_deg.to_radians().sin_cos();
-            for step in 0..4000 {
-                // The outline of a 4 x 4 m room about (7.2, 4), turned.
-                let t = f64::from(step) / 1000.0;
-                let (side, along) = (t as usize, t.fract() * 4.0 - 2.0);
-                let [x, y] = [[along, -2.0], [2.0, along], [along, 2.0], [-2.0, along]][side];
-                if let Some((i, j)) = world.cell_of(7.2 + c * x - s * y, 4.0 + s * x + c * y) {
-                    // Two cells thick, so that no ray slips between two touching corners.
+        DistanceField::with_walls(&map, 1.0, crate::field::Walls::AtFaces)
+    }
+
+    /// The world of [`map_with_an_unseen_half`]: in its unseen half a 4 x 4 m room about (7.2,
+    /// 4) turned by `turn_deg`, and the segments of `furniture` ((x0, y0), (x1, y1)), drawn in
+    /// 5 mm cells (so that a turned wall is flat to a few millimetres, as a real one is), two
+    /// cells thick (so that no ray slips between two touching corners).
+    fn unseen_room(turn_deg: f64, furniture: &[[[f64; 2]; 2]]) -> OccupancyMap {
+        let mut world = OccupancyMap::new_free(2000, 1600, 0.005, 0.0, 0.0);
+        let (s, c) = turn_deg.to_radians().sin_cos();
+        let turned = |[x, y]: [f64; 2]| [7.2 + c * x - s * y, 4.0 + s * x + c * y];
+        let corners = [[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]].map(turned);
+        let sides = (0..4).map(|k| [corners[k], corners[(k + 1) % 4]]);
+        for [a, b] in sides.chain(furniture.iter().copied()) {
+            for step in 0..=4000 {
+                let t = f64::from(step) / 4000.0;
+                let (x, y) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]));
+                if let Some((i, j)) = world.cell_of(x, y) {
                     for (di, dj) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                         world.set(i + di, j + dj, Cell::Occupied);
                     }
                 }
             }
-            world
-        };
+        }
+        world
+    }
+
+    /// The robot in the unseen room of [`unseen_room`], started `start_deg` off and pulled
+    /// towards that start: how far off its heading ends (degrees) under `params`.
+    fn heading_error_in_unseen_room(
+        world: &OccupancyMap,
+        start_deg: f64,
+        params: &IcpParams,
+    ) -> f64 {
+        let field = map_with_an_unseen_half();
         let truth = Pose2 {
             x_m: 7.0,
             y_m: 4.2,
             yaw_rad: 0.3,
         };
         let start = Pose2 {
-            yaw_rad: truth.yaw_rad + 6f64.to_radians(),
+            yaw_rad: truth.yaw_rad + start_deg.to_radians(),
             ..truth
         };
         let prior = Prior {
             pose: start,
             sigma: [0.2, 0.2, 5f64.to_radians()],
         };
+        let points = scan(world, truth, 0.005, 9);
+        let a = align_with_prior(&field, &points, start, params, Some(&prior));
+        assert!(
+            (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 1e-6,
+            "nothing says where along them: the position stays the start's"
+        );
+        wrap(a.pose.yaw_rad - truth.yaw_rad).to_degrees()
+    }
+
+    #[test]
+    fn walls_the_map_never_saw_still_say_the_heading_by_their_directions() {
+        // The robot stands in a room the map never saw, and sees nothing else.
         let heading_error = |world: &OccupancyMap, lever: f64| {
-            let points = scan(world, truth, 0.005, 9);
             let params = IcpParams {
                 orientation_lever_m: lever,
                 ..IcpParams::default()
             };
-            let a = align_with_prior(&field, &points, start, &params, Some(&prior));
-            assert!(
-                (a.pose.x_m - truth.x_m).hypot(a.pose.y_m - truth.y_m) < 1e-6,
-                "nothing says where along them: the position stays the start's"
-            );
-            wrap(a.pose.yaw_rad - truth.yaw_rad).to_degrees()
+            heading_error_in_unseen_room(world, 6.0, &params)
         };
-        let square = room_turned_by(0.0);
+        let square = unseen_room(0.0, &[]);
         let (with, without) = (heading_error(&square, 1.0), heading_error(&square, 0.0));
         assert!(
             with.abs() < 0.3,
@@ -813,7 +892,34 @@ pub(crate) mod tests {
             "without them: {without} deg off"
         );
         // A room that runs its own way (20 deg from the building's) says nothing.
-        let askew = heading_error(&room_turned_by(20.0), 1.0);
+        let askew = heading_error(&unseen_room(20.0, &[]), 1.0);
         assert!((askew - 6.0).abs() < 0.01, "a room askew: {askew} deg off");
+    }
+
+    #[test]
+    fn a_shelf_set_askew_in_a_room_the_map_never_saw_hardly_turns_it() {
+        // The room runs with the building; a 2.5 m shelf in it is turned 7 deg.
+        let shelf = {
+            let (s, c) = 7f64.to_radians().sin_cos();
+            [[6.0, 5.3], [6.0 + 2.5 * c, 5.3 + 2.5 * s]]
+        };
+        let world = unseen_room(0.0, &[shelf]);
+        let heading_error = |orientation_kernel: Kernel| {
+            let params = IcpParams {
+                orientation_kernel,
+                ..IcpParams::default()
+            };
+            heading_error_in_unseen_room(&world, 1.0, &params).abs()
+        };
+        let (huber, geman_mcclure) = (
+            heading_error(Kernel::Huber),
+            heading_error(Kernel::GemanMcClure),
+        );
+        // Under Huber's kernel the shelf pulls as hard as a wall a few degrees off does.
+        assert!(huber > 0.5, "Huber: {huber} deg off");
+        assert!(
+            geman_mcclure < 0.15,
+            "Geman-McClure: {geman_mcclure} deg off"
+        );
     }
 }
