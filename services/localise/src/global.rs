@@ -368,7 +368,7 @@ impl GlobalMatcher {
     /// to half a search cell and a heading step off, and the window's walk a few degrees of
     /// odometry off; on the Intel log's half split one-sided walls here found 81.5 % against
     /// 82.9 %, 7 more claimed wrong. For the same reason the scan's walls are held to the
-    /// map's directions under Huber's kernel ([`Kernel`]): under Geman-McClure's, 82.0 %.
+    /// map's directions under Huber's kernel ([`Kernel`]): under Geman-McClure's alone, 82.0 %.
     fn icp(&self) -> IcpParams {
         IcpParams {
             covariance_inflation: self.params.covariance_inflation,
