@@ -152,16 +152,24 @@ fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_
 /// the scans were found, and 7 of the 115 fixes the localise service would take were wrong;
 /// then 80.9 %, 3 of 113; with the walls seen where the map never looked held to its wall
 /// directions, 82.9 %, 2 of 112 (the goal is 90 %).
+///
+/// The window's scans are each matched to the one before it: the log's odometry turns a
+/// median 2.6 deg too far or too little between them, the matches 0.4 deg. Linked by odometry,
+/// 82.9 % and 112 fixes (2 wrong); matched, 84.0 % and 127 (2 wrong).
 #[test]
 fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors() {
     let Some(figures) = intel(&["--split", "half", "--global"]) else {
         return;
     };
     assert!(
-        figures["success_rate"].as_f64().unwrap() >= 0.81,
+        figures["success_rate"].as_f64().unwrap() >= 0.835,
         "{figures}"
     );
-    assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");
+    assert!(figures["confirmed"].as_u64().unwrap() >= 120, "{figures}");
+    let (odometry, matched) = (&figures["link_odometry"], &figures["link_matched"]);
+    assert!(odometry[1].as_f64().unwrap() > 2.0, "{figures}");
+    assert!(matched[1].as_f64().unwrap() < 0.6, "{figures}");
+    assert!(matched[2].as_f64().unwrap() < 2.0, "{figures}");
     assert!(
         figures["confirmed_wrong"].as_u64().unwrap() <= 4,
         "{figures}"
@@ -267,8 +275,9 @@ fn office_map(prefix: &str) -> (std::path::PathBuf, std::path::PathBuf) {
 fn the_localiser_refuses_bad_options_naming_them() {
     let (dir, map) = office_map("lidarfleet-options");
     let pose = ["--initial-pose", "3,6,0"];
-    let cases: [(&[&str], &str); 9] = [
+    let cases: [(&[&str], &str); 10] = [
         (&["--initial-pose", "3,6"], "--initial-pose"),
+        (&["--relocalise-links", "sideways"], "--relocalise-links"),
         (&["--write-extended-map", "grown.yaml"], "--extend-map"),
         (
             &[
@@ -311,11 +320,12 @@ fn the_localiser_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
         (
             &["localise", "--log", "x", "--global", "--extend-map"],
             "--extend-map",
         ),
+        (&["localise", "--log", "x", "--links", "wheels"], "--links"),
         (&["localise-sim", "--unmapped", "1,2,3"], "--unmapped"),
         (&["localise-sim", "--unmapped", "5,0,1,4"], "--unmapped"),
         (

@@ -14,7 +14,8 @@ use lidarfleet_proto::localisation::Pose2;
 
 use super::growing::Growing;
 use super::{
-    peer, pose_error, quantile, relations, robot_points, sorted, EvalLocaliseArgs, Log, StartNoise,
+    peer, pose_error, quantile, relations, robot_points, sorted, EvalLocaliseArgs, LinkErrors, Log,
+    StartNoise,
 };
 
 /// Bins of `eval localise --global`'s calibration table (0.2 wide).
@@ -282,13 +283,15 @@ struct Search {
     searches: usize,
     /// Searches that found the true place but ranked another first.
     truth_not_first: usize,
+    /// How far the motion between consecutive searched scans is off, by odometry and matched.
+    links: LinkErrors,
 }
 
 impl Search {
     fn new(map: &OccupancyMap, field: &DistanceField, args: &EvalLocaliseArgs) -> Self {
         Self {
             matcher: GlobalMatcher::new(map, field, GlobalParams::default()),
-            window: ScanWindow::new(args.window),
+            window: ScanWindow::with_links(args.window, args.links()),
             spacing_m: args.spacing_m,
             confirm: Confirmation::new(0.3, 5.0),
             confirmed: 0,
@@ -296,6 +299,7 @@ impl Search {
             last: None,
             searches: 0,
             truth_not_first: 0,
+            links: LinkErrors::default(),
         }
     }
 
@@ -317,7 +321,8 @@ impl Search {
             }
         }
         self.searches += 1;
-        // This scan and the localised ones before it, linked by the log's odometry.
+        self.links.add(at, points, truth);
+        // This scan and the localised ones before it, linked as `--odometry-links` says.
         let found = self
             .window
             .push_and_relocalise(&self.matcher, field, at, points.to_vec());
@@ -375,6 +380,7 @@ impl Search {
             "confirmed by the next window at confidence >= 0.6 (as the service takes a fix): {}, {} of them wrong",
             self.confirmed, self.confirmed_wrong
         );
+        self.links.report(figures);
         println!("| confidence | relocalisations | right |\n|---|---:|---:|");
         let width = 1.0 / CONFIDENCE_BINS as f64;
         for (k, (count, right)) in tally.calibration.iter().enumerate() {

@@ -15,8 +15,11 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use lidarfleet_formats::carmen::{self, Record};
 use lidarfleet_localise::field::DistanceField;
+use lidarfleet_localise::global::Links;
 use lidarfleet_localise::icp::{IcpParams, Kernel, COVARIANCE_INFLATION};
+use lidarfleet_localise::localiser::LocaliserParams;
 use lidarfleet_localise::mapping::{build, MapParams, PosedScan};
+use lidarfleet_localise::scan_match::match_scans;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 use rand::SeedableRng;
@@ -180,10 +183,18 @@ pub struct EvalLocaliseArgs {
     #[arg(long)]
     pub global: bool,
     /// With `--global`: how many scans are relocalised together (the localised one and those
-    /// localised just before it, linked by the log's wheel odometry; 1: each scan alone). The
-    /// default is the localise service's `--relocalise-window`.
+    /// localised just before it, each matched to the one before it from the log's wheel
+    /// odometry; 1: each scan alone). The default is the localise service's
+    /// `--relocalise-window`.
     #[arg(long, default_value_t = 6)]
     pub window: usize,
+    /// How the relocalisation window's scans are placed relative to one another (the localise
+    /// service's `--relocalise-links`). With `--global`, `matched` unless told: the CARMEN
+    /// logs' scanners are level, and the Intel log's odometry errs by degrees between its
+    /// scans. With `--track`, the service's default, `odometry` (matched, one of the three
+    /// relocalisations of the Intel log's half split was taken wrong).
+    #[arg(long)]
+    pub links: Option<Links>,
     /// With `--global`: driving between two scans of the window (or a 15 deg turn), as the
     /// service's `--relocalise-spacing-m`. A scan nearer the window's latest is not searched
     /// for; as in the service, the last search's place carried by odometry is its pose (0:
@@ -220,6 +231,15 @@ pub struct EvalLocaliseArgs {
 }
 
 impl EvalLocaliseArgs {
+    /// `--links`, or its default for `--global` or `--track`.
+    fn links(&self) -> Links {
+        self.links.unwrap_or(if self.track {
+            LocaliserParams::default().relocalise_links
+        } else {
+            Links::Matched
+        })
+    }
+
     /// `icp` as `--two-sided-walls` and `--huber-wall-turns` say to match.
     fn matching(&self, icp: IcpParams) -> IcpParams {
         IcpParams {
@@ -395,6 +415,62 @@ fn sorted(mut values: Vec<f64>) -> Vec<f64> {
 /// The `q` quantile of `sorted` values.
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     lidarfleet_monitor::percentile(sorted, q)
+}
+
+/// How far the motion between consecutive scans of a relocalisation window is off against the
+/// truth's, by odometry and matched ([`match_scans`], as [`Links::Matched`] links them).
+#[derive(Default)]
+struct LinkErrors {
+    /// The latest scan: its odometry, returns and true pose.
+    previous: Option<(Pose2, Vec<[f64; 2]>, Pose2)>,
+    /// (m, deg) by odometry, then matched; and whether the match was taken.
+    errors: Vec<([(f64, f64); 2], bool)>,
+}
+
+impl LinkErrors {
+    fn add(&mut self, odometry: Pose2, points: &[[f64; 2]], truth: Pose2) {
+        let Some((before_odometry, before, before_truth)) =
+            self.previous.replace((odometry, points.to_vec(), truth))
+        else {
+            return;
+        };
+        let (guess, moved) = (
+            before_odometry.between(&odometry),
+            before_truth.between(&truth),
+        );
+        let found = match_scans(&before, points, guess);
+        let matched = found.map_or(guess, |a| a.pose);
+        self.errors.push((
+            [pose_error(guess, moved), pose_error(matched, moved)],
+            found.is_some(),
+        ));
+    }
+
+    /// Prints the medians and 90th percentiles; `link_odometry` and `link_matched` in the
+    /// figures as [median m, median deg, p90 deg].
+    fn report(&self, figures: &mut serde_json::Value) {
+        let quantiles = |k: usize| {
+            let m = sorted(self.errors.iter().map(|e| e.0[k].0).collect());
+            let deg = sorted(self.errors.iter().map(|e| e.0[k].1).collect());
+            [quantile(&m, 0.5), quantile(&deg, 0.5), quantile(&deg, 0.9)]
+        };
+        let (odometry, matched) = (quantiles(0), quantiles(1));
+        let taken = self.errors.iter().filter(|e| e.1).count();
+        println!(
+            "motion between the window's scans against the truth's ({} pairs, {taken} matched): \
+             odometry {:.3} m, {:.2} deg (p90 {:.2} deg); with the matches {:.3} m, {:.2} deg (p90 {:.2} deg)",
+            self.errors.len(),
+            odometry[0],
+            odometry[1],
+            odometry[2],
+            matched[0],
+            matched[1],
+            matched[2]
+        );
+        figures["link_odometry"] = odometry.to_vec().into();
+        figures["link_matched"] = matched.to_vec().into();
+        figures["links_matched"] = taken.into();
+    }
 }
 
 /// A scan's returns in the robot frame, as the eval localises them.

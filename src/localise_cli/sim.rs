@@ -16,7 +16,7 @@ use lidarfleet_sim::{Event, SimConfig, Simulator};
 
 use super::growing::Growing;
 use super::track::print_consistency;
-use super::{pose_error, quantile, sorted, EvalSimArgs};
+use super::{pose_error, quantile, sorted, EvalSimArgs, LinkErrors};
 
 /// The simulated drive: every push-broom scan projected as preprocess does, tracked from the
 /// true start pose with odometry's prediction, and compared with the true pose at its stamp.
@@ -286,6 +286,8 @@ struct Relocalising {
     confirm: Confirmation,
     /// Per relocalisation: (milliseconds, found the true pose, confidence, confirmed).
     done: Vec<(f64, bool, f64, bool)>,
+    /// How far the motion between the window's scans is off, by odometry and matched.
+    links: LinkErrors,
 }
 
 impl Relocalising {
@@ -302,6 +304,7 @@ impl Relocalising {
             next_m: 0.0,
             confirm: Confirmation::new(0.3, 5.0),
             done: Vec::new(),
+            links: LinkErrors::default(),
         }
     }
 
@@ -320,6 +323,7 @@ impl Relocalising {
             return;
         }
         self.next_m += self.every_m;
+        self.links.add(odometry, points, truth);
         let t0 = Instant::now();
         if self.window.len() + 1 < self.window_size {
             self.window
@@ -368,6 +372,7 @@ impl Relocalising {
             self.pyramid_ms,
         );
         if self.window_size > 1 {
+            self.links.report(figures);
             println!(
                 "confirmed by the next confident window (as the service takes a fix): \
                  {confirmed}, {confirmed_wrong} of them wrong"

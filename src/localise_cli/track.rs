@@ -59,6 +59,7 @@ pub(super) fn eval_track(
             ..tracker
         },
         relocalise_window: args.window,
+        relocalise_links: args.links(),
         relocalise_spacing_m: args.spacing_m,
         ..LocaliserParams::default()
     };

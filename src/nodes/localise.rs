@@ -23,9 +23,10 @@
 //!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
 //! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
-//! apart and linked by odometry, are searched for over the whole map, each alone and joined
-//! (branch and bound, [`lidarfleet_localise::global`]); a result from a full window with at
-//! least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
+//! apart and linked by odometry (or each matched to the one before it, `--relocalise-links
+//! matched`), are searched for over the whole map, each alone and joined (branch and bound,
+//! [`lidarfleet_localise::global`]); a result from a full window with at least
+//! `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
 //! `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
@@ -46,7 +47,7 @@ use clap::Args;
 use lidarfleet_bus::{BusError, Publisher, Subscriber};
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::{DistanceField, Walls};
-use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Relocalisation};
+use lidarfleet_localise::global::{GlobalMatcher, GlobalParams, Links, Relocalisation};
 use lidarfleet_localise::icp::COVARIANCE_INFLATION;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, Update};
 use lidarfleet_localise::mapping::{GrowthParams, MapExtension, MapParams, PosedScan};
@@ -110,6 +111,12 @@ pub struct LocaliseArgs {
     /// Scans searched for together when relocalising.
     #[arg(long, default_value_t = LocaliserParams::default().relocalise_window)]
     pub relocalise_window: usize,
+    /// How the relocalisation window's scans are placed relative to one another: `odometry`, or
+    /// `matched` (each scan matched to the one before it, from odometry's guess), for a level
+    /// scanner whose odometry errs by degrees. A push-broom scan sees too little of the one a
+    /// metre before it to be matched to it ([`lidarfleet_localise::global::Links`]).
+    #[arg(long, default_value = "odometry")]
+    pub relocalise_links: Links,
     /// Driving between two scans of the relocalisation window (or a 15 deg turn).
     #[arg(long, default_value_t = LocaliserParams::default().relocalise_spacing_m)]
     pub relocalise_spacing_m: f64,
@@ -195,6 +202,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         args.relocalise_window >= 1,
         "--relocalise-window must be at least 1"
     );
+
     anyhow::ensure!(
         args.relocalise_min_driven_m >= 0.0 && args.relocalise_min_driven_m.is_finite(),
         "--relocalise-min-driven-m must be a distance of zero or more, got {}",
@@ -245,6 +253,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             ..TrackerParams::with_covariance_inflation(args.covariance_inflation)
         },
         relocalise_window: args.relocalise_window,
+        relocalise_links: args.relocalise_links,
         relocalise_spacing_m: args.relocalise_spacing_m,
         relocalise_min_driven_m: args.relocalise_min_driven_m,
         min_confidence: args.min_confidence,

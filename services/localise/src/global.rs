@@ -28,6 +28,7 @@ use lidarfleet_proto::localisation::Pose2;
 use crate::field::DistanceField;
 use crate::icp::{align, align_multi_start, Alignment, IcpParams, Kernel};
 use crate::likelihood::{log_likelihood, unknown_share};
+use crate::scan_match::match_scans;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalParams {
@@ -399,10 +400,11 @@ impl GlobalMatcher {
 
 /// The last few scans and the places each fits, for relocalising from several scans at once:
 /// one scan of a room or corridor often fits several places, a few metres of driving rarely do.
-/// The scans are not simply joined into one (odometry between them may err by degrees); every place
-/// found for any of them, or for the scans joined by odometry, is carried to the latest scan,
-/// and scored by walking it back through the window, refining at each scan, summing the
-/// scans' log-likelihoods ([`ScanWindow::relocalise`]).
+/// Each scan is placed relative to the one before it by odometry, or by matching the two
+/// ([`Links`]): odometry alone may err by degrees between them. The scans are not simply
+/// joined into one; every place found for any of them, or for the scans joined, is carried to
+/// the latest scan, and scored by walking it back through the window, refining at each scan,
+/// summing the scans' log-likelihoods ([`ScanWindow::relocalise`]).
 /// A turn on the spot this large spaces a window's scans as `spacing_m` of driving does
 /// ([`ScanWindow::is_spaced`]).
 pub const SPACING_TURN_DEG: f64 = 15.0;
@@ -410,23 +412,95 @@ pub const SPACING_TURN_DEG: f64 = 15.0;
 #[derive(Debug, Clone)]
 pub struct ScanWindow {
     capacity: usize,
+    links: Links,
     scans: std::collections::VecDeque<WindowScan>,
+}
+
+/// How a window's scans are placed relative to one another.
+///
+/// Which suits depends on the sensor. A level scanner sees mostly the same walls from a metre
+/// on, and its scans matched to each other are far better than poor wheel odometry: on the
+/// Intel log (180-beam level scans, odometry off by a median 2.6 deg and 5.9 deg at the 90th
+/// percentile between scans a metre apart), matched links are off by 0.40 and 1.23 deg, and
+/// `--global` finds 84.0 % of the scans against 82.9 % (16 scans: 89.9 %). A push-broom scan
+/// sees a new strip of floor and wall each metre: in the simulated Willow drive, links matched
+/// even from the true motion were off by 0.33 deg (3.1 deg at the 90th percentile) against
+/// odometry's 0.04 deg, and 5 of 96 relocalisations were confidently wrong against none.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Links {
+    /// By odometry alone.
+    #[default]
+    Odometry,
+    /// Each scan matched to the one before it from odometry's guess
+    /// ([`crate::scan_match::match_scans`]), odometry's guess where they share too little.
+    Matched,
+}
+
+impl std::str::FromStr for Links {
+    type Err = String;
+
+    /// `odometry` or `matched`.
+    fn from_str(text: &str) -> Result<Self, String> {
+        match text {
+            "odometry" => Ok(Links::Odometry),
+            "matched" => Ok(Links::Matched),
+            other => Err(format!("expected odometry or matched, got {other:?}")),
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
 struct WindowScan {
     odometry: Pose2,
+    /// Where the scan was taken in the window's own frame: odometry's, or the scans' matched
+    /// motions chained ([`Links`]).
+    frame: Pose2,
+    /// Whether `frame` was matched to the scan before's ([`Links::Matched`] and they shared
+    /// enough).
+    matched: bool,
     points: Vec<[f64; 2]>,
     places: Vec<Pose2>,
 }
 
 impl ScanWindow {
-    /// Holds up to `capacity` scans (at least 1).
+    /// Holds up to `capacity` scans (at least 1), linked by odometry ([`Links::Odometry`]).
     pub fn new(capacity: usize) -> Self {
+        Self::with_links(capacity, Links::default())
+    }
+
+    pub fn with_links(capacity: usize, links: Links) -> Self {
         Self {
             capacity: capacity.max(1),
+            links,
             scans: std::collections::VecDeque::new(),
         }
+    }
+
+    /// Adds a scan taken at `odometry`, placed in the window's frame ([`Links`]), dropping the
+    /// earliest once full.
+    fn append(&mut self, odometry: Pose2, points: Vec<[f64; 2]>, places: Vec<Pose2>) {
+        let (frame, matched) = match self.scans.back() {
+            None => (odometry, false),
+            Some(before) => {
+                let guess = before.odometry.between(&odometry);
+                let found = match self.links {
+                    Links::Odometry => None,
+                    Links::Matched => match_scans(&before.points, &points, guess),
+                };
+                let moved = found.map_or(guess, |f| f.pose);
+                (before.frame.compose(&moved), found.is_some())
+            }
+        };
+        if self.scans.len() == self.capacity {
+            self.scans.pop_front();
+        }
+        self.scans.push_back(WindowScan {
+            odometry,
+            frame,
+            matched,
+            points,
+            places,
+        });
     }
 
     /// Adds a scan taken at `odometry` (any consistent odometry frame), searching the map for
@@ -439,14 +513,8 @@ impl ScanWindow {
         points: Vec<[f64; 2]>,
     ) {
         let found = matcher.relocalise(field, &points);
-        if self.scans.len() == self.capacity {
-            self.scans.pop_front();
-        }
-        self.scans.push_back(WindowScan {
-            odometry,
-            points,
-            places: found.places.iter().map(|p| p.alignment.pose).collect(),
-        });
+        let places = found.places.iter().map(|p| p.alignment.pose).collect();
+        self.append(odometry, points, places);
     }
 
     pub fn clear(&mut self) {
@@ -487,7 +555,7 @@ impl ScanWindow {
             .sum()
     }
 
-    /// The window's scans in the latest scan's frame, by odometry.
+    /// The window's scans in the latest scan's frame, as they are linked ([`Links`]).
     pub fn joined(&self) -> Vec<[f64; 2]> {
         let Some(latest) = self.scans.back() else {
             return Vec::new();
@@ -495,7 +563,7 @@ impl ScanWindow {
         self.scans
             .iter()
             .flat_map(|scan| {
-                let to_latest = latest.odometry.between(&scan.odometry);
+                let to_latest = latest.frame.between(&scan.frame);
                 let (s, c) = to_latest.yaw_rad.sin_cos();
                 scan.points.iter().map(move |p| {
                     [
@@ -513,11 +581,11 @@ impl ScanWindow {
     /// all seen the same) and all of theirs (had none), so that small differences in how well
     /// the copies of a place that repeats are fitted do not add up to confidence in one.
     ///
-    /// Where the places come from: each scan's own (carried to the latest by odometry and
-    /// refined there) and the joined window's (the scans joined by odometry and searched for
-    /// as one: a few metres of driving pick out the places that fit them all, where one scan's
+    /// Where the places come from: each scan's own (carried to the latest by the window's
+    /// links and refined there) and the joined window's (the scans joined and searched for as
+    /// one: a few metres of driving pick out the places that fit them all, where one scan's
     /// places are spread along whatever it cannot tell apart, such as a corridor). Each is
-    /// walked back through the window, refined at each earlier scan from where odometry puts
+    /// walked back through the window, refined at each earlier scan from where the links put
     /// it. Places are scored before near ones are merged, so the better of two nearby fits is
     /// kept.
     /// [`Self::push`] then [`Self::relocalise`], with the new scan's own search and the joined
@@ -529,14 +597,7 @@ impl ScanWindow {
         odometry: Pose2,
         points: Vec<[f64; 2]>,
     ) -> Relocalisation {
-        if self.scans.len() == self.capacity {
-            self.scans.pop_front();
-        }
-        self.scans.push_back(WindowScan {
-            odometry,
-            points,
-            places: Vec::new(),
-        });
+        self.append(odometry, points, Vec::new());
         let joined = (self.scans.len() > 1).then(|| self.joined());
         let latest = self
             .scans
@@ -602,7 +663,7 @@ impl ScanWindow {
             .scans
             .iter()
             .flat_map(|scan| {
-                let carried = scan.odometry.between(&latest.odometry);
+                let carried = scan.frame.between(&latest.frame);
                 scan.places.iter().map(move |place| place.compose(&carried))
             })
             .collect();
@@ -617,8 +678,15 @@ impl ScanWindow {
             let mut pose = a.pose;
             for pair in (0..self.scans.len() - 1).rev() {
                 let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
-                let back = later.odometry.between(&earlier.odometry);
-                let b = align_multi_start(field, &earlier.points, pose.compose(&back), &icp);
+                let back = later.frame.between(&earlier.frame);
+                let from = pose.compose(&back);
+                // A matched link is off by a fraction of a degree (see [`Links`]); the
+                // turned starts are for odometry's degrees.
+                let b = if later.matched {
+                    align(field, &earlier.points, from, &icp)
+                } else {
+                    align_multi_start(field, &earlier.points, from, &icp)
+                };
                 total += log_likelihood(field, &earlier.points, b.pose);
                 pose = b.pose;
             }
@@ -801,6 +869,7 @@ mod tests {
     use lidarfleet_formats::rosmap::{Cell, OccupancyMap};
 
     use super::*;
+    use crate::icp::inliers;
     use crate::icp::tests::scan;
 
     fn map_with(width_m: f64, height_m: f64, walls: &[(f64, f64, f64, f64)]) -> OccupancyMap {
@@ -981,6 +1050,46 @@ mod tests {
         let threaded = threaded_found.unwrap();
         assert_eq!(threaded.confidence, found.confidence);
         assert_eq!(threaded.best().unwrap().pose, best);
+    }
+
+    /// Odometry that turns 3 deg too far at every 1.5 m bends a window's scans 15 deg out of
+    /// shape over six of them; matched each to the one before, they keep the building's shape.
+    #[test]
+    fn a_window_linked_by_matching_keeps_its_shape_where_odometry_errs_by_degrees() {
+        let map = office();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let mut windows = [Links::Odometry, Links::Matched].map(|l| ScanWindow::with_links(6, l));
+        let (mut odometry, mut last) = (Pose2::IDENTITY, None);
+        for step in 0u32..6 {
+            let truth = Pose2 {
+                x_m: 2.0 + 1.5 * f64::from(step),
+                y_m: 8.0,
+                yaw_rad: 0.1 * f64::from(step % 2),
+            };
+            if let Some(previous) = last {
+                let moved: Pose2 = Pose2::between(&previous, &truth);
+                odometry = odometry.compose(&Pose2 {
+                    yaw_rad: moved.yaw_rad + 3f64.to_radians(),
+                    ..moved
+                });
+            }
+            last = Some(truth);
+            let points = scan(&map, truth, 0.01, u64::from(step));
+            for window in &mut windows {
+                window.push(&matcher, &field, odometry, points.clone());
+            }
+        }
+        let truth = last.unwrap();
+        // The joined scans at the latest one's true pose: the share of them on the map's walls.
+        let on_walls = windows.each_ref().map(|w| {
+            let joined = w.joined();
+            inliers(&field, &joined, truth, 0.05) as f64 / joined.len() as f64
+        });
+        println!("on the walls, by odometry and matched: {on_walls:?}");
+        assert!(on_walls[0] < 0.7, "by odometry: {on_walls:?}");
+        assert!(on_walls[1] > 0.95, "matched: {on_walls:?}");
+        assert!(windows[1].scans.iter().skip(1).all(|s| s.matched));
     }
 
     #[test]

@@ -22,6 +22,7 @@
 //!   and when lost a search of the whole map, until two confident windows agree.
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
 //! - [`odometry::OdometryHistory`]: wheel odometry at a scan's stamp, not at its arrival.
+//! - [`scan_match::match_scans`]: the motion between two scans, from odometry's guess.
 
 pub mod covariance;
 pub mod field;
@@ -33,4 +34,5 @@ pub mod localiser;
 pub mod mapping;
 pub mod odometry;
 pub mod orientation;
+pub mod scan_match;
 pub mod tracking;

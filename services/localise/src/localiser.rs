@@ -8,7 +8,7 @@
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
 use crate::field::DistanceField;
-use crate::global::{Confirmation, GlobalMatcher, Relocalisation, ScanWindow};
+use crate::global::{Confirmation, GlobalMatcher, Links, Relocalisation, ScanWindow};
 use crate::tracking::{Tracker, TrackerParams};
 
 /// The covariance given with a pose the localiser does not know.
@@ -19,6 +19,8 @@ pub struct LocaliserParams {
     pub tracker: TrackerParams,
     /// Scans searched for together when relocalising.
     pub relocalise_window: usize,
+    /// How the window's scans are placed relative to one another.
+    pub relocalise_links: Links,
     /// Driving between two scans of the window (or a turn of
     /// [`crate::global::SPACING_TURN_DEG`]).
     pub relocalise_spacing_m: f64,
@@ -38,6 +40,7 @@ impl Default for LocaliserParams {
         Self {
             tracker: TrackerParams::default(),
             relocalise_window: 6,
+            relocalise_links: Links::Odometry,
             relocalise_spacing_m: 1.0,
             relocalise_min_driven_m: 3.0,
             min_confidence: 0.6,
@@ -111,7 +114,7 @@ impl Localiser {
             ))),
         };
         Self {
-            window: ScanWindow::new(params.relocalise_window),
+            window: ScanWindow::with_links(params.relocalise_window, params.relocalise_links),
             confirm: Confirmation::new(params.confirm_m, params.confirm_deg),
             last_search: (Pose2::IDENTITY, 0.0, Pose2::IDENTITY),
             odometry_at_last_scan: None,
