@@ -423,9 +423,9 @@ pub struct ScanWindow {
 /// Intel log (180-beam level scans, odometry off by a median 2.6 deg and 5.9 deg at the 90th
 /// percentile between scans a metre apart), matched links are off by 0.40 and 1.23 deg, and
 /// `--global` finds 84.0 % of the scans against 82.9 % (16 scans: 89.9 %). A push-broom scan
-/// sees a new strip of floor and wall each metre: in the simulated Willow drive, links matched
-/// even from the true motion were off by 0.33 deg (3.1 deg at the 90th percentile) against
-/// odometry's 0.04 deg, and 5 of 96 relocalisations were confidently wrong against none.
+/// sees a new strip of floor and wall each metre: in the simulated Willow drive, matched links
+/// were off by 0.43 deg (4.9 deg at the 90th percentile) against odometry's 0.04 deg, and 7 of
+/// 96 relocalisations were confidently wrong against none.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Links {
     /// By odometry alone.

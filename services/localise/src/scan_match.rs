@@ -9,9 +9,8 @@
 //!
 //! That needs scans that see the same walls again a metre on, as a level scanner's do. A
 //! push-broom scan sees a strip of floor and wall a metre ahead, a new one each metre: in the
-//! simulated Willow drive such matches, even from the true motion, were off by 0.33 deg
-//! (3.1 deg at the 90th percentile), where its odometry was off by 0.04 deg
-//! ([`crate::global::Links`]).
+//! simulated Willow drive such matches were off by 0.43 deg (4.9 deg at the 90th percentile),
+//! where its odometry was off by 0.04 deg ([`crate::global::Links`]).
 //!
 //! The earlier scan becomes a small grid, as a map is made (its returns occupied, the cells its
 //! beams crossed free, the rest unknown), and the later scan is aligned to its distance field by
