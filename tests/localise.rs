@@ -38,13 +38,18 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
     let Some(figures) = intel_interleaved(&["--global"]) else {
         return;
     };
-    // 99.8 % and 143 fixes, none wrong, measured.
+    // Measured with windows of up to 20 scans (the default): 98.7 % and 134 fixes, one wrong;
+    // with 6: 99.6 %, 138 fixes, none wrong (and on the half split 84.6 % with two wrong,
+    // against 91.0 % with none).
     assert!(
         figures["success_rate"].as_f64().unwrap() >= 0.95,
         "{figures}"
     );
     assert!(figures["confirmed"].as_u64().unwrap() >= 100, "{figures}");
-    assert_eq!(figures["confirmed_wrong"], 0, "{figures}");
+    assert!(
+        figures["confirmed_wrong"].as_u64().unwrap() <= 1,
+        "{figures}"
+    );
 }
 
 /// The split: the first half of the log makes the map, the second is localised, and
@@ -161,17 +166,18 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
     let Some(figures) = intel(&["--split", "half", "--global"]) else {
         return;
     };
+    // Measured: 91.0 %, 124 fixes, none wrong (windows of up to 20 scans; 84.6 % with 6).
     assert!(
-        figures["success_rate"].as_f64().unwrap() >= 0.835,
+        figures["success_rate"].as_f64().unwrap() >= 0.9,
         "{figures}"
     );
-    assert!(figures["confirmed"].as_u64().unwrap() >= 120, "{figures}");
+    assert!(figures["confirmed"].as_u64().unwrap() >= 115, "{figures}");
     let (odometry, matched) = (&figures["link_odometry"], &figures["link_matched"]);
     assert!(odometry[1].as_f64().unwrap() > 2.0, "{figures}");
     assert!(matched[1].as_f64().unwrap() < 0.6, "{figures}");
     assert!(matched[2].as_f64().unwrap() < 2.0, "{figures}");
     assert!(
-        figures["confirmed_wrong"].as_u64().unwrap() <= 4,
+        figures["confirmed_wrong"].as_u64().unwrap() <= 2,
         "{figures}"
     );
 }
@@ -275,9 +281,13 @@ fn office_map(prefix: &str) -> (std::path::PathBuf, std::path::PathBuf) {
 fn the_localiser_refuses_bad_options_naming_them() {
     let (dir, map) = office_map("lidarfleet-options");
     let pose = ["--initial-pose", "3,6,0"];
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 11] = [
         (&["--initial-pose", "3,6"], "--initial-pose"),
         (&["--relocalise-links", "sideways"], "--relocalise-links"),
+        (
+            &["--relocalise-window", "4", "--relocalise-min-scans", "6"],
+            "--relocalise-min-scans",
+        ),
         (&["--write-extended-map", "grown.yaml"], "--extend-map"),
         (
             &[

@@ -273,9 +273,11 @@ struct Search {
     matcher: GlobalMatcher,
     window: ScanWindow,
     spacing_m: f64,
-    /// As the service takes a fix: a window at confidence 0.6 or more, confirmed by the next
-    /// such window (its place carried there by odometry within 0.3 m and 5 deg).
+    /// As the service takes a fix: a window of `--min-scans` or more at confidence 0.6 or
+    /// more, confirmed by the next such window (its place carried there by odometry within
+    /// 0.3 m and 5 deg).
     confirm: Confirmation,
+    min_scans: usize,
     confirmed: usize,
     confirmed_wrong: usize,
     /// The last search's place and confidence, and the odometry there.
@@ -291,9 +293,10 @@ impl Search {
     fn new(map: &OccupancyMap, field: &DistanceField, args: &EvalLocaliseArgs) -> Self {
         Self {
             matcher: GlobalMatcher::new(map, field, GlobalParams::default()),
-            window: ScanWindow::with_links(args.window, args.links()),
+            window: ScanWindow::with_links(args.window(), args.links()),
             spacing_m: args.spacing_m,
             confirm: Confirmation::new(0.3, 5.0),
+            min_scans: args.min_scans(),
             confirmed: 0,
             confirmed_wrong: 0,
             last: None,
@@ -331,7 +334,7 @@ impl Search {
             self.truth_not_first += 1;
         }
         match found.best() {
-            Some(best) if found.confidence >= 0.6 => {
+            Some(best) if found.confidence >= 0.6 && self.window.len() >= self.min_scans => {
                 if self.confirm.offer(best.pose, at) {
                     self.confirmed += 1;
                     self.confirmed_wrong += usize::from(!near(best));

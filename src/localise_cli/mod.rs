@@ -182,12 +182,16 @@ pub struct EvalLocaliseArgs {
     /// No initial pose: every scan is relocalised over the whole map (branch and bound).
     #[arg(long)]
     pub global: bool,
-    /// With `--global`: how many scans are relocalised together (the localised one and those
-    /// localised just before it, each matched to the one before it from the log's wheel
-    /// odometry; 1: each scan alone). The default is the localise service's
-    /// `--relocalise-window`.
-    #[arg(long, default_value_t = 6)]
-    pub window: usize,
+    /// With `--global`: how many scans are relocalised together at most (the localised one
+    /// and those localised just before it; 1: each scan alone), as the localise service's
+    /// `--relocalise-window`. Unless told, 20 with `--global`, as suits a level scanner with
+    /// matched links (`LEVEL_SCANNER_WINDOW`), and the service's default with `--track`.
+    #[arg(long)]
+    pub window: Option<usize>,
+    /// With `--global`: fewest scans in the window for a fix, as the service's
+    /// `--relocalise-min-scans` (its default, or `--window` if that is fewer).
+    #[arg(long)]
+    pub min_scans: Option<usize>,
     /// How the relocalisation window's scans are placed relative to one another (the localise
     /// service's `--relocalise-links`). With `--global`, `matched` unless told: the CARMEN
     /// logs' scanners are level, and the Intel log's odometry errs by degrees between its
@@ -230,6 +234,13 @@ pub struct EvalLocaliseArgs {
     pub python: Option<PathBuf>,
 }
 
+/// The relocalisation window `--global` uses unless told: for a level scanner whose scans are
+/// matched to each other, a window that grows to 20 scans while a fix may come from 6 finds
+/// more places (the Intel log's half split: 91.0 % against 84.0 % with 6). The service does the
+/// same with `--relocalise-links matched --relocalise-window 20`; its own default, 6, suits the
+/// push-broom ([`LocaliserParams::relocalise_min_scans`]).
+const LEVEL_SCANNER_WINDOW: usize = 20;
+
 impl EvalLocaliseArgs {
     /// `--links`, or its default for `--global` or `--track`.
     fn links(&self) -> Links {
@@ -238,6 +249,24 @@ impl EvalLocaliseArgs {
         } else {
             Links::Matched
         })
+    }
+
+    /// `--window`, or its default for `--global` or `--track`.
+    fn window(&self) -> usize {
+        self.window.unwrap_or(if self.track {
+            LocaliserParams::default().relocalise_window
+        } else {
+            LEVEL_SCANNER_WINDOW
+        })
+    }
+
+    /// `--min-scans`, or the service's default (at most `--window`).
+    fn min_scans(&self) -> usize {
+        self.min_scans.unwrap_or(
+            LocaliserParams::default()
+                .relocalise_min_scans
+                .min(self.window()),
+        )
     }
 
     /// `icp` as `--two-sided-walls` and `--huber-wall-turns` say to match.
@@ -345,7 +374,13 @@ pub fn eval_localise(args: EvalLocaliseArgs) -> anyhow::Result<()> {
         args.noise_xy_m >= 0.0 && args.noise_deg >= 0.0,
         "noise must not be negative"
     );
-    anyhow::ensure!(args.window >= 1, "--window must be at least 1");
+    anyhow::ensure!(args.window() >= 1, "--window must be at least 1");
+    anyhow::ensure!(
+        (1..=args.window()).contains(&args.min_scans()),
+        "--min-scans must be from 1 to --window ({}), got {}",
+        args.window(),
+        args.min_scans()
+    );
     anyhow::ensure!(
         !(args.extend_map && args.global && !args.track),
         "--extend-map grows the map with the scans localised from their starting poses or \

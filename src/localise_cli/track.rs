@@ -58,7 +58,8 @@ pub(super) fn eval_track(
             icp: args.matching(tracker.icp),
             ..tracker
         },
-        relocalise_window: args.window,
+        relocalise_window: args.window(),
+        relocalise_min_scans: args.min_scans(),
         relocalise_links: args.links(),
         relocalise_spacing_m: args.spacing_m,
         ..LocaliserParams::default()

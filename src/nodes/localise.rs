@@ -22,11 +22,11 @@
 //! tracking as above.
 //!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
-//! is `Relocalising`: the last `--relocalise-window` scans, taken `--relocalise-spacing-m`
-//! apart and linked by odometry (or each matched to the one before it, `--relocalise-links
+//! is `Relocalising`: the scans since, up to the last `--relocalise-window`, taken
+//! `--relocalise-spacing-m` apart and linked by odometry (or each matched to the one before it, `--relocalise-links
 //! matched`), are searched for over the whole map, each alone and joined (branch and bound,
-//! [`lidarfleet_localise::global`]); a result from a full window with at least
-//! `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
+//! [`lidarfleet_localise::global`]); a result from at least `--relocalise-min-scans` scans
+//! spanning `--relocalise-min-driven-m` with at least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
 //! `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
@@ -108,9 +108,17 @@ pub struct LocaliseArgs {
     /// Or this far driven on odometry alone (scans far apart reach few in a row).
     #[arg(long, default_value_t = TrackerParams::default().lost_after_m)]
     pub lost_after_m: f64,
-    /// Scans searched for together when relocalising.
+    /// Most scans searched for together when relocalising: the window grows to this many
+    /// while no fix is taken, the earliest dropped after. With a level scanner and `matched`
+    /// links, 20 (and `--relocalise-min-scans 6`) finds more places than 6: on the Intel log,
+    /// 91.0 % of the scans against 84.0 %. For the push-broom, 6: windows of 20 in the
+    /// simulated office corridor were confidently placed along it from the truth
+    /// ([`LocaliserParams::relocalise_min_scans`]).
     #[arg(long, default_value_t = LocaliserParams::default().relocalise_window)]
     pub relocalise_window: usize,
+    /// Fewest scans in the window for a fix.
+    #[arg(long, default_value_t = LocaliserParams::default().relocalise_min_scans)]
+    pub relocalise_min_scans: usize,
     /// How the relocalisation window's scans are placed relative to one another: `odometry`, or
     /// `matched` (each scan matched to the one before it, from odometry's guess), for a level
     /// scanner whose odometry errs by degrees. A push-broom scan sees too little of the one a
@@ -202,7 +210,12 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         args.relocalise_window >= 1,
         "--relocalise-window must be at least 1"
     );
-
+    anyhow::ensure!(
+        (1..=args.relocalise_window).contains(&args.relocalise_min_scans),
+        "--relocalise-min-scans must be from 1 to --relocalise-window ({}), got {}",
+        args.relocalise_window,
+        args.relocalise_min_scans
+    );
     anyhow::ensure!(
         args.relocalise_min_driven_m >= 0.0 && args.relocalise_min_driven_m.is_finite(),
         "--relocalise-min-driven-m must be a distance of zero or more, got {}",
@@ -253,6 +266,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             ..TrackerParams::with_covariance_inflation(args.covariance_inflation)
         },
         relocalise_window: args.relocalise_window,
+        relocalise_min_scans: args.relocalise_min_scans,
         relocalise_links: args.relocalise_links,
         relocalise_spacing_m: args.relocalise_spacing_m,
         relocalise_min_driven_m: args.relocalise_min_driven_m,

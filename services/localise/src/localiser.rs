@@ -17,8 +17,18 @@ pub const UNKNOWN_COVARIANCE: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0
 #[derive(Debug, Clone, PartialEq)]
 pub struct LocaliserParams {
     pub tracker: TrackerParams,
-    /// Scans searched for together when relocalising.
+    /// Most scans searched for together when relocalising: the window grows to this many
+    /// while no fix is taken, the earliest dropped after.
     pub relocalise_window: usize,
+    /// Fewest scans in the window for a fix (one scan of a corridor fits too many places).
+    ///
+    /// A window that goes on growing past it may tell more places apart. For a level scanner
+    /// with matched links it does: on the Intel log 91.0 % of the scans are found with 20
+    /// scans against 84.0 % with 6, and 20 scans a metre apart are 19 m of driving, too far to
+    /// wait before any fix. For the push-broom it does not: in the simulated office corridor,
+    /// 1-3 of 21 windows of 20 scans were confidently placed 0.7-6 m along it (one confirmed),
+    /// against 0-1 of 35 windows of 6. So both are 6 unless told.
+    pub relocalise_min_scans: usize,
     /// How the window's scans are placed relative to one another.
     pub relocalise_links: Links,
     /// Driving between two scans of the window (or a turn of
@@ -40,6 +50,7 @@ impl Default for LocaliserParams {
         Self {
             tracker: TrackerParams::default(),
             relocalise_window: 6,
+            relocalise_min_scans: 6,
             relocalise_links: Links::Odometry,
             relocalise_spacing_m: 1.0,
             relocalise_min_driven_m: 3.0,
@@ -200,10 +211,10 @@ impl Localiser {
             self.last_search = (Pose2::IDENTITY, 0.0, at);
             return unknown(Pose2::IDENTITY, 0.0, false, Some(Event::Searched(found)));
         };
-        // A fix needs the whole window (one scan of a corridor fits too many places), enough
-        // driving across it, and the next confident window to agree with it.
+        // A fix needs enough scans (one scan of a corridor fits too many places), enough
+        // driving across them, and the next confident window to agree with it.
         let fit_for_a_fix = found.confidence >= p.min_confidence
-            && self.window.len() >= p.relocalise_window
+            && self.window.len() >= p.relocalise_min_scans
             && self.window.driven_m() >= p.relocalise_min_driven_m;
         if fit_for_a_fix && self.confirm.offer(best.pose, at) {
             self.window.clear();
@@ -259,7 +270,8 @@ mod tests {
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
         let params = LocaliserParams {
-            relocalise_window: 2,
+            relocalise_window: 4,
+            relocalise_min_scans: 2,
             relocalise_min_driven_m: 0.5,
             relocalise_spacing_m: 0.5,
             ..LocaliserParams::default()
@@ -285,8 +297,7 @@ mod tests {
                 assert!(error(update.pose, truth) < 0.05, "scan {k}: {update:?}");
             }
         }
-        // Not before a full window (two scans) and the next confident one to confirm it (scan
-        // 4 here).
+        // Not before two scans and the next confident window to confirm it (scan 4 here).
         let k = found_at.unwrap_or_else(|| panic!("never found: {statuses:?}"));
         assert!((2..=6).contains(&k), "found at scan {k}: {statuses:?}");
         assert!(statuses[..k]
