@@ -26,9 +26,10 @@ use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::Pose2;
 
 use crate::field::DistanceField;
-use crate::icp::{align, align_multi_start, Alignment, IcpParams, Kernel};
+use crate::icp::{align, align_multi_start, align_turned, Alignment, IcpParams, Kernel, Prior};
 use crate::likelihood::{log_likelihood, unknown_share};
 use crate::scan_match::match_scans;
+use crate::tracking::OdometryDrift;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalParams {
@@ -59,6 +60,12 @@ pub struct GlobalParams {
     pub unknown_reach_m: f64,
     /// The refined places' covariance, as the tracker's ([`IcpParams::covariance_inflation`]).
     pub covariance_inflation: f64,
+    /// How far (x, y in metres, yaw in radians; one deviation) a window's place, walked back
+    /// through its scans ([`Walk`]), may be refined at a scan from where the link from the
+    /// scan after puts it, before the link's own error: the refinement's play.
+    pub link_floor: [f64; 3],
+    /// How the links' error grows with the motion they span, as odometry's does.
+    pub link_drift: OdometryDrift,
 }
 
 impl Default for GlobalParams {
@@ -77,6 +84,8 @@ impl Default for GlobalParams {
             tempering: 0.1,
             unknown_reach_m: 2.0,
             covariance_inflation: crate::icp::COVARIANCE_INFLATION,
+            link_floor: [0.05, 0.05, 1f64.to_radians()],
+            link_drift: OdometryDrift::default(),
         }
     }
 }
@@ -100,7 +109,8 @@ pub struct Relocalisation {
 pub struct Place {
     /// The refined pose, its ICP score (inlier fraction) and covariance.
     pub alignment: Alignment,
-    /// Of the scan at that pose ([`log_likelihood`]).
+    /// Of the scan at that pose ([`log_likelihood`]); for a window of scans, of the window
+    /// ([`ScanWindow::relocalise`]).
     pub log_likelihood: f64,
     /// Among the places found, from the tempered likelihoods.
     pub posterior: f64,
@@ -476,7 +486,8 @@ struct WindowScan {
 }
 
 /// A place walked back through a window, latest scan first: at each scan (by its number), the
-/// pose refined there and the scan's log-likelihood at it. The next search's walks pass
+/// pose refined there, the scan's log-likelihood at it, and how likely the link from the scan
+/// after says that pose is. The next search's walks pass
 /// through the same scans, and one that reaches a scan at the same pose as this did goes on
 /// as this did: it takes the rest from here. Each search then refines its places at the new
 /// scan and the one before it, and at each earlier scan only where it goes a new way, not at
@@ -484,7 +495,7 @@ struct WindowScan {
 /// 6, 0.6 s.
 #[derive(Debug, Clone)]
 struct Walk {
-    steps: Vec<(u64, Pose2, f64)>,
+    steps: Vec<Step>,
     /// Of the steps, how many this walk refined itself (the others it took from a remembered
     /// walk).
     refined: usize,
@@ -501,18 +512,56 @@ const CARRIED_SCANS: usize = 6;
 const SAME_WALK_M: f64 = 0.03;
 const SAME_WALK_DEG: f64 = 0.5;
 
+/// A walk's pose at one scan of the window.
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    /// The scan's [`WindowScan::id`].
+    id: u64,
+    pose: Pose2,
+    /// Of the scan at `pose` ([`log_likelihood`]).
+    log_likelihood: f64,
+    /// The log-density of how far `pose` is from where the link from the later scan's step
+    /// puts it ([`link_log_density`]); 0 at the walk's first step.
+    link: f64,
+}
+
 impl Walk {
     /// The steps after scan `id`, if this walk was at `pose` there.
-    fn after(&self, id: u64, pose: &Pose2) -> Option<&[(u64, Pose2, f64)]> {
-        let k = self.steps.iter().position(|s| s.0 == id)?;
-        let at = &self.steps[k].1;
+    fn after(&self, id: u64, pose: &Pose2) -> Option<&[Step]> {
+        let k = self.steps.iter().position(|s| s.id == id)?;
+        let at = &self.steps[k].pose;
         let same = (at.x_m - pose.x_m).hypot(at.y_m - pose.y_m) < SAME_WALK_M
             && wrap(at.yaw_rad - pose.yaw_rad).abs() < SAME_WALK_DEG.to_radians();
         same.then(|| &self.steps[k + 1..])
     }
 
-    fn log_likelihood(&self) -> f64 {
-        self.steps.iter().map(|s| s.2).sum()
+    /// The scans' summed log-likelihoods, and the links' summed log-densities.
+    fn log_likelihood(&self) -> (f64, f64) {
+        self.steps
+            .iter()
+            .fold((0.0, 0.0), |(l, k), s| (l + s.log_likelihood, k + s.link))
+    }
+}
+
+/// The log-density (up to a constant) of a walk's refined pose at a scan, `refined`, given
+/// where the link from the scan after put it, `linked`, with deviations `sigma` (in `linked`'s
+/// frame). Summed over a walk, with the scans' likelihoods, it scores a place as a pose graph
+/// of the window would: a place whose walk fits each scan only by bending its links away
+/// from where the robot drove is not as likely as the scans alone say.
+fn link_log_density(linked: &Pose2, refined: &Pose2, sigma: [f64; 3]) -> f64 {
+    let d = linked.between(refined);
+    -0.5 * [d.x_m, d.y_m, wrap(d.yaw_rad)]
+        .iter()
+        .zip(sigma)
+        .map(|(e, s)| (e / s).powi(2))
+        .sum::<f64>()
+}
+
+impl GlobalParams {
+    /// How far (one deviation, x, y and yaw) a walk's refined pose at a scan may be from where
+    /// the link from the scan after, `link`, puts it.
+    fn link_sigma(&self, link: Pose2) -> [f64; 3] {
+        self.link_drift.widen(self.link_floor, link)
     }
 }
 
@@ -637,7 +686,7 @@ impl ScanWindow {
     }
 
     /// The latest scan's places over the whole window; each place's `log_likelihood` is the
-    /// window's sum. The window's scans partly see the same walls again, so their evidence is
+    /// window's sum, with its walk's links ([`link_log_density`], untempered). The window's scans partly see the same walls again, so their evidence is
     /// tempered by a further square root of their number: between one scan's worth (had they
     /// all seen the same) and all of theirs (had none), so that small differences in how well
     /// the copies of a place that repeats are fitted do not add up to confidence in one.
@@ -757,33 +806,49 @@ impl ScanWindow {
         }
         let first = self.scans.front().map_or(0, |s| s.id);
         let walks = map_in_parallel(&starts, |a| {
-            let mut steps = vec![(
-                latest.id,
-                a.pose,
-                log_likelihood(field, &latest.points, a.pose),
-            )];
+            let mut steps = vec![Step {
+                id: latest.id,
+                pose: a.pose,
+                log_likelihood: log_likelihood(field, &latest.points, a.pose),
+                link: 0.0,
+            }];
             let mut pose = a.pose;
             let mut refined = 0;
             for pair in (0..self.scans.len() - 1).rev() {
                 let (earlier, later) = (&self.scans[pair], &self.scans[pair + 1]);
                 if let Some(rest) = self.walks.iter().find_map(|w| w.after(later.id, &pose)) {
-                    steps.extend(rest.iter().filter(|s| s.0 >= first));
+                    steps.extend(rest.iter().filter(|s| s.id >= first));
                     break;
                 }
                 let back = later.frame.between(&earlier.frame);
                 let from = pose.compose(&back);
                 // A matched link is off by a fraction of a degree (see [`Links`]); the
-                // turned starts are for odometry's degrees.
+                // turned starts are for odometry's degrees. Where the scan leaves a direction
+                // open (along a corridor), the link holds it: refined freely, each scan of a
+                // corridor slid up to 1.8 m from where its link put it, and a window's sum
+                // no longer said whether its places fitted the scans together. A matched
+                // link is itself a fit of the scans, and is not held to (see
+                // [`GlobalParams::link_floor`]).
+                let sigma = matcher.params.link_sigma(back);
                 let b = if later.matched {
                     align(field, &earlier.points, from, &icp)
                 } else {
-                    align_multi_start(field, &earlier.points, from, &icp)
+                    let prior = Prior { pose: from, sigma };
+                    align_turned(
+                        field,
+                        &earlier.points,
+                        from,
+                        &[0.0, 4.0, -4.0],
+                        Some(&prior),
+                        &icp,
+                    )
                 };
-                steps.push((
-                    earlier.id,
-                    b.pose,
-                    log_likelihood(field, &earlier.points, b.pose),
-                ));
+                steps.push(Step {
+                    id: earlier.id,
+                    pose: b.pose,
+                    log_likelihood: log_likelihood(field, &earlier.points, b.pose),
+                    link: link_log_density(&from, &b.pose, sigma),
+                });
                 pose = b.pose;
                 refined += 1;
             }
@@ -792,7 +857,12 @@ impl ScanWindow {
         let places = starts
             .iter()
             .zip(&walks)
-            .map(|(a, w)| (*a, w.log_likelihood()))
+            .map(|(a, w)| {
+                // The scans' evidence is tempered (they are not independent); each link is
+                // one measurement of the motion, and is not.
+                let (scans, links) = w.log_likelihood();
+                (*a, scans + links / tempering)
+            })
             .collect();
         let found = Relocalisation {
             refined: walks.iter().map(|w| w.refined).sum(),
@@ -1229,6 +1299,67 @@ mod tests {
                 assert!(2 * refined <= anew, "scan {step}: {refined} against {anew}");
             }
         }
+    }
+
+    /// A corridor closed at its west end, and a window of short-range scans driving east from
+    /// it: only the first scan sees the end wall. The latest scan fits anywhere along the
+    /// corridor; a place slid 0.45 m east of the truth is refined at each scan as freely, until
+    /// the first pulls it onto the end wall. Each scan then fits as well as the truth's walk
+    /// does, and only the link into the first, bent 0.45 m, tells them apart.
+    #[test]
+    fn a_place_that_fits_the_window_only_by_bending_a_link_is_not_as_likely() {
+        let map = map_with(
+            12.0,
+            4.0,
+            &[
+                (0.0, 0.9, 12.0, 1.0),
+                (0.0, 3.0, 12.0, 3.1),
+                (0.0, 0.9, 0.1, 3.1),
+            ],
+        );
+        let field = DistanceField::new(&map, 1.0);
+        let near = |points: Vec<[f64; 2]>| -> Vec<[f64; 2]> {
+            points
+                .into_iter()
+                .filter(|p| p[0].hypot(p[1]) < 2.5)
+                .collect()
+        };
+        let at = |x_m: f64| Pose2 {
+            x_m,
+            y_m: 2.0,
+            yaw_rad: 0.0,
+        };
+        let drive = [1.3, 2.9, 3.9, 4.9, 5.9, 6.9];
+        let latest = at(6.9);
+        let slid = at(7.35);
+        let found = |params: GlobalParams| {
+            let matcher = GlobalMatcher::new(&map, &field, params);
+            let mut window = ScanWindow::new(drive.len());
+            for (seed, x) in (0u64..).zip(drive) {
+                let places = if x == latest.x_m {
+                    vec![latest, slid]
+                } else {
+                    Vec::new()
+                };
+                window.append(at(x), near(scan(&map, at(x), 0.01, seed)), places);
+            }
+            window.combine(&matcher, &field, None).0
+        };
+        let distinct = GlobalParams {
+            distinct_m: 0.3,
+            ..GlobalParams::default()
+        };
+        let held = found(distinct.clone());
+        let best = held.best().unwrap().pose;
+        assert!((best.x_m - latest.x_m).abs() < 0.05, "{held:?}");
+        assert!(held.confidence > 0.85, "{held:?}");
+        // Links that may bend as far as they like: both walks fit, neither is likely.
+        let free = found(GlobalParams {
+            link_floor: [1e3, 1e3, 1e3],
+            ..distinct
+        });
+        assert_eq!(free.places.len(), 2, "{free:?}");
+        assert!(free.confidence < 0.6, "{free:?}");
     }
 
     /// Odometry that turns 3 deg too far at every 1.5 m bends a window's scans 15 deg out of
