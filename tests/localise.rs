@@ -480,7 +480,13 @@ async fn office_run_with(
     // The simulator's walls are its map's occupied cells, hit at their faces.
     let mut args = vec!["--map", map_arg.as_str(), "--walls", "at-faces"];
     args.extend_from_slice(localise_args);
-    let _localise = node("localise", &args);
+    // Its relocalisations are printed: which fix a run took says why it went wrong.
+    let _localise = Process::start(
+        lidarfleet()
+            .args(["localise", "--robot", "l1", "--connect", &endpoint])
+            .args(&args)
+            .env("LIDARFLEET_LOG", "warn,lidarfleet::nodes::localise=info"),
+    );
     let mut truths: Vec<(u64, f64, f64)> = Vec::new();
     let mut out = Vec::new();
     let started = Instant::now();

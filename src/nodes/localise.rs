@@ -641,5 +641,9 @@ fn lock(
         .map_err(|_| anyhow::anyhow!("the odometry history's lock is poisoned"))
 }
 
-/// Odometry kept for matching scans to: longer than any scan waits in its queue.
-const ODOMETRY_SPAN_NS: u64 = 5_000_000_000;
+/// Odometry kept for matching scans to: longer than any scan waits in its queue. A search
+/// can take seconds (a debug build on a loaded machine), and the scans queued meanwhile are
+/// handled after it: with 5 s kept, under such load 40 scans in a row found no odometry at
+/// their stamps, and each was searched for alone, so no window ever grew. A minute at 50 Hz is
+/// 3000 readings.
+const ODOMETRY_SPAN_NS: u64 = 60_000_000_000;

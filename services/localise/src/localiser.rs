@@ -138,6 +138,11 @@ impl Localiser {
         matches!(self.mode, Mode::Relocalising)
     }
 
+    /// Scans in the relocalisation window.
+    pub fn window_len(&self) -> usize {
+        self.window.len()
+    }
+
     /// Takes the next scan (`points` in the robot frame, finite), with odometry at its stamp
     /// if there is any.
     pub fn update(
@@ -181,13 +186,29 @@ impl Localiser {
         points: Vec<[f64; 2]>,
         odometry: Option<Pose2>,
     ) -> Update {
-        let p = &self.params;
-        // Without odometry the scans cannot be linked: each is searched for alone.
-        if odometry.is_none() {
+        // Without odometry the scans cannot be linked: each is searched for alone, and leaves
+        // the window empty. Kept, a scan placed at no odometry would be linked to the next
+        // scan's reading as if the robot had driven there from the odometry frame's origin:
+        // a bogus link, and a window that had "driven" far enough for a fix.
+        let Some(at) = odometry else {
             self.window.clear();
             self.confirm.reset();
-        }
-        let at = odometry.unwrap_or(Pose2::IDENTITY);
+            let update = self.relocalise_at(field, matcher, points, Pose2::IDENTITY);
+            self.window.clear();
+            return update;
+        };
+        self.relocalise_at(field, matcher, points, at)
+    }
+
+    /// [`Self::relocalise`] with the scan taken at odometry `at`.
+    fn relocalise_at(
+        &mut self,
+        field: &DistanceField,
+        matcher: &GlobalMatcher,
+        points: Vec<[f64; 2]>,
+        at: Pose2,
+    ) -> Update {
+        let p = &self.params;
         let unknown = |pose, quality, poor, event| Update {
             pose,
             quality,
@@ -306,6 +327,43 @@ mod tests {
         assert!(statuses[k..]
             .iter()
             .all(|s| *s == LocaliserStatus::Tracking));
+    }
+
+    #[test]
+    fn a_scan_without_odometry_is_searched_alone_and_links_to_nothing() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let params = LocaliserParams {
+            relocalise_window: 4,
+            relocalise_min_scans: 2,
+            relocalise_min_driven_m: 0.5,
+            relocalise_spacing_m: 0.4,
+            ..LocaliserParams::default()
+        };
+        let mut localiser = Localiser::new(params, Start::Unknown);
+        // Odometry's frame starts 30 m from the origin: a scan kept at no odometry and linked
+        // to the next reading would have "driven" 30 m, past any fix's least driving.
+        let odometry_origin = pose(-30.0, 10.0, 30.0);
+        let mut windows = Vec::new();
+        for k in 0u32..8 {
+            let truth = pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
+            // The second scan's odometry was lost (a stalled stream, a scan that waited longer
+            // than the history reaches).
+            let odometry = (k != 1).then(|| odometry_origin.compose(&truth));
+            let update = localiser.update(
+                &field,
+                &matcher,
+                scan(&map, truth, 0.01, u64::from(k)),
+                odometry,
+            );
+            windows.push(localiser.window_len());
+            if update.status == LocaliserStatus::Tracking {
+                assert!(error(update.pose, truth) < 0.05, "scan {k}: {update:?}");
+            }
+        }
+        // The scan without odometry left the window empty; the next started it again.
+        assert_eq!(&windows[..4], &[1, 0, 1, 2], "{windows:?}");
     }
 
     #[test]
