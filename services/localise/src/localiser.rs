@@ -285,19 +285,23 @@ mod tests {
         (a.x_m - b.x_m).hypot(a.y_m - b.y_m)
     }
 
+    /// Windows of up to 4 room scans `spacing_m` apart, a fix from 2 spanning 0.5 m.
+    fn small_windows(spacing_m: f64) -> LocaliserParams {
+        LocaliserParams {
+            relocalise_window: 4,
+            relocalise_min_scans: 2,
+            relocalise_min_driven_m: 0.5,
+            relocalise_spacing_m: spacing_m,
+            ..LocaliserParams::default()
+        }
+    }
+
     #[test]
     fn with_no_start_the_robot_is_found_once_two_windows_agree_and_then_tracked() {
         let map = room();
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
-        let params = LocaliserParams {
-            relocalise_window: 4,
-            relocalise_min_scans: 2,
-            relocalise_min_driven_m: 0.5,
-            relocalise_spacing_m: 0.5,
-            ..LocaliserParams::default()
-        };
-        let mut localiser = Localiser::new(params, Start::Unknown);
+        let mut localiser = Localiser::new(small_windows(0.5), Start::Unknown);
         // Driving along +x through the room's lower half; odometry in its own frame, exact.
         let odometry_origin = pose(-3.0, 1.0, 30.0);
         let (mut found_at, mut statuses) = (None, Vec::new());
@@ -334,14 +338,7 @@ mod tests {
         let map = room();
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
-        let params = LocaliserParams {
-            relocalise_window: 4,
-            relocalise_min_scans: 2,
-            relocalise_min_driven_m: 0.5,
-            relocalise_spacing_m: 0.4,
-            ..LocaliserParams::default()
-        };
-        let mut localiser = Localiser::new(params, Start::Unknown);
+        let mut localiser = Localiser::new(small_windows(0.4), Start::Unknown);
         // Odometry's frame starts 30 m from the origin: a scan kept at no odometry and linked
         // to the next reading would have "driven" 30 m, past any fix's least driving.
         let odometry_origin = pose(-30.0, 10.0, 30.0);
