@@ -460,11 +460,14 @@ async fn office_run_with(
     let mut truth = Subscriber::declare(&session, &topics::ground_truth(&robot), &metrics)
         .await
         .unwrap();
+    // The localiser's relocalisations are printed: which fix a run took says why it went
+    // wrong. (The filter names the localiser alone; the other processes log warnings.)
     let node = |process: &str, extra: &[&str]| {
         let mut command = lidarfleet();
         command
             .args([process, "--robot", "l1", "--connect", &endpoint])
-            .args(extra);
+            .args(extra)
+            .env("LIDARFLEET_LOG", "warn,lidarfleet::nodes::localise=info");
         Process::start(&mut command)
     };
     let fleet_index = setup.fleet_index.to_string();
@@ -480,13 +483,7 @@ async fn office_run_with(
     // The simulator's walls are its map's occupied cells, hit at their faces.
     let mut args = vec!["--map", map_arg.as_str(), "--walls", "at-faces"];
     args.extend_from_slice(localise_args);
-    // Its relocalisations are printed: which fix a run took says why it went wrong.
-    let _localise = Process::start(
-        lidarfleet()
-            .args(["localise", "--robot", "l1", "--connect", &endpoint])
-            .args(&args)
-            .env("LIDARFLEET_LOG", "warn,lidarfleet::nodes::localise=info"),
-    );
+    let _localise = node("localise", &args);
     let mut truths: Vec<(u64, f64, f64)> = Vec::new();
     let mut out = Vec::new();
     let started = Instant::now();
