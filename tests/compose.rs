@@ -384,13 +384,20 @@ fn scrape_on_robot(sim_service: &str, port: u16) -> String {
 }
 
 /// What r1's safety process has counted so far.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct SafetyCounts {
     at: Instant,
     states: f64,
     hazard_lists: f64,
     hazard_decisions: f64,
     input_decisions: f64,
+    /// Spells of stops for failing inputs that have ended, and those of them over 1 s.
+    spells: f64,
+    spells_over_1_s: f64,
+    /// How long the current spell has lasted (0 while the inputs are healthy).
+    failing_for_s: f64,
+    /// Stops for failing inputs, by `{input=..,problem=..}`.
+    faults: Vec<(String, f64)>,
 }
 
 impl SafetyCounts {
@@ -410,7 +417,42 @@ impl SafetyCounts {
             ),
             hazard_decisions: decisions("stop", "hazard") + decisions("slow", "hazard"),
             input_decisions: decisions("stop", "input"),
+            spells: value("lidarfleet_safety_input_fault_spell_seconds_count"),
+            spells_over_1_s: value("lidarfleet_safety_input_fault_spell_seconds_count")
+                - value("lidarfleet_safety_input_fault_spell_seconds_bucket{le=\"1.0\"}"),
+            failing_for_s: value("lidarfleet_safety_input_fault_seconds"),
+            faults: body
+                .lines()
+                .filter_map(|line| {
+                    let (labels, count) = line
+                        .strip_prefix("lidarfleet_safety_input_faults_total")?
+                        .rsplit_once(' ')?;
+                    Some((labels.to_string(), count.parse().ok()?))
+                })
+                .collect(),
         }
+    }
+
+    /// Stops for failing inputs since `before`, by input and problem, in words.
+    fn faults_since(&self, before: &Self) -> String {
+        let earlier = |labels: &str| {
+            before
+                .faults
+                .iter()
+                .find(|(l, _)| l == labels)
+                .map_or(0.0, |(_, n)| *n)
+        };
+        let mut words: Vec<String> = self
+            .faults
+            .iter()
+            .map(|(labels, n)| (labels, n - earlier(labels)))
+            .filter(|(_, n)| *n > 0.0)
+            .map(|(labels, n)| format!("{n} {labels}"))
+            .collect();
+        if words.is_empty() {
+            words.push("none".into());
+        }
+        words.join(", ")
     }
 }
 
@@ -491,15 +533,31 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
             lists > 10.0 * seconds * 0.8,
             "{lists} hazard lists in {seconds:.0} s"
         );
-        // Its inputs are all on the robot: a stale one is at most a rare late frame (which the
-        // robot answers with a stop, as it should). An input that came over the cut network
-        // would stop nearly every decision; what this bound allows is the machines here, whose
-        // hosts freeze a virtual CPU for up to 150 ms at a time (1.7 % of decisions seen once).
+        // Its inputs are all on the robot: a stale one is a late frame (which the robot answers
+        // with a stop, as it should), and a spell of such stops ends with the next frame. An
+        // input that came over the cut network would be missing from the cut on: one spell as
+        // long as the cut. How many stops late frames make is the machine's, not the network's
+        // (1.7 % and 6 % of decisions on two machines here whose hosts freeze a virtual CPU
+        // for up to 150 ms at a time), so spells are what is checked, and stops only as far as
+        // no input was missing most of the time.
         let input_stops = during.input_decisions - before.input_decisions;
         let decisions = during.states - before.states;
+        let spells = during.spells - before.spells;
+        let long_spells = during.spells_over_1_s - before.spells_over_1_s;
+        println!(
+            "while cut off, {input_stops} of {decisions} decisions stopped for a failing input \
+             ({}), in {spells} ended spells, {long_spells} of them over 1 s, and one {:.2} s long \
+             going on",
+            during.faults_since(&before),
+            during.failing_for_s
+        );
         assert!(
-            input_stops <= 0.05 * decisions,
-            "{input_stops} of {decisions} decisions stopped for a missing input while only the network was gone"
+            long_spells == 0.0 && during.failing_for_s <= 1.0,
+            "an input was missing for over 1 s while only the network was gone"
+        );
+        assert!(
+            input_stops <= 0.25 * decisions,
+            "{input_stops} of {decisions} decisions stopped for a failing input while only the network was gone"
         );
         assert!(hazard_decisions > 0.0, "r1 met no hazard while cut off");
 

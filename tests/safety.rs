@@ -9,7 +9,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{free_port, free_port_range, lidarfleet, metric, scrape, Process};
+use common::{free_port, free_port_range, lidarfleet, metric, scrape, wait_for, Process};
 use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
 use lidarfleet_monitor::localisation::LocalisationCheck;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
@@ -284,7 +284,11 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
         "preprocess",
         &["--metrics-addr", &format!("127.0.0.1:{preprocess_metrics}")],
     );
-    let _safety = node("safety", &[]);
+    let safety_metrics = free_port();
+    let _safety = node(
+        "safety",
+        &["--metrics-addr", &format!("127.0.0.1:{safety_metrics}")],
+    );
     // Driving: the path has been clear for 50 states in a row.
     let (started, mut clear) = (Instant::now(), 0);
     while clear < 50 {
@@ -368,6 +372,24 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
         "stopped {:?} after the freeze, the last scan {age:.1} ms old",
         frozen.elapsed()
     );
+    // The stops are counted against the scans, and the spell of them grows while they last.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let safety_metric =
+        |name: &str| metric(&scrape(safety_metrics).expect("safety metrics"), name).unwrap_or(0.0);
+    let stale = safety_metric(
+        "lidarfleet_safety_input_faults_total{input=\"lidar/front/labelled\",problem=\"stale\"}",
+    );
+    assert!(stale > 0.0, "no stop counted against the stale scans");
+    let failing_for = safety_metric("lidarfleet_safety_input_fault_seconds");
+    assert!(
+        failing_for >= 1.4,
+        "the spell of stops has lasted {failing_for} s, 1.5 s after the stop"
+    );
+    let long_spells = || {
+        safety_metric("lidarfleet_safety_input_fault_spell_seconds_count")
+            - safety_metric("lidarfleet_safety_input_fault_spell_seconds_bucket{le=\"1.0\"}")
+    };
+    let long_before = long_spells();
     // SAFETY: as above, SIGCONT.
     unsafe { libc::kill(preprocess.pid() as libc::pid_t, libc::SIGCONT) };
     let resumed = Instant::now();
@@ -386,6 +408,10 @@ async fn when_the_scans_stop_mid_drive_safety_stops_within_the_stale_limit_plus_
             state.reason
         );
     }
+    // The spell ended with the first healthy decision, over 1 s long.
+    wait_for("the spell of stops to end", Duration::from_secs(2), || {
+        (long_spells() == long_before + 1.0).then_some(())
+    });
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -12,10 +12,14 @@
 //! `safety/alert` (when its words change, at most four times a second unless more severe, and
 //! once a second in any case: [`AlertPacing`]). Metrics: decision latency from a
 //! cloud's acquisition to the published state (`lidarfleet_safety_decision_seconds{input}`),
-//! decisions by kind, and rejected clouds (`lidarfleet_drops_total{reason}`: `non_finite`,
-//! `empty_cloud`).
+//! decisions by kind, stops for failing inputs by input and problem
+//! (`lidarfleet_safety_input_faults_total{input,problem}`) and how long each spell of them lasted
+//! (`lidarfleet_safety_input_fault_spell_seconds`, the current one's length in
+//! `lidarfleet_safety_input_fault_seconds`), and rejected clouds
+//! (`lidarfleet_drops_total{reason}`: `non_finite`, `empty_cloud`).
 
 use std::path::PathBuf;
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -32,12 +36,13 @@ use lidarfleet_proto::sensors::Point;
 use lidarfleet_proto::{keys, topics, Header, RobotId};
 use lidarfleet_safety::alerts::{alert, AlertPacing};
 use lidarfleet_safety::corridor::Corridor;
-use lidarfleet_safety::decision::{Decider, SafetyConfig, Situation};
+use lidarfleet_safety::decision::{Decider, FaultSpell, SafetyConfig, Situation};
 use lidarfleet_safety::hazards::{Detector, HazardParams};
 use lidarfleet_safety::memory::TerrainMemory;
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use serde::Deserialize;
 use tokio::sync::mpsc;
@@ -118,18 +123,61 @@ impl Input {
     }
 
     /// Why this input cannot be trusted now, if it cannot.
-    fn problem(&self, now: u64) -> Option<String> {
-        match self.age_ms(now) {
-            None => Some(format!("no input yet from {}", self.name)),
-            Some(age) if age > self.stale_ms => Some(format!(
-                "stale input {} ({age:.0} ms > {:.0} ms)",
-                self.name, self.stale_ms
-            )),
-            Some(_) => self
-                .fault
-                .as_ref()
-                .map(|f| format!("unhealthy input {}: {f}", self.name)),
+    fn problem(&self, now: u64) -> Option<InputFault> {
+        age_fault(&self.name, self.age_ms(now), self.stale_ms).or_else(|| {
+            self.fault.as_ref().map(|f| {
+                InputFault::new(
+                    &self.name,
+                    "unhealthy",
+                    format!("unhealthy input {}: {f}", self.name),
+                )
+            })
+        })
+    }
+}
+
+/// A required input that cannot be trusted now, and why.
+#[derive(Debug, Clone)]
+struct InputFault {
+    label: FaultLabel,
+    /// In words, for the safety state's reason.
+    text: String,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct FaultLabel {
+    input: String,
+    /// `missing` (nothing received yet), `stale`, `unhealthy` (its latest frame was refused) or
+    /// `inconsistent` (odometry contradicting the localiser's pose).
+    problem: &'static str,
+}
+
+impl InputFault {
+    fn new(input: &str, problem: &'static str, text: String) -> Self {
+        Self {
+            label: FaultLabel {
+                input: input.to_string(),
+                problem,
+            },
+            text,
         }
+    }
+}
+
+/// The fault of an input last heard `age_ms` ago (`None`: never), if it is missing or stale.
+fn age_fault(name: &str, age_ms: Option<f64>, stale_ms: f64) -> Option<InputFault> {
+    match age_ms {
+        None => Some(InputFault::new(
+            name,
+            "missing",
+            format!("no input yet from {name}"),
+        )),
+        Some(age) if age > stale_ms => Some(InputFault::new(
+            name,
+            "stale",
+            format!("stale input {name} ({age:.0} ms > {stale_ms:.0} ms)"),
+        )),
+        Some(_) => None,
     }
 }
 
@@ -254,6 +302,25 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
         "Safety states published, by decision",
         decisions.clone(),
     );
+    let input_faults: Family<FaultLabel, Counter> = Family::default();
+    ctx.metrics.register(
+        "lidarfleet_safety_input_faults",
+        "Safety states that stopped for a failing input, by the first such input and its problem",
+        input_faults.clone(),
+    );
+    let spells = Histogram::new([0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0]);
+    ctx.metrics.register(
+        "lidarfleet_safety_input_fault_spell_seconds",
+        "How long each spell of stops for failing inputs lasted, counted when it ends",
+        spells.clone(),
+    );
+    let failing_for: Gauge<f64, AtomicU64> = Gauge::default();
+    ctx.metrics.register(
+        "lidarfleet_safety_input_fault_seconds",
+        "How long the current spell of stops for failing inputs has lasted (0 while healthy)",
+        failing_for.clone(),
+    );
+    let mut spell = FaultSpell::default();
 
     let started = Instant::now();
     let mut memory = TerrainMemory::default();
@@ -333,17 +400,14 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
                 input: odometry_name.clone(),
                 age_ms: age.map(|a| a as f32),
             });
-            fault = fault.or(match age {
-                None => Some("no input yet from odom".into()),
-                Some(a) if a > config.odometry_stale_ms => Some(format!(
-                    "stale input odom ({a:.0} ms > {:.0} ms)",
-                    config.odometry_stale_ms
-                )),
-                _ => None,
-            });
+            fault = fault.or_else(|| age_fault(&odometry_name, age, config.odometry_stale_ms));
         }
         if args.pose {
-            fault = fault.or(speed_check.check(started.elapsed().as_secs_f64(), v.linear_mps));
+            fault = fault.or_else(|| {
+                speed_check
+                    .check(started.elapsed().as_secs_f64(), v.linear_mps)
+                    .map(|text| InputFault::new(&odometry_name, "inconsistent", text))
+            });
         }
         // The nearest in-path hazard: obstacles of every input, brought forward by the distance
         // driven since their cloud was taken, and the remembered terrain where it is now.
@@ -362,11 +426,19 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             &recalled,
         );
         let input_failed = fault.is_some();
+        if let Some(f) = &fault {
+            input_faults.get_or_create(&f.label).inc();
+        }
+        let (failing_s, ended_s) = spell.note(input_failed, now);
+        failing_for.set(failing_s);
+        if let Some(length) = ended_s {
+            spells.observe(length);
+        }
         let verdict = decider.decide(
             &Situation {
                 nearest_in_path_m: nearest.map(|(_, d)| d),
                 speed_mps: v.linear_mps,
-                input_fault: fault,
+                input_fault: fault.map(|f| f.text),
             },
             started.elapsed().as_secs_f64(),
         );

@@ -264,6 +264,35 @@ impl Decider {
     }
 }
 
+/// A spell of stops for failing inputs: from the first decision with an input fault to the first
+/// without one. A sensor that drops a frame under load makes spells of a frame period or two; an
+/// input that has gone (a dead driver, or one that came over a cut network) makes one spell
+/// that lasts as long as the outage, so spells, not stops, tell the two apart.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FaultSpell {
+    since_ns: Option<u64>,
+}
+
+impl FaultSpell {
+    /// Notes one decision at `now_ns`. Returns how long the current spell has lasted so far
+    /// (0 while the inputs are healthy), and the length of the spell this decision ended.
+    pub fn note(&mut self, input_failed: bool, now_ns: u64) -> (f64, Option<f64>) {
+        let seconds = |since: u64| now_ns.saturating_sub(since) as f64 / 1e9;
+        match (input_failed, self.since_ns) {
+            (true, None) => {
+                self.since_ns = Some(now_ns);
+                (0.0, None)
+            }
+            (true, Some(since)) => (seconds(since), None),
+            (false, Some(since)) => {
+                self.since_ns = None;
+                (0.0, Some(seconds(since)))
+            }
+            (false, None) => (0.0, None),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -407,5 +436,23 @@ mod tests {
             }),
             "slow_distance_m"
         );
+    }
+
+    #[test]
+    fn a_spell_lasts_from_the_first_failing_decision_to_the_first_healthy_one() {
+        let mut spell = FaultSpell::default();
+        let ms = |t: u64| t * 1_000_000;
+        assert_eq!(spell.note(false, ms(0)), (0.0, None));
+        assert_eq!(spell.note(true, ms(20)), (0.0, None));
+        let (current, ended) = spell.note(true, ms(40));
+        assert!((current - 0.02).abs() < 1e-12 && ended.is_none());
+        let (current, ended) = spell.note(false, ms(140));
+        assert_eq!(current, 0.0);
+        assert!((ended.unwrap() - 0.12).abs() < 1e-12, "{ended:?}");
+        assert_eq!(spell.note(false, ms(160)), (0.0, None));
+        // A new spell counts from its own start.
+        spell.note(true, ms(1000));
+        let (current, _) = spell.note(true, ms(3500));
+        assert!((current - 2.5).abs() < 1e-12);
     }
 }
