@@ -25,9 +25,13 @@ pub struct LocaliserParams {
     /// A window that goes on growing past it may tell more places apart. For a level scanner
     /// with matched links it does: on the Intel log 91.0 % of the scans are found with 20
     /// scans against 84.0 % with 6, and 20 scans a metre apart are 19 m of driving, too far to
-    /// wait before any fix. For the push-broom it does not: in the simulated office corridor,
-    /// 1-3 of 21 windows of 20 scans were confidently placed 0.7-6 m along it (one confirmed),
-    /// against 0-1 of 35 windows of 6. So both are 6 unless told.
+    /// wait before any fix. Since a window's walk is held to its links, it does for the
+    /// push-broom in the simulated office corridor too (62 of 63 windows of 20 right and no
+    /// wrong fix, against 47 of 105 windows of 6). But driven through this localiser's own
+    /// tracking and relocalisation on the Intel log, a window growing to 20 took 2 wrong fixes
+    /// of 3, against none of 2 with 6, and in the Willow map a search of 20 scans takes twice
+    /// as long (1.1 s against 0.57 s). So both are 6 unless told (docs/BENCHMARKS.md,
+    /// "Thirty-third session").
     pub relocalise_min_scans: usize,
     /// How the window's scans are placed relative to one another.
     pub relocalise_links: Links,
