@@ -73,6 +73,7 @@ pub(super) fn eval_track(
     let mut first_tracked = None;
     // NEES against the reference, for tracked and for degraded poses.
     let (mut nees_tracked, mut nees_degraded) = (Vec::new(), Vec::new());
+    let n_test = test.len();
     for (k, &index) in test.iter().enumerate() {
         let scan = &scans[index];
         let points = robot_points(scan);
@@ -90,12 +91,24 @@ pub(super) fn eval_track(
         let wrong = !(e_m <= 0.3 && e_deg <= 5.0);
         match &update.event {
             Some(Event::Searched(_)) => search_ms.push(ms),
-            Some(Event::Relocalised(_)) => {
+            Some(Event::Relocalised(found)) => {
                 search_ms.push(ms);
                 fixes += 1;
                 fixes_wrong += usize::from(wrong);
+                println!(
+                    "fix at scan {k} of {n_test}: ({:.2}, {:.2}, {:.1} deg), confidence {:.2}; \
+                     {e_m:.2} m and {e_deg:.1} deg from the reference{}",
+                    update.pose.x_m,
+                    update.pose.y_m,
+                    update.pose.yaw_rad.to_degrees(),
+                    found.confidence,
+                    if wrong { ": wrong" } else { "" }
+                );
             }
-            Some(Event::Lost) => lost += 1,
+            Some(Event::Lost) => {
+                lost += 1;
+                println!("lost at scan {k} of {n_test}");
+            }
             None if !localiser.is_relocalising() => match_ms.push(ms),
             None => {}
         }
