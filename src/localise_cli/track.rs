@@ -104,6 +104,28 @@ pub(super) fn eval_track(
                     found.confidence,
                     if wrong { ": wrong" } else { "" }
                 );
+                // The places it chose among, and the one nearest the reference: the truth's
+                // found but with a poor fit tells a map that holds the place poorly from a
+                // search that missed it.
+                let nearest = (0..found.places.len()).min_by(|&i, &j| {
+                    let error = |k: usize| pose_error(found.places[k].alignment.pose, truth).0;
+                    error(i).total_cmp(&error(j))
+                });
+                let shown = (0..found.places.len().min(3)).chain(nearest.filter(|&i| i >= 3));
+                for (rank, place) in shown.map(|i| (i + 1, &found.places[i])) {
+                    let (a, (e_m, e_deg)) =
+                        (&place.alignment, pose_error(place.alignment.pose, truth));
+                    println!(
+                        "  place {rank} ({:.2}, {:.2}, {:.1} deg): {e_m:.2} m and {e_deg:.1} deg from \
+                         the reference, log-likelihood {:.0}, posterior {:.3}, fit {:.2}",
+                        a.pose.x_m,
+                        a.pose.y_m,
+                        a.pose.yaw_rad.to_degrees(),
+                        place.log_likelihood,
+                        place.posterior,
+                        a.score
+                    );
+                }
             }
             Some(Event::Lost) => {
                 lost += 1;
