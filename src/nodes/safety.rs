@@ -403,11 +403,10 @@ pub async fn run(ctx: NodeContext, args: SafetyArgs) -> anyhow::Result<()> {
             fault = fault.or_else(|| age_fault(&odometry_name, age, config.odometry_stale_ms));
         }
         if args.pose {
-            fault = fault.or_else(|| {
-                speed_check
-                    .check(started.elapsed().as_secs_f64(), v.linear_mps)
-                    .map(|text| InputFault::new(&odometry_name, "inconsistent", text))
-            });
+            // Checked every cycle, whatever else failed: the check keeps time of a disagreement.
+            let disagreement = speed_check.check(started.elapsed().as_secs_f64(), v.linear_mps);
+            fault = fault
+                .or(disagreement.map(|text| InputFault::new(&odometry_name, "inconsistent", text)));
         }
         // The nearest in-path hazard: obstacles of every input, brought forward by the distance
         // driven since their cloud was taken, and the remembered terrain where it is now.
