@@ -521,7 +521,7 @@ struct Step {
     /// Of the scan at `pose` ([`log_likelihood`]).
     log_likelihood: f64,
     /// The log-density of how far `pose` is from where the link from the later scan's step
-    /// puts it ([`link_log_density`]); 0 at the walk's first step.
+    /// puts it ([`Prior::log_density`]); 0 at the walk's first step.
     link: f64,
 }
 
@@ -543,23 +543,11 @@ impl Walk {
     }
 }
 
-/// The log-density (up to a constant) of a walk's refined pose at a scan, `refined`, given
-/// where the link from the scan after put it, `linked`, with deviations `sigma` (in `linked`'s
-/// frame). Summed over a walk, with the scans' likelihoods, it scores a place as a pose graph
-/// of the window would: a place whose walk fits each scan only by bending its links away
-/// from where the robot drove is not as likely as the scans alone say.
-fn link_log_density(linked: &Pose2, refined: &Pose2, sigma: [f64; 3]) -> f64 {
-    let d = linked.between(refined);
-    -0.5 * [d.x_m, d.y_m, wrap(d.yaw_rad)]
-        .iter()
-        .zip(sigma)
-        .map(|(e, s)| (e / s).powi(2))
-        .sum::<f64>()
-}
-
 impl GlobalParams {
     /// How far (one deviation, x, y and yaw) a walk's refined pose at a scan may be from where
-    /// the link from the scan after, `link`, puts it.
+    /// the link from the scan after, `link`, puts it. Its x and y are equal unless
+    /// `link_floor`'s are, so they hold along the map's axes ([`Prior`]'s) as well as the
+    /// link's.
     fn link_sigma(&self, link: Pose2) -> [f64; 3] {
         self.link_drift.widen(self.link_floor, link)
     }
@@ -686,10 +674,11 @@ impl ScanWindow {
     }
 
     /// The latest scan's places over the whole window; each place's `log_likelihood` is the
-    /// window's sum, with its walk's links ([`link_log_density`], untempered). The window's scans partly see the same walls again, so their evidence is
-    /// tempered by a further square root of their number: between one scan's worth (had they
-    /// all seen the same) and all of theirs (had none), so that small differences in how well
-    /// the copies of a place that repeats are fitted do not add up to confidence in one.
+    /// window's sum, with its walk's links ([`Prior::log_density`], untempered). The window's
+    /// scans partly see the same walls again, so their evidence is tempered by a further square
+    /// root of their number: between one scan's worth (had they all seen the same) and all of
+    /// theirs (had none), so that small differences in how well the copies of a place that
+    /// repeats are fitted do not add up to confidence in one.
     ///
     /// Where the places come from: each scan's own (carried to the latest by the window's
     /// links and refined there) and the joined window's (the scans joined and searched for as
@@ -829,17 +818,24 @@ impl ScanWindow {
                 // no longer said whether its places fitted the scans together. A matched
                 // link is itself a fit of the scans, and is not held to (see
                 // [`GlobalParams::link_floor`]).
-                let sigma = matcher.params.link_sigma(back);
+                //
+                // Summed over a walk, with the scans' likelihoods, the links' log-densities
+                // score a place as a pose graph of the window would: a place whose walk fits
+                // each scan only by bending its links away from where the robot drove is not
+                // as likely as the scans alone say.
+                let link = Prior {
+                    pose: from,
+                    sigma: matcher.params.link_sigma(back),
+                };
                 let b = if later.matched {
                     align(field, &earlier.points, from, &icp)
                 } else {
-                    let prior = Prior { pose: from, sigma };
                     align_turned(
                         field,
                         &earlier.points,
                         from,
                         &[0.0, 4.0, -4.0],
-                        Some(&prior),
+                        Some(&link),
                         &icp,
                     )
                 };
@@ -847,7 +843,7 @@ impl ScanWindow {
                     id: earlier.id,
                     pose: b.pose,
                     log_likelihood: log_likelihood(field, &earlier.points, b.pose),
-                    link: link_log_density(&from, &b.pose, sigma),
+                    link: link.log_density(b.pose),
                 });
                 pose = b.pose;
                 refined += 1;

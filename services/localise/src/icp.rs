@@ -101,10 +101,11 @@ pub struct Alignment {
     pub covariance: [f64; 9],
 }
 
-/// A pose the alignment is pulled towards, with standard deviations (x and y in metres, yaw in
-/// radians): odometry's prediction. Where the scan constrains the pose (hundreds of points on
-/// walls) the prior hardly matters; where it does not (along a corridor, whose two walls say
-/// nothing about the position along it), the prior holds the pose instead of leaving it free.
+/// A pose the alignment is pulled towards, with standard deviations (x and y in metres along
+/// the map's axes, yaw in radians): odometry's prediction. Where the scan constrains the pose
+/// (hundreds of points on walls) the prior hardly matters; where it does not (along a
+/// corridor, whose two walls say nothing about the position along it), the prior holds the
+/// pose instead of leaving it free.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prior {
     pub pose: Pose2,
