@@ -38,9 +38,9 @@ fn with_no_pose_every_mapped_place_is_found_and_no_fix_taken_is_wrong() {
     let Some(figures) = intel_interleaved(&["--global"]) else {
         return;
     };
-    // Measured with windows of up to 20 scans (the default): 98.7 % and 134 fixes, one wrong;
-    // with 6: 99.6 %, 138 fixes, none wrong (and on the half split 84.6 % with two wrong,
-    // against 91.0 % with none).
+    // Measured with windows of up to 20 scans (the default): 99.1 % and 135 fixes, one wrong;
+    // with 6 (before the window's links were scored): 99.6 %, 138 fixes, none wrong. On the
+    // half split, 92.3 % with one wrong against 84.6 % with two.
     assert!(
         figures["success_rate"].as_f64().unwrap() >= 0.95,
         "{figures}"
@@ -166,7 +166,8 @@ fn with_no_pose_the_robot_is_found_in_rooms_the_map_saw_only_through_their_doors
     let Some(figures) = intel(&["--split", "half", "--global"]) else {
         return;
     };
-    // Measured: 91.0 %, 124 fixes, none wrong (windows of up to 20 scans; 84.6 % with 6).
+    // Measured: 92.3 %, 127 fixes, one wrong (3 cm off, but 5.5 deg in heading), with windows
+    // of up to 20 scans; 84.6 % with 6.
     assert!(
         figures["success_rate"].as_f64().unwrap() >= 0.9,
         "{figures}"

@@ -27,7 +27,7 @@ fn failed((m, deg): (f64, f64)) -> bool {
 }
 
 /// The log's scans to localise, one by one, in `map` (made of its other scans, `started` when
-/// the map was begun); prints the figures, the last line as JSON.
+/// the map was begun); prints the figures, and with `--json` a last line of JSON.
 pub(super) fn localise_each(
     args: &EvalLocaliseArgs,
     log: &Log,
@@ -152,7 +152,9 @@ pub(super) fn localise_each(
     if args.peer {
         peer::run(args.python.clone(), map, &problems, &mut figures)?;
     }
-    println!("{figures}");
+    if args.json {
+        println!("{figures}");
+    }
     Ok(())
 }
 

@@ -99,6 +99,7 @@ pub struct EvalSimArgs {
     /// `--extend-map` does.
     #[arg(long)]
     pub extend_map: bool,
+    /// After the table, the figures as one JSON object on the last line.
     #[arg(long)]
     pub json: bool,
 }
@@ -236,7 +237,7 @@ pub struct EvalLocaliseArgs {
 
 /// The relocalisation window `--global` uses unless told: for a level scanner whose scans are
 /// matched to each other, a window that grows to 20 scans while a fix may come from 6 finds
-/// more places (the Intel log's half split: 91.0 % against 84.0 % with 6). The service does the
+/// more places (the Intel log's half split: 92.3 % against 84.6 % with 6). The service does the
 /// same with `--relocalise-links matched --relocalise-window 20`; its own default, 6, suits the
 /// push-broom ([`LocaliserParams::relocalise_min_scans`]).
 const LEVEL_SCANNER_WINDOW: usize = 20;

@@ -224,7 +224,9 @@ pub(super) fn eval_track(
     if let Some(growing) = &growing {
         growing.report(&mut figures);
     }
-    println!("{figures}");
+    if args.json {
+        println!("{figures}");
+    }
     Ok(())
 }
 

@@ -21,12 +21,13 @@
 //! the pose with it, and may move it by up to three deviations (status `Initialising`); then
 //! tracking as above.
 //!
-//! With no `--initial-pose`, and after `--lost-after` poor scans in a row (`Lost`), the status
-//! is `Relocalising`: the scans since, up to the last `--relocalise-window`, taken
-//! `--relocalise-spacing-m` apart and linked by odometry (or each matched to the one before it, `--relocalise-links
-//! matched`), are searched for over the whole map, each alone and joined (branch and bound,
-//! [`lidarfleet_localise::global`]); a result from at least `--relocalise-min-scans` scans
-//! spanning `--relocalise-min-driven-m` with at least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
+//! With no `--initial-pose`, and after `--lost-after` poor scans in a row or `--lost-after-m`
+//! on odometry alone (`Lost`), the status is `Relocalising`: the scans since, up to the last
+//! `--relocalise-window`, taken `--relocalise-spacing-m` apart and linked by odometry (or each
+//! matched to the one before it, `--relocalise-links matched`), are searched for over the
+//! whole map, each alone and joined (branch and bound, [`lidarfleet_localise::global`]); a
+//! result from at least `--relocalise-min-scans` scans spanning `--relocalise-min-driven-m`
+//! with at least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
 //! `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
@@ -96,6 +97,7 @@ pub struct LocaliseArgs {
     /// How far a match may move the pose from the odometry's prediction, between two scans.
     #[arg(long, default_value_t = TrackerParams::default().max_jump_m)]
     pub max_jump_m: f64,
+    /// How far a match may turn the pose from the odometry's prediction, between two scans.
     #[arg(long, default_value_t = TrackerParams::default().max_turn_deg)]
     pub max_turn_deg: f64,
     /// Scans with fewer points only predict.
@@ -110,10 +112,11 @@ pub struct LocaliseArgs {
     pub lost_after_m: f64,
     /// Most scans searched for together when relocalising: the window grows to this many
     /// while no fix is taken, the earliest dropped after. With a level scanner and `matched`
-    /// links, 20 (and `--relocalise-min-scans 6`) finds more places than 6: on the Intel log,
-    /// 91.0 % of the scans against 84.0 %. For the push-broom, 6: windows of 20 in the
-    /// simulated office corridor were confidently placed along it from the truth
-    /// ([`LocaliserParams::relocalise_min_scans`]).
+    /// links, 20 (and `--relocalise-min-scans 6`) finds more places than 6: on the Intel log's
+    /// half split, 92.3 % of the scans against 84.6 % (`eval localise --global`). For the
+    /// push-broom, 6: with 20, Willow's searches took twice as long (1.1 s), and on the Intel
+    /// log driven in order 8 scans or more took a wrong fix where 6 took none (docs/BENCHMARKS.md,
+    /// thirty-third session).
     #[arg(long, default_value_t = LocaliserParams::default().relocalise_window)]
     pub relocalise_window: usize,
     /// Fewest scans in the window for a fix.
@@ -122,7 +125,7 @@ pub struct LocaliseArgs {
     /// How the relocalisation window's scans are placed relative to one another: `odometry`, or
     /// `matched` (each scan matched to the one before it, from odometry's guess), for a level
     /// scanner whose odometry errs by degrees. A push-broom scan sees too little of the one a
-    /// metre before it to be matched to it ([`lidarfleet_localise::global::Links`]).
+    /// metre before it to be matched to it.
     #[arg(long, default_value = "odometry")]
     pub relocalise_links: Links,
     /// Driving between two scans of the relocalisation window (or a 15 deg turn).
@@ -141,6 +144,7 @@ pub struct LocaliseArgs {
     /// by odometry) within this distance and angle.
     #[arg(long, default_value_t = LocaliserParams::default().confirm_m)]
     pub confirm_m: f64,
+    /// The angle within which the next confident relocalisation must agree (see `--confirm-m`).
     #[arg(long, default_value_t = LocaliserParams::default().confirm_deg)]
     pub confirm_deg: f64,
     /// How many times fewer independent points a scan is taken to hold than it has, for the
@@ -156,8 +160,8 @@ pub struct LocaliseArgs {
     /// observed, free or occupied, never change) once hit for a second (a person walking by is
     /// not drawn) and away from the map's own walls, and the distance field is rebuilt on a
     /// blocking thread every 0.5 m or 15 deg of the scans added; the search when lost keeps to
-    /// the reference map. On the Intel log's second half: 1.3-2.9 % of scans localised wrong
-    /// instead of 6.6-6.8 % (seeds 1-3, `eval localise --extend-map`).
+    /// the reference map. On the Intel log's second half: 0.9-1.3 % of scans localised wrong
+    /// instead of 4.4-5.3 % (seeds 1-3, `eval localise --extend-map`).
     #[arg(long)]
     pub extend_map: bool,
     /// With `--extend-map`: write the grown map here (ROS YAML + PGM beside it) with each

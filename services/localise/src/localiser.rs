@@ -23,8 +23,8 @@ pub struct LocaliserParams {
     /// Fewest scans in the window for a fix (one scan of a corridor fits too many places).
     ///
     /// A window that goes on growing past it may tell more places apart. For a level scanner
-    /// with matched links it does: on the Intel log 91.0 % of the scans are found with 20
-    /// scans against 84.0 % with 6, and 20 scans a metre apart are 19 m of driving, too far to
+    /// with matched links it does: on the Intel log 92.3 % of the scans are found with 20
+    /// scans against 84.6 % with 6, and 20 scans a metre apart are 19 m of driving, too far to
     /// wait before any fix. Since a window's walk is held to its links, it does for the
     /// push-broom in the simulated office corridor too (62 of 63 windows of 20 right and no
     /// wrong fix, against 47 of 105 windows of 6). But driven through this localiser's own
