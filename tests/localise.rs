@@ -243,6 +243,27 @@ fn driven_in_order_the_second_half_of_the_log_is_rarely_tracked_wrong() {
     );
 }
 
+/// A confirmed fix is taken only once the scans after it match from it. On the Intel log with
+/// matched links, a window of 6 is confidently placed 1.9 m and 88 deg from the truth at scan
+/// 328, in a room the first half's map holds poorly (the window before it agrees, as it shares
+/// all its scans but one). Taken at once, it was published as tracking for 2 scans; on trial,
+/// the tracker does not accept the next scan from it, and the fix is refused.
+#[test]
+fn a_fix_that_the_scans_after_it_do_not_match_from_is_refused() {
+    let track = ["--split", "half", "--track", "--links", "matched"];
+    let Some(on_trial) = intel(&track) else {
+        return;
+    };
+    let at_once = intel(&[&track[..], &["--trial-scans", "0"]].concat()).unwrap();
+    let n = |figures: &serde_json::Value, k: &str| figures[k].as_u64().unwrap();
+    assert!(n(&at_once, "tracking_wrong") >= 1, "{at_once}");
+    assert!(n(&at_once, "relocalisations_wrong") >= 1, "{at_once}");
+    assert_eq!(n(&on_trial, "tracking_wrong"), 0, "{on_trial}");
+    assert_eq!(n(&on_trial, "relocalisations_wrong"), 0, "{on_trial}");
+    assert!(n(&on_trial, "relocalisations_refused") >= 1, "{on_trial}");
+    assert!(n(&on_trial, "relocalisations") >= 1, "{on_trial}");
+}
+
 /// `eval localise`'s JSON figures on the Intel log, interleaved (even scans make the map, odd
 /// ones are localised), with `extra` arguments; `None` without the shared data.
 fn intel_interleaved(extra: &[&str]) -> Option<serde_json::Value> {

@@ -226,6 +226,10 @@ pub struct EvalLocaliseArgs {
     /// relations).
     #[arg(long, default_value = "0,0", value_parser = reference_sigma, allow_hyphen_values = true)]
     pub reference_sigma: [f64; 2],
+    /// With `--track`: scans the tracker must accept from a confirmed fix before it is taken,
+    /// as the service's `--relocalise-trial-scans` (0: taken at once).
+    #[arg(long, default_value_t = LocaliserParams::default().trial_scans)]
+    pub trial_scans: u32,
     /// Also run Open3D's point-to-point ICP on the same map, scans and starting poses
     /// (`tests/reference/localise_peer.py`; `LIDARFLEET_BENCH_PEERS=1 bash scripts/setup.sh`).
     #[arg(long)]

@@ -62,6 +62,7 @@ pub(super) fn eval_track(
         relocalise_min_scans: args.min_scans(),
         relocalise_links: args.links(),
         relocalise_spacing_m: args.spacing_m,
+        trial_scans: args.trial_scans,
         ..LocaliserParams::default()
     };
     let mut localiser = Localiser::new(params, start);
@@ -69,7 +70,7 @@ pub(super) fn eval_track(
     let mut by_status: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
     let (mut tracked_m, mut tracked_deg) = (Vec::new(), Vec::new());
     let (mut match_ms, mut search_ms) = (Vec::new(), Vec::new());
-    let (mut fixes, mut fixes_wrong, mut lost) = (0usize, 0usize, 0usize);
+    let (mut fixes, mut fixes_wrong, mut lost, mut refused) = (0usize, 0usize, 0usize, 0usize);
     let mut first_tracked = None;
     // NEES against the reference, for tracked and for degraded poses.
     let (mut nees_tracked, mut nees_degraded) = (Vec::new(), Vec::new());
@@ -79,6 +80,7 @@ pub(super) fn eval_track(
         let points = robot_points(scan);
         let t0 = Instant::now();
         let field = growing.as_ref().map_or(field, |g| &g.field);
+        let relocalising = localiser.is_relocalising();
         let update = localiser.update(field, &matcher, points, Some(odometry[index]));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         if let Some(growing) = growing.as_mut() {
@@ -91,8 +93,26 @@ pub(super) fn eval_track(
         let wrong = !(e_m <= 0.3 && e_deg <= 5.0);
         match &update.event {
             Some(Event::Searched(_)) => search_ms.push(ms),
+            Some(Event::Refused(found)) => {
+                refused += 1;
+                let best = found.best().map_or(update.pose, |b| b.pose);
+                let (e_m, e_deg) = pose_error(best, truth);
+                println!(
+                    "fix refused at scan {k} of {n_test}: ({:.2}, {:.2}, {:.1} deg), confidence \
+                     {:.2}, {e_m:.2} m and {e_deg:.1} deg from the reference: the scan did not \
+                     match from it",
+                    best.x_m,
+                    best.y_m,
+                    best.yaw_rad.to_degrees(),
+                    found.confidence
+                );
+            }
             Some(Event::Relocalised(found)) => {
-                search_ms.push(ms);
+                if relocalising {
+                    search_ms.push(ms);
+                } else {
+                    match_ms.push(ms);
+                }
                 fixes += 1;
                 fixes_wrong += usize::from(wrong);
                 println!(
@@ -178,7 +198,7 @@ pub(super) fn eval_track(
         q(&tracked_m, 0.95),
     );
     println!(
-        "lost {lost} times; {fixes} relocalisations taken, {fixes_wrong} of them wrong; first tracked at scan {}",
+        "lost {lost} times; {fixes} relocalisations taken, {fixes_wrong} of them wrong, {refused} refused on trial; first tracked at scan {}",
         first_tracked.map_or("-".to_string(), |k| k.to_string())
     );
     println!(
@@ -218,6 +238,7 @@ pub(super) fn eval_track(
             "lost": lost,
             "relocalisations": fixes,
             "relocalisations_wrong": fixes_wrong,
+            "relocalisations_refused": refused,
             "ms_per_scan_median": q(&match_ms, 0.5),
             "ms_per_search_median": q(&search_ms, 0.5),
     });

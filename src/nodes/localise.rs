@@ -28,7 +28,8 @@
 //! whole map, each alone and joined (branch and bound, [`lidarfleet_localise::global`]); a
 //! result from at least `--relocalise-min-scans` scans spanning `--relocalise-min-driven-m`
 //! with at least `--min-confidence`, once the next such window agrees with it (`--confirm-m`,
-//! `--confirm-deg`), becomes the pose and tracking resumes. While relocalising,
+//! `--confirm-deg`) and the next `--relocalise-trial-scans` scans match from it, becomes the
+//! pose and tracking resumes (a scan that does not refuses it). While relocalising,
 //! `match_quality` is the search's confidence. The search runs on a blocking thread; scans that
 //! arrive meanwhile wait in the subscriber's queue. Published on `pose` at scan rate.
 //!
@@ -147,6 +148,11 @@ pub struct LocaliseArgs {
     /// The angle within which the next confident relocalisation must agree (see `--confirm-m`).
     #[arg(long, default_value_t = LocaliserParams::default().confirm_deg)]
     pub confirm_deg: f64,
+    /// Scans the tracker must accept in a row from a confirmed relocalisation before it is
+    /// published as tracking (0: at once); one it does not accept drops the fix. Two windows
+    /// that agree share most of their scans; the scans after them are new evidence.
+    #[arg(long, default_value_t = LocaliserParams::default().trial_scans)]
+    pub relocalise_trial_scans: u32,
     /// How many times fewer independent points a scan is taken to hold than it has, for the
     /// published covariance: neighbouring points share their errors (a stretch of wall, the
     /// floor under the robot). The default is calibrated on the simulated drives (mean NEES 3
@@ -277,6 +283,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         min_confidence: args.min_confidence,
         confirm_m: args.confirm_m,
         confirm_deg: args.confirm_deg,
+        trial_scans: args.relocalise_trial_scans,
     };
     // Wider than this is not knowing where the robot is: leave out --initial-pose, and the
     // whole map is searched.
@@ -352,6 +359,12 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Global relocalisations that resumed tracking",
         relocalised.clone(),
     );
+    let refused: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_relocalisations_refused",
+        "Confirmed relocalisations dropped because a scan after them did not match from them",
+        refused.clone(),
+    );
     let mut unpredicted_in_a_row = 0u32;
     let mut seq = 0u64;
     loop {
@@ -396,8 +409,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         .await?;
         localiser = back;
         // A search's time, or a match's; a scan that waits for the robot to move costs nothing.
+        // A fix is taken on a search when it has no trial (`--relocalise-trial-scans 0`);
+        // otherwise on a match.
         match &update.event {
-            Some(Event::Searched(_) | Event::Relocalised(_)) => {
+            Some(Event::Searched(_)) => ctx.metrics.observe_stage("relocalise", t0),
+            Some(Event::Relocalised(_)) if relocalising => {
                 ctx.metrics.observe_stage("relocalise", t0)
             }
             _ if relocalising => {}
@@ -416,13 +432,24 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             }
             Some(Event::Searched(found)) => log_places(found),
             Some(Event::Relocalised(found)) => {
-                log_places(found);
                 relocalised.inc();
                 tracing::info!(
                     "relocalised at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}",
                     update.pose.x_m,
                     update.pose.y_m,
                     update.pose.yaw_rad.to_degrees(),
+                    found.confidence
+                );
+            }
+            Some(Event::Refused(found)) => {
+                refused.inc();
+                let best = found.best().map(|b| b.pose).unwrap_or(update.pose);
+                tracing::warn!(
+                    "relocalisation at ({:.2}, {:.2}, {:.1} deg), confidence {:.2}, refused: \
+                     the scan after it did not match from it; searching again",
+                    best.x_m,
+                    best.y_m,
+                    best.yaw_rad.to_degrees(),
                     found.confidence
                 );
             }

@@ -1,6 +1,7 @@
 //! What the `localise` service does with each scan, without its I/O: track near odometry's
 //! prediction; when lost (or never told where it is), search the whole map with a window of
-//! scans spaced by driving, and resume tracking once two confident windows agree.
+//! scans spaced by driving, and resume tracking once two confident windows agree and the
+//! scans after them match from the place they agree on.
 //!
 //! The service feeds it scans from the bus; `lidarfleet eval localise --track` feeds it a
 //! recorded log, so the service's behaviour is what the real data measures.
@@ -29,9 +30,10 @@ pub struct LocaliserParams {
     /// push-broom in the simulated office corridor too (62 of 63 windows of 20 right and no
     /// wrong fix, against 47 of 105 windows of 6). But driven through this localiser's own
     /// tracking and relocalisation on the Intel log, a window growing to 20 took 2 wrong fixes
-    /// of 3, against none of 2 with 6, and in the Willow map a search of 20 scans takes twice
-    /// as long (1.1 s against 0.57 s). So both are 6 unless told (docs/BENCHMARKS.md,
-    /// "Thirty-third session").
+    /// of 3, against none of 2 with 6 (taken at once; with [`Self::trial_scans`], none with
+    /// either), and in the Willow map a search of 20 scans takes twice as long (1.1 s against
+    /// 0.57 s). So both are 6 unless told (docs/BENCHMARKS.md, "Thirty-third session" and
+    /// "Thirty-fourth session").
     pub relocalise_min_scans: usize,
     /// How the window's scans are placed relative to one another.
     pub relocalise_links: Links,
@@ -47,6 +49,18 @@ pub struct LocaliserParams {
     /// by odometry) within this distance (m) and angle (deg).
     pub confirm_m: f64,
     pub confirm_deg: f64,
+    /// A confirmed fix is published as tracking only once the tracker has accepted this many
+    /// scans in a row from it (0: at once). Until then the status stays `Relocalising`; a scan
+    /// it does not accept drops the fix, and the search starts again.
+    ///
+    /// Two windows that agree share all their scans but one, so a place that fits those scans
+    /// well but is not where the robot is can confirm itself. The scans after it are new
+    /// evidence. On the Intel log with matched links (`eval localise --track --links
+    /// matched`), a 6-scan window was confidently placed 1.9 m and 88 deg from the truth, in a
+    /// room the map holds poorly; the tracker accepted the first scan after it with a score
+    /// of 0.62, as poor, and none after that, and the wrong pose had been published as
+    /// tracking for 2 scans. After the right fixes the tracker accepted every scan.
+    pub trial_scans: u32,
 }
 
 impl Default for LocaliserParams {
@@ -61,6 +75,7 @@ impl Default for LocaliserParams {
             min_confidence: 0.6,
             confirm_m: 0.3,
             confirm_deg: 5.0,
+            trial_scans: 2,
         }
     }
 }
@@ -94,14 +109,24 @@ pub enum Event {
     Lost,
     /// The map was searched; no fix taken.
     Searched(Relocalisation),
-    /// The map was searched, and tracking resumes from its best place.
+    /// A fix has been on trial for [`LocaliserParams::trial_scans`] scans, all accepted:
+    /// tracking resumes (the search that found it is given).
     Relocalised(Relocalisation),
+    /// A fix on trial whose next scan the tracker did not accept from it: dropped, and the
+    /// search starts again (the search that found it is given).
+    Refused(Relocalisation),
 }
 
 #[derive(Debug, Clone)]
 enum Mode {
     Tracking(Box<Tracker>),
     Relocalising,
+    /// A confirmed fix, tracked from, not yet published as tracking.
+    Trial {
+        tracker: Box<Tracker>,
+        accepted: u32,
+        found: Box<Relocalisation>,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -142,6 +167,11 @@ impl Localiser {
         matches!(self.mode, Mode::Relocalising)
     }
 
+    /// Whether a confirmed fix is on trial ([`LocaliserParams::trial_scans`]).
+    pub fn is_on_trial(&self) -> bool {
+        matches!(self.mode, Mode::Trial { .. })
+    }
+
     /// Scans in the relocalisation window.
     pub fn window_len(&self) -> usize {
         self.window.len()
@@ -180,6 +210,58 @@ impl Localiser {
                 }
             }
             Mode::Relocalising => self.relocalise(field, matcher, points, odometry),
+            Mode::Trial { .. } => self.try_fix(field, &points, step),
+        }
+    }
+
+    /// The next scan after a fix on trial, tracked from it.
+    fn try_fix(
+        &mut self,
+        field: &DistanceField,
+        points: &[[f64; 2]],
+        step: Option<Pose2>,
+    ) -> Update {
+        let Mode::Trial {
+            mut tracker,
+            accepted,
+            found,
+        } = std::mem::replace(&mut self.mode, Mode::Relocalising)
+        else {
+            unreachable!("only called on trial");
+        };
+        let track = tracker.update(field, points, step);
+        let confidence = found.confidence;
+        let on_trial = |event| Update {
+            pose: track.pose,
+            quality: confidence,
+            covariance: UNKNOWN_COVARIANCE,
+            status: LocaliserStatus::Relocalising,
+            poor: !track.accepted,
+            event,
+        };
+        if !track.accepted {
+            self.window.clear();
+            self.confirm.reset();
+            return on_trial(Some(Event::Refused(*found)));
+        }
+        let accepted = accepted + 1;
+        if accepted < self.params.trial_scans {
+            let update = on_trial(None);
+            self.mode = Mode::Trial {
+                tracker,
+                accepted,
+                found,
+            };
+            return update;
+        }
+        self.mode = Mode::Tracking(tracker);
+        Update {
+            pose: track.pose,
+            quality: track.score,
+            covariance: track.covariance,
+            status: track.status,
+            poor: false,
+            event: Some(Event::Relocalised(*found)),
         }
     }
 
@@ -237,18 +319,32 @@ impl Localiser {
             return unknown(Pose2::IDENTITY, 0.0, false, Some(Event::Searched(found)));
         };
         // A fix needs enough scans (one scan of a corridor fits too many places), enough
-        // driving across them, and the next confident window to agree with it.
+        // driving across them, the next confident window to agree with it, and then the
+        // scans after it to match from it (`trial_scans`).
         let fit_for_a_fix = found.confidence >= p.min_confidence
             && self.window.len() >= p.relocalise_min_scans
             && self.window.driven_m() >= p.relocalise_min_driven_m;
         if fit_for_a_fix && self.confirm.offer(best.pose, at) {
             self.window.clear();
             self.confirm.reset();
-            self.mode = Mode::Tracking(Box::new(Tracker::fixed(
+            let tracker = Box::new(Tracker::fixed(
                 p.tracker.clone(),
                 best.pose,
                 best.covariance,
-            )));
+            ));
+            if p.trial_scans > 0 {
+                let update = unknown(best.pose, found.confidence, false, None);
+                self.mode = Mode::Trial {
+                    tracker,
+                    accepted: 0,
+                    found: Box::new(found.clone()),
+                };
+                return Update {
+                    event: Some(Event::Searched(found)),
+                    ..update
+                };
+            }
+            self.mode = Mode::Tracking(tracker);
             return Update {
                 pose: best.pose,
                 quality: best.score,
@@ -326,15 +422,83 @@ mod tests {
                 assert!(error(update.pose, truth) < 0.05, "scan {k}: {update:?}");
             }
         }
-        // Not before two scans and the next confident window to confirm it (scan 4 here).
+        // Not before two scans, the next confident window to confirm it (scan 4 here), and
+        // two scans after it that match from it (scan 6).
         let k = found_at.unwrap_or_else(|| panic!("never found: {statuses:?}"));
-        assert!((2..=6).contains(&k), "found at scan {k}: {statuses:?}");
+        assert!((4..=8).contains(&k), "found at scan {k}: {statuses:?}");
         assert!(statuses[..k]
             .iter()
             .all(|s| *s == LocaliserStatus::Relocalising));
         assert!(statuses[k..]
             .iter()
             .all(|s| *s == LocaliserStatus::Tracking));
+    }
+
+    #[test]
+    fn a_fix_whose_next_scan_does_not_match_from_it_is_refused_and_the_search_starts_again() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let mut localiser = Localiser::new(small_windows(0.5), Start::Unknown);
+        let odometry_origin = pose(-3.0, 1.0, 30.0);
+        let mut k = 0u32;
+        let drive = |k: u32| pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
+        while !localiser.is_on_trial() {
+            assert!(k < 12, "no fix was confirmed");
+            let truth = drive(k);
+            let update = localiser.update(
+                &field,
+                &matcher,
+                scan(&map, truth, 0.01, u64::from(k)),
+                Some(odometry_origin.compose(&truth)),
+            );
+            assert_eq!(update.status, LocaliserStatus::Relocalising, "scan {k}");
+            k += 1;
+        }
+        // On trial, the robot is carried 2 m and turned (odometry does not see it): the next
+        // scan is seen from where the fix does not put it.
+        let carried = pose(drive(k).x_m - 2.0, 5.5, 90.0);
+        let update = localiser.update(
+            &field,
+            &matcher,
+            scan(&map, carried, 0.01, 99),
+            Some(odometry_origin.compose(&drive(k))),
+        );
+        assert!(
+            matches!(update.event, Some(Event::Refused(_))),
+            "{update:?}"
+        );
+        assert_eq!(update.status, LocaliserStatus::Relocalising);
+        assert_eq!(update.covariance, UNKNOWN_COVARIANCE);
+        assert!(localiser.is_relocalising());
+        assert_eq!(localiser.window_len(), 0);
+
+        // With no trial, the same fix is published as tracking at once, and the carried
+        // robot's scan does not make it relocalise.
+        let mut at_once = Localiser::new(
+            LocaliserParams {
+                trial_scans: 0,
+                ..small_windows(0.5)
+            },
+            Start::Unknown,
+        );
+        for j in 0..k {
+            let truth = drive(j);
+            at_once.update(
+                &field,
+                &matcher,
+                scan(&map, truth, 0.01, u64::from(j)),
+                Some(odometry_origin.compose(&truth)),
+            );
+        }
+        assert!(!at_once.is_relocalising() && !at_once.is_on_trial());
+        let update = at_once.update(
+            &field,
+            &matcher,
+            scan(&map, carried, 0.01, 99),
+            Some(odometry_origin.compose(&drive(k))),
+        );
+        assert_ne!(update.status, LocaliserStatus::Relocalising, "{update:?}");
     }
 
     #[test]
