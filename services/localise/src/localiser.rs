@@ -372,6 +372,7 @@ mod tests {
     use super::*;
     use crate::global::GlobalParams;
     use crate::icp::tests::{room, scan};
+    use lidarfleet_formats::rosmap::OccupancyMap;
 
     fn pose(x_m: f64, y_m: f64, yaw_deg: f64) -> Pose2 {
         Pose2 {
@@ -396,24 +397,39 @@ mod tests {
         }
     }
 
+    /// Scan `k` of a drive along +x through the room's lower half, 0.5 m apart: the true pose
+    /// and the odometry there (in its own frame, exact).
+    fn drive(k: u32) -> (Pose2, Pose2) {
+        let truth = pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
+        (truth, pose(-3.0, 1.0, 30.0).compose(&truth))
+    }
+
+    /// `localiser` given scan `k` of [`drive`], seen from `seen_from` (the truth unless the
+    /// robot was carried).
+    fn drive_on(
+        localiser: &mut Localiser,
+        (map, field, matcher): (&OccupancyMap, &DistanceField, &GlobalMatcher),
+        k: u32,
+        seen_from: Option<Pose2>,
+    ) -> Update {
+        let (truth, odometry) = drive(k);
+        let points = match seen_from {
+            Some(at) => scan(map, at, 0.01, 99),
+            None => scan(map, truth, 0.01, u64::from(k)),
+        };
+        localiser.update(field, matcher, points, Some(odometry))
+    }
+
     #[test]
     fn with_no_start_the_robot_is_found_once_two_windows_agree_and_then_tracked() {
         let map = room();
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
         let mut localiser = Localiser::new(small_windows(0.5), Start::Unknown);
-        // Driving along +x through the room's lower half; odometry in its own frame, exact.
-        let odometry_origin = pose(-3.0, 1.0, 30.0);
         let (mut found_at, mut statuses) = (None, Vec::new());
         for k in 0u32..12 {
-            let truth = pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
-            let odometry = odometry_origin.compose(&truth);
-            let update = localiser.update(
-                &field,
-                &matcher,
-                scan(&map, truth, 0.01, u64::from(k)),
-                Some(odometry),
-            );
+            let truth = drive(k).0;
+            let update = drive_on(&mut localiser, (&map, &field, &matcher), k, None);
             statuses.push(update.status);
             if matches!(update.event, Some(Event::Relocalised(_))) {
                 found_at.get_or_insert(k as usize);
@@ -440,30 +456,18 @@ mod tests {
         let field = DistanceField::new(&map, 1.0);
         let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
         let mut localiser = Localiser::new(small_windows(0.5), Start::Unknown);
-        let odometry_origin = pose(-3.0, 1.0, 30.0);
+        let world = (&map, &field, &matcher);
         let mut k = 0u32;
-        let drive = |k: u32| pose(1.0 + 0.5 * f64::from(k), 2.0, 0.0);
         while !localiser.is_on_trial() {
             assert!(k < 12, "no fix was confirmed");
-            let truth = drive(k);
-            let update = localiser.update(
-                &field,
-                &matcher,
-                scan(&map, truth, 0.01, u64::from(k)),
-                Some(odometry_origin.compose(&truth)),
-            );
+            let update = drive_on(&mut localiser, world, k, None);
             assert_eq!(update.status, LocaliserStatus::Relocalising, "scan {k}");
             k += 1;
         }
         // On trial, the robot is carried 2 m and turned (odometry does not see it): the next
         // scan is seen from where the fix does not put it.
-        let carried = pose(drive(k).x_m - 2.0, 5.5, 90.0);
-        let update = localiser.update(
-            &field,
-            &matcher,
-            scan(&map, carried, 0.01, 99),
-            Some(odometry_origin.compose(&drive(k))),
-        );
+        let carried = pose(drive(k).0.x_m - 2.0, 5.5, 90.0);
+        let update = drive_on(&mut localiser, world, k, Some(carried));
         assert!(
             matches!(update.event, Some(Event::Refused(_))),
             "{update:?}"
@@ -483,21 +487,10 @@ mod tests {
             Start::Unknown,
         );
         for j in 0..k {
-            let truth = drive(j);
-            at_once.update(
-                &field,
-                &matcher,
-                scan(&map, truth, 0.01, u64::from(j)),
-                Some(odometry_origin.compose(&truth)),
-            );
+            drive_on(&mut at_once, world, j, None);
         }
         assert!(!at_once.is_relocalising() && !at_once.is_on_trial());
-        let update = at_once.update(
-            &field,
-            &matcher,
-            scan(&map, carried, 0.01, 99),
-            Some(odometry_origin.compose(&drive(k))),
-        );
+        let update = drive_on(&mut at_once, world, k, Some(carried));
         assert_ne!(update.status, LocaliserStatus::Relocalising, "{update:?}");
     }
 
