@@ -352,7 +352,7 @@ fn the_localiser_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 8] = [
+    let cases: [(&[&str], &str); 10] = [
         (
             &["localise", "--log", "x", "--global", "--extend-map"],
             "--extend-map",
@@ -375,6 +375,11 @@ fn the_evaluations_refuse_bad_options_naming_them() {
         (
             &["localise-sim", "--covariance-inflation", "0"],
             "--covariance-inflation",
+        ),
+        (&["localise-sim", "--kidnap-every-m=-1"], "--kidnap-every-m"),
+        (
+            &["localise-sim", "--kidnap-every-m", "5", "--kidnap-m", "nan"],
+            "--kidnap-m",
         ),
     ];
     for (options, named) in cases {
@@ -862,6 +867,36 @@ fn windows_of_scans_in_the_office_corridor_are_never_confidently_placed_at_anoth
         "{figures}"
     );
     assert_eq!(figures["relocalise_confirmed_wrong"], 0, "{figures}");
+}
+
+#[test]
+fn a_robot_carried_off_in_the_office_is_said_lost_at_once_and_found_again_where_it_is() {
+    // The service's localiser, from no pose, along the office corridor and back; 8 m after its
+    // fix its pose is put 2 m and 30 deg from the truth (the robot carried off while tracking,
+    // its wheels not turning), with odometry going on as before.
+    let figures = simulated_drive(&["--kidnap-every-m", "8"], "60");
+    // Measured (thirty-fifth session, seed 1): first fix after 24 m; carried at 32 m, said
+    // lost 1.0 m (40 scans) later with no pose published as tracking meanwhile, and found
+    // again, right, 22 m after (the corridor repeats every 6 m: windows of it fit every copy).
+    // Before the carried localiser's odometry went on from its last reading, its first scan
+    // was matched as if the robot could have gone anywhere, and it tracked a place 3 m along
+    // the corridor for 4 m (157 poses).
+    assert!(figures["kidnaps"].as_u64().unwrap() >= 1, "{figures}");
+    assert_eq!(figures["kidnaps_noticed"], figures["kidnaps"], "{figures}");
+    assert_eq!(figures["kidnap_tracked_while_carried"], 0, "{figures}");
+    assert!(
+        figures["kidnap_noticed_after_m_worst"].as_f64().unwrap() < 1.5,
+        "{figures}"
+    );
+    assert!(figures["kidnaps_found"].as_u64().unwrap() >= 1, "{figures}");
+    // No pose it publishes as tracking is wrong, carried apart, nor any fix it takes.
+    assert!(figures["service_fixes"].as_u64().unwrap() >= 2, "{figures}");
+    assert_eq!(figures["service_fixes_wrong"], 0, "{figures}");
+    assert!(
+        figures["service_tracked"].as_u64().unwrap() > 200,
+        "{figures}"
+    );
+    assert_eq!(figures["service_tracked_wrong"], 0, "{figures}");
 }
 
 /// The localise service refuses a map it cannot use before doing anything else: it exits with an

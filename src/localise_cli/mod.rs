@@ -5,7 +5,8 @@
 //! - [`each_scan`]: each localised scan on its own, from a perturbed pose or (`--global`) from
 //!   none; [`relations`] and [`peer`] add Kuemmerle et al.'s relations and Open3D's figures;
 //! - [`track`]: the scans driven in order through the service's own tracking (`--track`);
-//! - [`sim`]: the simulated drive against ground truth (`eval localise-sim`);
+//! - [`sim`]: the simulated drive against ground truth (`eval localise-sim`), and [`kidnap`]:
+//!   the same drive through the service's own localiser, carried off now and then;
 //! - [`growing`]: `--extend-map` for all three.
 
 use std::path::{Path, PathBuf};
@@ -29,6 +30,7 @@ use crate::nodes::localise::covariance_inflation;
 
 mod each_scan;
 mod growing;
+mod kidnap;
 mod peer;
 mod relations;
 mod sim;
@@ -84,6 +86,24 @@ pub struct EvalSimArgs {
     /// by odometry, as the `localise` service does (1: each scan alone).
     #[arg(long, default_value_t = 1)]
     pub relocalise_window: usize,
+    /// Also drive the `localise` service's own localiser (its defaults) from no pose, and
+    /// carry it off every this many metres after each fix: its pose is put `--kidnap-m` and
+    /// `--kidnap-deg` from the truth, and it must say it is lost and find the robot again.
+    /// Reports how soon it said so, how far the robot drove before it was found, and whether
+    /// any pose it published as tracking was wrong (0: not driven). Its map is the fixed one,
+    /// with or without `--extend-map`.
+    #[arg(long, default_value_t = 0.0)]
+    pub kidnap_every_m: f64,
+    /// How far the robot is carried.
+    #[arg(long, default_value_t = 2.0)]
+    pub kidnap_m: f64,
+    /// How far the robot is turned as it is carried (to one side, then the other).
+    #[arg(long, default_value_t = 30.0)]
+    pub kidnap_deg: f64,
+    /// With `--kidnap-every-m`: how many scans a fix is on trial, as the service's
+    /// `--relocalise-trial-scans` (0: taken at once).
+    #[arg(long, default_value_t = LocaliserParams::default().trial_scans)]
+    pub trial_scans: u32,
     /// Track without wheel odometry (each scan predicted by the tracker's motion model).
     #[arg(long)]
     pub no_odometry: bool,

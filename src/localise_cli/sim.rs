@@ -15,6 +15,7 @@ use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
 
 use super::growing::Growing;
+use super::kidnap::Kidnapping;
 use super::track::print_consistency;
 use super::{pose_error, quantile, sorted, EvalSimArgs, LinkErrors};
 
@@ -41,6 +42,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     );
     let mut relocalising =
         (args.relocalise_every_m > 0.0).then(|| Relocalising::new(&map, &field, &args));
+    let mut kidnapping = (args.kidnap_every_m != 0.0)
+        .then(|| Kidnapping::new(&map, &field, &args))
+        .transpose()?;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
     let mut estimates: Vec<Estimate> = Vec::new();
@@ -82,6 +86,10 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     if let Some(relocalising) = relocalising.as_mut() {
                         let odometry = odom_now.unwrap_or(Pose2::IDENTITY);
                         relocalising.at(travelled, &field, odometry, &points, sim.true_pose(0));
+                    }
+                    if let Some(kidnapping) = kidnapping.as_mut() {
+                        let odometry = odom_now.filter(|_| !args.no_odometry);
+                        kidnapping.at(travelled, &field, odometry, &points, sim.true_pose(0));
                     }
                     let t0 = Instant::now();
                     let field = growing.as_ref().map_or(&field, |g| &g.field);
@@ -166,6 +174,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     }
     if let Some(growing) = &growing {
         growing.report(&mut figures);
+    }
+    if let Some(kidnapping) = &kidnapping {
+        kidnapping.report(&mut figures);
     }
     if args.json {
         println!("{figures}");

@@ -163,6 +163,15 @@ impl Localiser {
         }
     }
 
+    /// The odometry reading at the pose it starts from: the first scan is then predicted by
+    /// odometry's motion since, as every later one is, not by how far the robot could have
+    /// moved. (A localiser carried on from another, as `eval localise-sim --kidnap-every-m`
+    /// does to a robot carried off while tracking.)
+    pub fn with_odometry(mut self, odometry: Option<Pose2>) -> Self {
+        self.odometry_at_last_scan = odometry;
+        self
+    }
+
     pub fn is_relocalising(&self) -> bool {
         matches!(self.mode, Mode::Relocalising)
     }
