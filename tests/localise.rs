@@ -883,7 +883,10 @@ fn a_robot_carried_off_in_the_office_is_said_lost_at_once_and_found_again_where_
     // the corridor for 4 m (157 poses).
     assert!(figures["kidnaps"].as_u64().unwrap() >= 1, "{figures}");
     assert_eq!(figures["kidnaps_noticed"], figures["kidnaps"], "{figures}");
-    assert_eq!(figures["kidnap_tracked_while_carried"], 0, "{figures}");
+    assert_eq!(
+        figures["kidnap_tracked_wrong_while_carried"], 0,
+        "{figures}"
+    );
     assert!(
         figures["kidnap_noticed_after_m_worst"].as_f64().unwrap() < 1.5,
         "{figures}"

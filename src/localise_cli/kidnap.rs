@@ -45,11 +45,14 @@ pub(super) struct Kidnapping {
 /// One carrying off.
 struct Kidnap {
     at_m: f64,
-    /// Poses published as tracking after it until the localiser said it was lost: wrong by
-    /// the carrying.
-    tracked_before_lost: usize,
+    /// Wrong poses published as tracking after it, before the localiser said it was lost or
+    /// tracked the robot right again.
+    tracked_wrong: usize,
     /// Metres driven before the localiser said it was lost.
     lost_after_m: Option<f64>,
+    /// Or before its tracking found the robot again by itself (a small carrying): within
+    /// 5 cm and 1 deg.
+    tracked_back_after_m: Option<f64>,
     /// Metres driven before a fix was published, and whether it was right.
     found_after_m: Option<(f64, bool)>,
 }
@@ -154,15 +157,22 @@ impl Kidnapping {
             }
             None => {}
         }
-        if update.status == LocaliserStatus::Tracking {
-            match self.kidnaps.last_mut() {
-                Some(kidnap) if self.carried => kidnap.tracked_before_lost += 1,
-                _ => {
-                    self.tracked_m.push(e_m);
-                    self.tracked_wrong += usize::from(wrong);
-                }
-            }
+        if update.status != LocaliserStatus::Tracking {
+            return;
         }
+        if let Some(kidnap) = self.kidnaps.last_mut().filter(|_| self.carried) {
+            kidnap.tracked_wrong += usize::from(wrong);
+            // Back where the robot is, as near as tracking keeps it (not merely under the
+            // 0.3 m that counts as wrong: along a corridor the error can stay just under it).
+            if !(e_m <= 0.05 && e_deg <= 1.0) {
+                return;
+            }
+            self.carried = false;
+            kidnap.tracked_back_after_m = Some(travelled - kidnap.at_m);
+            self.next_m = Some(travelled + self.every_m);
+        }
+        self.tracked_m.push(e_m);
+        self.tracked_wrong += usize::from(wrong);
     }
 
     /// The robot carried off: the localiser goes on from a pose `carry_m` and `carry_deg` from
@@ -190,8 +200,9 @@ impl Kidnapping {
         self.carried = true;
         self.kidnaps.push(Kidnap {
             at_m: travelled,
-            tracked_before_lost: 0,
+            tracked_wrong: 0,
             lost_after_m: None,
+            tracked_back_after_m: None,
             found_after_m: None,
         });
     }
@@ -205,8 +216,13 @@ impl Kidnapping {
             .filter_map(|k| k.found_after_m)
             .collect();
         let found_right = sorted(found.iter().filter(|f| f.1).map(|f| f.0).collect());
-        let wrong_while_carried: usize = self.kidnaps.iter().map(|k| k.tracked_before_lost).sum();
-        let most_before_lost = self.kidnaps.iter().map(|k| k.tracked_before_lost).max();
+        let tracked_back: Vec<f64> = self
+            .kidnaps
+            .iter()
+            .filter_map(|k| k.tracked_back_after_m)
+            .collect();
+        let wrong_while_carried: usize = self.kidnaps.iter().map(|k| k.tracked_wrong).sum();
+        let most_wrong = self.kidnaps.iter().map(|k| k.tracked_wrong).max();
         let search_ms = sorted(self.search_ms.clone());
         let rms = (self.tracked_m.iter().map(|e| e * e).sum::<f64>()
             / self.tracked_m.len().max(1) as f64)
@@ -221,15 +237,18 @@ impl Kidnapping {
             self.every_m
         );
         println!(
-            "| carried | said lost | metres to say so (worst) | poses tracked while carried (most \
-             of one) | found again | right | metres to find (median, worst) |\n\
-             |---:|---:|---:|---:|---:|---:|---|"
+            "| carried | said lost | metres to say so (worst) | tracked right again by itself \
+             (metres, worst) | wrong poses tracked while carried (most of one) | found again by \
+             a fix | right | metres to find (median, worst) |\n\
+             |---:|---:|---:|---|---:|---:|---:|---|"
         );
         println!(
-            "| {n} | {} | {:.2} | {wrong_while_carried} ({}) | {} | {} | {:.1}, {:.1} |",
+            "| {n} | {} | {:.2} | {} ({:.1}) | {wrong_while_carried} ({}) | {} | {} | {:.1}, {:.1} |",
             noticed.len(),
             noticed.iter().copied().fold(0.0, f64::max),
-            most_before_lost.unwrap_or(0),
+            tracked_back.len(),
+            tracked_back.iter().copied().fold(0.0, f64::max),
+            most_wrong.unwrap_or(0),
             found.len(),
             found_right.len(),
             quantile(&found_right, 0.5),
@@ -250,7 +269,8 @@ impl Kidnapping {
         figures["kidnaps"] = n.into();
         figures["kidnaps_noticed"] = noticed.len().into();
         figures["kidnaps_found"] = found_right.len().into();
-        figures["kidnap_tracked_while_carried"] = wrong_while_carried.into();
+        figures["kidnaps_tracked_back"] = tracked_back.len().into();
+        figures["kidnap_tracked_wrong_while_carried"] = wrong_while_carried.into();
         figures["kidnap_noticed_after_m_worst"] =
             noticed.iter().copied().fold(0.0, f64::max).into();
         figures["kidnap_found_after_m_median"] = quantile(&found_right, 0.5).into();
