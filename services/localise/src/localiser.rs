@@ -430,6 +430,32 @@ mod tests {
     }
 
     #[test]
+    fn a_localiser_started_from_an_odometry_reading_predicts_its_first_scan_by_it() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let world = (&map, &field, &matcher);
+        let (start, odometry) = drive(0);
+        let exactly = Start::At {
+            pose: start,
+            sigma: [0.0; 3],
+        };
+        // Scan 1 is 0.5 m on: further than a match may move an unpredicted pose (0.3 m).
+        let mut told =
+            Localiser::new(LocaliserParams::default(), exactly).with_odometry(Some(odometry));
+        let update = drive_on(&mut told, world, 1, None);
+        assert!(
+            !update.poor && update.status == LocaliserStatus::Tracking,
+            "{update:?}"
+        );
+        assert!(error(update.pose, drive(1).0) < 0.02, "{update:?}");
+        // Not told, it has no motion for the first scan, and refuses the match.
+        let mut not_told = Localiser::new(LocaliserParams::default(), exactly);
+        let update = drive_on(&mut not_told, world, 1, None);
+        assert!(update.poor, "{update:?}");
+    }
+
+    #[test]
     fn with_no_start_the_robot_is_found_once_two_windows_agree_and_then_tracked() {
         let map = room();
         let field = DistanceField::new(&map, 1.0);
