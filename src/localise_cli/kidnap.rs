@@ -182,7 +182,7 @@ impl Kidnapping {
     fn carry_off(&mut self, travelled: f64, truth: Pose2) {
         let k = self.kidnaps.len();
         let direction = truth.yaw_rad + std::f64::consts::FRAC_PI_4 * (1 + 2 * k) as f64;
-        let side = if k % 2 == 0 { 1.0 } else { -1.0 };
+        let side = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
         let believed = Pose2 {
             x_m: truth.x_m + self.carry_m * direction.cos(),
             y_m: truth.y_m + self.carry_m * direction.sin(),
