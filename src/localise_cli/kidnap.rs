@@ -80,10 +80,7 @@ impl Kidnapping {
         let matcher = GlobalMatcher::new(
             map,
             field,
-            GlobalParams {
-                covariance_inflation: args.covariance_inflation,
-                ..GlobalParams::default()
-            },
+            GlobalParams::with_covariance_inflation(args.covariance_inflation),
         );
         let params = LocaliserParams {
             tracker: TrackerParams::with_covariance_inflation(args.covariance_inflation),

@@ -34,10 +34,7 @@ pub(super) fn eval_track(
     let matcher = GlobalMatcher::new(
         map,
         field,
-        GlobalParams {
-            covariance_inflation: args.covariance_inflation,
-            ..GlobalParams::default()
-        },
+        GlobalParams::with_covariance_inflation(args.covariance_inflation),
     );
     let mut growing = args.extend_map.then(|| Growing::new(map, Walls::InCells));
     let start = match test.first() {

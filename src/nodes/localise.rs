@@ -252,10 +252,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let matcher = Arc::new(GlobalMatcher::new(
         &map,
         &field,
-        GlobalParams {
-            covariance_inflation: args.covariance_inflation,
-            ..GlobalParams::default()
-        },
+        GlobalParams::with_covariance_inflation(args.covariance_inflation),
     ));
     tracing::info!(
         "map {}: {} x {} cells at {} m, distance field and search pyramid in {:.0} ms",

@@ -90,6 +90,17 @@ impl Default for GlobalParams {
     }
 }
 
+impl GlobalParams {
+    /// The defaults with the scans' covariance taken as if they held `inflation` times fewer
+    /// independent points, as [`crate::tracking::TrackerParams::with_covariance_inflation`].
+    pub fn with_covariance_inflation(inflation: f64) -> Self {
+        Self {
+            covariance_inflation: inflation,
+            ..Self::default()
+        }
+    }
+}
+
 /// What a relocalisation found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Relocalisation {
