@@ -24,7 +24,8 @@ pub(super) struct Kidnapping {
     carry_deg: f64,
     /// Where the next carrying happens (metres driven): set once a fix is published.
     next_m: Option<f64>,
-    /// The localiser has been carried and has not yet said it is lost.
+    /// The localiser has been carried and has neither said it is lost nor tracked the robot
+    /// right again.
     carried: bool,
     /// Odometry at the last scan, where a carried localiser's odometry goes on from.
     odometry: Option<Pose2>,
@@ -36,7 +37,7 @@ pub(super) struct Kidnapping {
     refused: usize,
     /// Said lost while not carried.
     lost_uncarried: usize,
-    /// Errors of the poses published as tracking, other than while carried and not yet lost.
+    /// Errors of the poses published as tracking, other than while carried.
     tracked_m: Vec<f64>,
     tracked_wrong: usize,
     search_ms: Vec<f64>,
