@@ -222,7 +222,8 @@ impl Kidnapping {
         let wrong_while_carried: usize = self.kidnaps.iter().map(|k| k.tracked_wrong).sum();
         let most_wrong = self.kidnaps.iter().map(|k| k.tracked_wrong).max();
         let search_ms = sorted(self.search_ms.clone());
-        let rms = (self.tracked_m.iter().map(|e| e * e).sum::<f64>()
+        // (A fold from +0: an empty f64 sum is -0, printed as such.)
+        let rms = (self.tracked_m.iter().fold(0.0, |sum, e| sum + e * e)
             / self.tracked_m.len().max(1) as f64)
             .sqrt();
         println!(
