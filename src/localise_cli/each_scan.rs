@@ -14,17 +14,12 @@ use lidarfleet_proto::localisation::Pose2;
 
 use super::growing::Growing;
 use super::{
-    peer, pose_error, quantile, relations, robot_points, sorted, EvalLocaliseArgs, LinkErrors, Log,
-    StartNoise,
+    failed, peer, pose_error, quantile, relations, robot_points, sorted, EvalLocaliseArgs,
+    LinkErrors, Log, StartNoise,
 };
 
 /// Bins of `eval localise --global`'s calibration table (0.2 wide).
 const CONFIDENCE_BINS: usize = 5;
-
-/// A failure: over 0.3 m or 5 deg from the reference pose.
-fn failed((m, deg): (f64, f64)) -> bool {
-    m > 0.3 || deg > 5.0
-}
 
 /// The log's scans to localise, one by one, in `map` (made of its other scans, `started` when
 /// the map was begun); prints the figures, and with `--json` a last line of JSON.

@@ -12,7 +12,7 @@ use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
-use super::{pose_error, quantile, sorted, EvalSimArgs};
+use super::{failed, pose_error, quantile, sorted, EvalSimArgs};
 
 /// The service's localiser driven alongside the evaluation's own tracker.
 pub(super) struct Kidnapping {
@@ -130,7 +130,7 @@ impl Kidnapping {
             .update(field, &self.matcher, points.to_vec(), odometry);
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         let (e_m, e_deg) = pose_error(update.pose, truth);
-        let wrong = !(e_m <= 0.3 && e_deg <= 5.0);
+        let wrong = failed((e_m, e_deg));
         match update.event {
             Some(Event::Lost) if self.carried => {
                 self.carried = false;

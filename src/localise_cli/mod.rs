@@ -467,6 +467,11 @@ fn pose_error(pose: Pose2, truth: Pose2) -> (f64, f64) {
     )
 }
 
+/// A failure, or a wrong pose: over 0.3 m or 5 deg from the reference (the measure).
+fn failed((m, deg): (f64, f64)) -> bool {
+    m > 0.3 || deg > 5.0
+}
+
 fn sorted(mut values: Vec<f64>) -> Vec<f64> {
     values.sort_by(f64::total_cmp);
     values

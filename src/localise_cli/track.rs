@@ -12,7 +12,9 @@ use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::LocaliserStatus;
 
 use super::growing::Growing;
-use super::{pose_error, quantile, robot_points, sorted, EvalLocaliseArgs, Log, StartNoise};
+use super::{
+    failed, pose_error, quantile, robot_points, sorted, EvalLocaliseArgs, Log, StartNoise,
+};
 
 /// `eval localise --track`: the localised scans, in the log's order, through the service's
 /// [`Localiser`] with the log's wheel odometry.
@@ -87,7 +89,7 @@ pub(super) fn eval_track(
         }
         let truth = scan.pose;
         let (e_m, e_deg) = pose_error(update.pose, truth);
-        let wrong = !(e_m <= 0.3 && e_deg <= 5.0);
+        let wrong = failed((e_m, e_deg));
         match &update.event {
             Some(Event::Searched(_)) => search_ms.push(ms),
             Some(Event::Refused(found)) => {
