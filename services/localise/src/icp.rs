@@ -171,6 +171,7 @@ pub fn align_with_prior(
     } else {
         HUBER_TURNS_AT_MOST
     };
+    let mut swing = Swing::default();
     for iteration in 0..params.iterations {
         let kernel = if iteration < huber_until {
             Kernel::Huber
@@ -246,10 +247,17 @@ pub fn align_with_prior(
         pose.yaw_rad = (pose.yaw_rad + step.z + std::f64::consts::PI)
             .rem_euclid(std::f64::consts::TAU)
             - std::f64::consts::PI;
-        if step.xy().norm() < 1e-5 && step.z.abs() < 1e-5 {
+        let swings = swing.settled(step);
+        if let Some(middle) = swings {
+            pose.x_m -= middle.x;
+            pose.y_m -= middle.y;
+            pose.yaw_rad = wrap(pose.yaw_rad - middle.z);
+        }
+        if swings.is_some() || (step.xy().norm() < 1e-5 && step.z.abs() < 1e-5) {
             if turned && iteration + 1 < huber_until {
                 // Settled under Huber's kernel: now under the final one.
                 huber_until = iteration + 1;
+                swing = Swing::default();
                 continue;
             }
             break;
@@ -330,6 +338,61 @@ const HUBER_TURNS_AT_MOST: usize = 10;
 
 /// How many iterations apart ICP works out again which returns strike a wall's unseen side.
 const UNSEEN_SIDES_EVERY: usize = 5;
+
+/// ICP's last few steps, to tell when the pose jitters in place instead of settling.
+///
+/// Gauss-Newton on the distance field often does not settle: where a return lies on the edge
+/// of one of the field's cells (its gradient is constant within a cell) or on the trimming's
+/// bound, each step changes which side it falls, and the pose goes back and forth by a
+/// fraction of a millimetre until the iterations run out. In the Willow map four runs in five
+/// did, all 30 of their iterations.
+#[derive(Debug, Default)]
+struct Swing {
+    /// The latest steps, newest last.
+    steps: Vec<Vector3<f64>>,
+}
+
+/// How many of the latest steps [`Swing`] looks at.
+const SWING_STEPS: usize = 4;
+
+/// Each of those steps at most this large (a millimetre and 0.06 deg), and together going
+/// back and forth: their sum at most half their lengths' sum, in position and in heading.
+/// Steps as small that keep going one way (a pose sliding slowly along a corridor) are
+/// progress. With 2 mm and 0.11 deg, 2 more windows of the Intel log's `--global` were
+/// confidently wrong (8 against 6), and 2 fewer scans tracked with `--track --extend-map`.
+const SWING_M: f64 = 1e-3;
+const SWING_RAD: f64 = 1e-3;
+
+impl Swing {
+    /// After `step`: if the pose is jittering in place, its move from the mean of the poses
+    /// its latest steps went through (to subtract from the pose).
+    fn settled(&mut self, step: Vector3<f64>) -> Option<Vector3<f64>> {
+        if self.steps.len() == SWING_STEPS {
+            self.steps.remove(0);
+        }
+        self.steps.push(step);
+        if self.steps.len() < SWING_STEPS {
+            return None;
+        }
+        let small = |s: &Vector3<f64>| s.xy().norm() < SWING_M && s.z.abs() < SWING_RAD;
+        let sum: Vector3<f64> = self.steps.iter().sum();
+        let lengths: f64 = self.steps.iter().map(|s| s.xy().norm()).sum();
+        let turns: f64 = self.steps.iter().map(|s| s.z.abs()).sum();
+        let back_and_forth =
+            sum.xy().norm() <= 0.5 * lengths + 1e-9 && sum.z.abs() <= 0.5 * turns + 1e-12;
+        if !(self.steps.iter().all(small) && back_and_forth) {
+            return None;
+        }
+        // The poses the steps went through, from the latest back: the latest less 0, less
+        // the newest step, less the two newest, ...
+        let (mut behind, mut total) = (Vector3::zeros(), Vector3::zeros());
+        for s in self.steps.iter().rev() {
+            total += behind;
+            behind += s;
+        }
+        Some(total / SWING_STEPS as f64)
+    }
+}
 
 /// Whether the return at (x, y) in the map, seen from `pose`, `d` from a wall whose field has
 /// gradient `grad` there, strikes a side of that wall the map never saw.
@@ -585,6 +648,31 @@ pub(crate) mod tests {
         );
         assert!(a.score > 0.9, "{a:?}");
         assert!(a.covariance[0] > 0.0 && a.covariance[0] < 1e-3);
+    }
+
+    #[test]
+    fn steps_that_go_back_and_forth_settle_midway_and_steps_that_go_on_do_not() {
+        let v = Vector3::new;
+        // Two fits 0.2 mm apart, the pose swinging between them: at the fourth step it is at
+        // the first again, and settles midway.
+        let mut swing = Swing::default();
+        let (there, back) = (v(2e-4, 0.0, 1e-4), v(-2e-4, 0.0, -1e-4));
+        for step in [there, back, there] {
+            assert_eq!(swing.settled(step), None);
+        }
+        let middle = swing.settled(back).expect("back and forth");
+        assert!((middle - v(-1e-4, 0.0, -5e-5)).norm() < 1e-12, "{middle}");
+        // Steps as small that keep going the same way are progress.
+        let mut swing = Swing::default();
+        for _ in 0..8 {
+            assert_eq!(swing.settled(v(1e-4, 1e-5, 1e-5)), None);
+        }
+        // Nor is swinging by centimetres settling.
+        let mut swing = Swing::default();
+        for k in 0..8 {
+            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            assert_eq!(swing.settled(v(0.02 * sign, 0.0, 0.0)), None);
+        }
     }
 
     #[test]
