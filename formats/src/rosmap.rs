@@ -209,10 +209,7 @@ impl OccupancyMap {
                 Cell::Unknown => 205,
             }));
         }
-        std::fs::write(&pgm_path, pgm).map_err(|source| MapError::Io {
-            path: pgm_path.clone(),
-            source,
-        })?;
+        write_whole(&pgm_path, &pgm)?;
         let image_name = pgm_path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -221,11 +218,26 @@ impl OccupancyMap {
             "image: {image_name}\nresolution: {}\norigin: [{}, {}, {}]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
             self.resolution_m, self.origin_x_m, self.origin_y_m, self.origin_yaw_rad
         );
-        std::fs::write(yaml_path, yaml).map_err(|source| MapError::Io {
-            path: yaml_path.into(),
-            source,
-        })
+        write_whole(yaml_path, yaml.as_bytes())
     }
+}
+
+/// Writes `bytes` to `path` so that a reader sees the old file or the new one whole, never a
+/// part of it: to a file beside it, then renamed over it. A service writing its grown map
+/// every few seconds (`--write-extended-map`) is read by tools, and by a map_server, while it
+/// runs; written in place, a reader could find the image cut short.
+fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), MapError> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let partial = path.with_file_name(format!(".{name}.partial"));
+    let io = |source| MapError::Io {
+        path: path.into(),
+        source,
+    };
+    std::fs::write(&partial, bytes).map_err(io)?;
+    std::fs::rename(&partial, path).map_err(io)
 }
 
 /// Column and row of the cell holding (x, y) in a grid of `width` x `height` cells of
@@ -458,6 +470,31 @@ mod tests {
         let pgm = std::fs::read(dir.join("m.pgm")).unwrap();
         assert!(pgm.starts_with(b"P5\n"), "{:?}", &pgm[..8]);
         assert_eq!(pgm[pgm.len() - 40..pgm.len() - 38], [205, 254]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_map_saved_over_another_replaces_it_whole_and_leaves_nothing_beside_it() {
+        let dir = std::env::temp_dir().join(format!("rosmap-over-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let yaml = dir.join("grown.yaml");
+        let mut map = OccupancyMap::new_free(40, 30, 0.05, 0.0, 0.0);
+        map.save(&yaml).unwrap();
+        // A reader holding the first image open goes on reading it whole while the second
+        // replaces it: the new one is a new file, renamed over the old name.
+        let mut first = std::fs::File::open(dir.join("grown.pgm")).unwrap();
+        map.fill_rect(0.0, 0.0, 0.5, 0.5, Cell::Occupied);
+        map.save(&yaml).unwrap();
+        let mut before = Vec::new();
+        std::io::Read::read_to_end(&mut first, &mut before).unwrap();
+        assert!(before.iter().rev().take(40 * 30).all(|&v| v == 254));
+        assert_eq!(OccupancyMap::load(&yaml).unwrap(), map);
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["grown.pgm", "grown.yaml"]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
