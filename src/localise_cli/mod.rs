@@ -467,9 +467,11 @@ fn pose_error(pose: Pose2, truth: Pose2) -> (f64, f64) {
     )
 }
 
-/// A failure, or a wrong pose: over 0.3 m or 5 deg from the reference (the measure).
+/// A failure, or a wrong pose: over 0.3 m or 5 deg from the reference (the measure),
+/// or an error that is not a number (a pose gone NaN is wrong, as `--track` and the kidnap
+/// evaluation counted it before this was shared).
 fn failed((m, deg): (f64, f64)) -> bool {
-    m > 0.3 || deg > 5.0
+    !(m <= 0.3 && deg <= 5.0)
 }
 
 fn sorted(mut values: Vec<f64>) -> Vec<f64> {
@@ -570,5 +572,19 @@ impl StartNoise {
             y_m: truth.y_m + self.xy.sample(&mut self.rng),
             yaw_rad: truth.yaw_rad + self.yaw.sample(&mut self.rng),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::failed;
+
+    #[test]
+    fn a_pose_over_the_limits_or_not_a_number_failed() {
+        assert!(!failed((0.3, 5.0)));
+        assert!(failed((0.31, 0.0)));
+        assert!(failed((0.0, 5.1)));
+        assert!(failed((f64::NAN, 0.0)));
+        assert!(failed((0.0, f64::NAN)));
     }
 }
