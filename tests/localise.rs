@@ -902,6 +902,39 @@ fn a_robot_carried_off_in_the_office_is_said_lost_at_once_and_found_again_where_
     assert_eq!(figures["service_tracked_wrong"], 0, "{figures}");
 }
 
+#[test]
+fn a_robot_carried_a_little_along_the_corridor_is_tracked_off_only_where_no_scan_can_tell() {
+    // The same, carried 0.4 m at 45 deg to the corridor, not turned: tracking pulls the pose
+    // back across the corridor at once, but along it the walls say nothing until the next
+    // doorway. Measured (thirty-seventh session, seed 1): 3 carryings, each tracked back
+    // within 3.4 m; 113 poses 0.30-0.33 m off published as tracking meanwhile, 106 of them at
+    // poses where the scan is at least as likely as at the truth. The other 7 are the first
+    // scans after the carrying, as tracking pulls the pose back across the corridor.
+    let figures = simulated_drive(
+        &[
+            "--kidnap-every-m",
+            "8",
+            "--kidnap-m",
+            "0.4",
+            "--kidnap-deg",
+            "0",
+        ],
+        "60",
+    );
+    let count = |k: &str| figures[k].as_u64().unwrap();
+    assert!(count("kidnaps") >= 2, "{figures}");
+    assert_eq!(count("kidnaps_tracked_back"), count("kidnaps"), "{figures}");
+    // A pose the scans say is worse than the truth is not held: at most the first few scans
+    // after each carrying.
+    assert!(
+        count("kidnap_tracked_wrong_while_carried")
+            <= count("kidnap_tracked_wrong_as_likely") + 4 * count("kidnaps"),
+        "{figures}"
+    );
+    assert_eq!(count("service_fixes_wrong"), 0, "{figures}");
+    assert_eq!(count("service_tracked_wrong"), 0, "{figures}");
+}
+
 /// The localise service refuses a map it cannot use before doing anything else: it exits with an
 /// error naming the file and, where one is to blame, the field.
 #[test]

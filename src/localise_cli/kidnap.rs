@@ -1,13 +1,15 @@
 //! `eval localise-sim --kidnap-every-m`: the simulated drive through the `localise` service's
 //! own [`Localiser`], started with no pose, and carried off every so many metres after each
 //! fix (the kidnapped robot): how soon it says it is lost, how far it drives before it is
-//! found again, and whether any pose it publishes as tracking is wrong.
+//! found again, and whether any pose it publishes as tracking is wrong (and if so, whether its
+//! scan could have told: as likely there as at the truth, it could not).
 
 use std::time::Instant;
 
 use lidarfleet_formats::rosmap::OccupancyMap;
 use lidarfleet_localise::field::DistanceField;
 use lidarfleet_localise::global::{GlobalMatcher, GlobalParams};
+use lidarfleet_localise::likelihood::log_likelihood;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start};
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
@@ -49,6 +51,10 @@ struct Kidnap {
     /// Wrong poses published as tracking after it, before the localiser said it was lost or
     /// tracked the robot right again.
     tracked_wrong: usize,
+    /// Of them, those at which the scan is at least as likely as at the true pose
+    /// ([`log_likelihood`]): what no test of the scans against the map could have told apart
+    /// from the truth.
+    tracked_wrong_as_likely: usize,
     /// Metres driven before the localiser said it was lost.
     lost_after_m: Option<f64>,
     /// Or before its tracking found the robot again by itself (a small carrying): within
@@ -160,6 +166,12 @@ impl Kidnapping {
         }
         if let Some(kidnap) = self.kidnaps.last_mut().filter(|_| self.carried) {
             kidnap.tracked_wrong += usize::from(wrong);
+            if wrong
+                && log_likelihood(field, points, update.pose)
+                    >= log_likelihood(field, points, truth)
+            {
+                kidnap.tracked_wrong_as_likely += 1;
+            }
             // Back where the robot is, as near as tracking keeps it (not merely under the
             // 0.3 m that counts as wrong: along a corridor the error can stay just under it).
             if !(e_m <= 0.05 && e_deg <= 1.0) {
@@ -199,6 +211,7 @@ impl Kidnapping {
         self.kidnaps.push(Kidnap {
             at_m: travelled,
             tracked_wrong: 0,
+            tracked_wrong_as_likely: 0,
             lost_after_m: None,
             tracked_back_after_m: None,
             found_after_m: None,
@@ -221,6 +234,7 @@ impl Kidnapping {
             .collect();
         let wrong_while_carried: usize = self.kidnaps.iter().map(|k| k.tracked_wrong).sum();
         let most_wrong = self.kidnaps.iter().map(|k| k.tracked_wrong).max();
+        let wrong_as_likely: usize = self.kidnaps.iter().map(|k| k.tracked_wrong_as_likely).sum();
         let search_ms = sorted(self.search_ms.clone());
         // (A fold from +0: an empty f64 sum is -0, printed as such.)
         let rms = (self.tracked_m.iter().fold(0.0, |sum, e| sum + e * e)
@@ -237,12 +251,14 @@ impl Kidnapping {
         );
         println!(
             "| carried | said lost | metres to say so (worst) | tracked right again by itself \
-             (metres, worst) | wrong poses tracked while carried (most of one) | found again by \
-             a fix | right | metres to find (median, worst) |\n\
-             |---:|---:|---:|---|---:|---:|---:|---|"
+             (metres, worst) | wrong poses tracked while carried (most of one) | of them, the \
+             scan as likely as at the truth | found again by a fix | right | metres to find \
+             (median, worst) |\n\
+             |---:|---:|---:|---|---:|---:|---:|---:|---|"
         );
         println!(
-            "| {n} | {} | {:.2} | {} ({:.1}) | {wrong_while_carried} ({}) | {} | {} | {:.1}, {:.1} |",
+            "| {n} | {} | {:.2} | {} ({:.1}) | {wrong_while_carried} ({}) | {wrong_as_likely} | {} \
+             | {} | {:.1}, {:.1} |",
             noticed.len(),
             noticed.iter().copied().fold(0.0, f64::max),
             tracked_back.len(),
@@ -270,6 +286,7 @@ impl Kidnapping {
         figures["kidnaps_found"] = found_right.len().into();
         figures["kidnaps_tracked_back"] = tracked_back.len().into();
         figures["kidnap_tracked_wrong_while_carried"] = wrong_while_carried.into();
+        figures["kidnap_tracked_wrong_as_likely"] = wrong_as_likely.into();
         figures["kidnap_noticed_after_m_worst"] =
             noticed.iter().copied().fold(0.0, f64::max).into();
         figures["kidnap_found_after_m_median"] = quantile(&found_right, 0.5).into();
