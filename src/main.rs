@@ -45,6 +45,9 @@ enum Command {
     /// The robot's pose in a ROS map from its projected scans and odometry (tracking from an
     /// initial pose).
     Localise(nodes::localise::LocaliseArgs),
+    /// Tell a robot's localiser where the robot is (as RViz's 2D Pose Estimate): it starts
+    /// again from there.
+    SetPose(nodes::localise::SetPoseArgs),
     /// Simulate robots, their sensors and their world, and publish what the sensors measure.
     Sim(nodes::sim::SimArgs),
     /// Print every stream's rate, latency percentiles and losses once a second.
@@ -125,6 +128,7 @@ fn main() -> anyhow::Result<()> {
                 })
                 .await
             }
+            Command::SetPose(args) => nodes::localise::set_pose(args).await,
             Command::Sim(args) => {
                 node::serve("sim", args.node.clone(), |ctx| nodes::sim::run(ctx, args)).await
             }

@@ -335,19 +335,30 @@ fn the_localiser_refuses_bad_options_naming_them() {
         (&["--covariance-inflation", "0.5"], "--covariance-inflation"),
         (&["--covariance-inflation", "inf"], "--covariance-inflation"),
     ];
+    refused_naming(&["localise", "--map", map.to_str().unwrap()], &cases);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `lidarfleet <command> <options>` fails, naming `named` on stderr, for each case.
+fn refused_naming(command: &[&str], cases: &[(&[&str], &str)]) {
     for (options, named) in cases {
-        let output = lidarfleet()
-            .arg("localise")
-            .arg("--map")
-            .arg(&map)
-            .args(options)
-            .output()
-            .unwrap();
+        let output = lidarfleet().args(command).args(*options).output().unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(!output.status.success(), "{options:?} was accepted");
         assert!(stderr.contains(named), "{options:?}: {stderr}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn set_pose_refuses_bad_options_naming_them() {
+    let cases: [(&[&str], &str); 5] = [
+        (&["--pose", "3,6"], "--pose"),
+        (&["--pose", "3,nan,0"], "--pose"),
+        (&["--pose", "3,6,0", "--sigma", "3,5"], "--sigma"),
+        (&["--pose", "3,6,0", "--sigma", "0.2"], "--sigma"),
+        (&["--pose", "3,6,0", "--timeout-s", "0"], "--timeout-s"),
+    ];
+    refused_naming(&["set-pose", "--robot", "r1"], &cases);
 }
 
 #[test]
@@ -382,12 +393,7 @@ fn the_evaluations_refuse_bad_options_naming_them() {
             "--kidnap-m",
         ),
     ];
-    for (options, named) in cases {
-        let output = lidarfleet().arg("eval").args(options).output().unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(!output.status.success(), "{options:?} was accepted");
-        assert!(stderr.contains(named), "{options:?}: {stderr}");
-    }
+    refused_naming(&["eval"], &cases);
 }
 
 #[test]
@@ -444,6 +450,18 @@ struct Setup {
     /// Rectangles of the map (x0, y0, x1, y1 in metres) made unknown, as if the map's own scans
     /// had never looked there.
     unmapped: Vec<[f64; 4]>,
+    /// So many seconds after the localiser starts, `lidarfleet set-pose` tells it where the
+    /// robot is.
+    tell: Vec<(u64, Tell)>,
+}
+
+/// What [`Setup::tell`] tells the localiser.
+#[derive(Clone, Copy)]
+enum Tell {
+    /// The true pose then, moved by x and y (m) and turned (deg).
+    FromTruth([f64; 3]),
+    /// This pose: x, y (m), yaw (deg).
+    At([f64; 3]),
 }
 
 /// Runs the simulated robot l1 through the office with preprocess and `localise <args>` for
@@ -461,9 +479,21 @@ async fn office_run_with(
     seconds: u64,
     setup: Setup,
 ) -> Vec<(lidarfleet_proto::localisation::LocaliserStatus, f64)> {
+    office_run_scraped(localise_args, seconds, setup).await.0
+}
+
+/// [`office_run_with`], and the localiser's metrics at the end.
+async fn office_run_scraped(
+    localise_args: &[&str],
+    seconds: u64,
+    setup: Setup,
+) -> (
+    Vec<(lidarfleet_proto::localisation::LocaliserStatus, f64)>,
+    String,
+) {
     use std::time::{Duration, Instant};
 
-    use common::{free_port, Process};
+    use common::{free_port, scrape, Process};
     use lidarfleet_bus::{open_session, Metrics, Subscriber, TransportOptions};
     use lidarfleet_proto::{topics, RobotId};
 
@@ -507,18 +537,47 @@ async fn office_run_with(
     let _safety = setup.obey_safety.then(|| node("safety", &[]));
     tokio::time::sleep(Duration::from_secs(setup.localise_after_s)).await;
     let map_arg = map.to_string_lossy().to_string();
+    let metrics_port = free_port();
+    let metrics_addr = format!("--metrics-addr=127.0.0.1:{metrics_port}");
     // The simulator's walls are its map's occupied cells, hit at their faces.
-    let mut args = vec!["--map", map_arg.as_str(), "--walls", "at-faces"];
+    let mut args = vec![
+        "--map",
+        map_arg.as_str(),
+        "--walls",
+        "at-faces",
+        &metrics_addr,
+    ];
     args.extend_from_slice(localise_args);
     let _localise = node("localise", &args);
     let mut truths: Vec<(u64, f64, f64)> = Vec::new();
     let mut out = Vec::new();
     let started = Instant::now();
+    let mut tell = setup.tell.iter().peekable();
+    let mut last_truth = None;
+    let mut told = Vec::new();
     while started.elapsed() < Duration::from_secs(seconds) {
+        let next_tell = tell.peek().map_or(Duration::from_secs(seconds), |(s, _)| {
+            Duration::from_secs(*s)
+        });
         tokio::select! {
+            _ = tokio::time::sleep_until((started + next_tell).into()), if tell.peek().is_some() => {
+                let Some((_, what)) = tell.next() else { continue };
+                let [x, y, deg] = match (*what, last_truth) {
+                    (Tell::At(pose), _) => pose,
+                    (Tell::FromTruth([dx, dy, ddeg]), Some((x, y, yaw))) => {
+                        [x + dx, y + dy, f64::to_degrees(yaw) + ddeg]
+                    }
+                    (Tell::FromTruth(_), None) => panic!("no truth to tell from"),
+                };
+                let pose = format!("--pose={x},{y},{deg}");
+                let mut command = lidarfleet();
+                command.args(["set-pose", "--robot", "l1", "--connect", &endpoint, &pose]);
+                told.push(Process::start(&mut command));
+            }
             received = truth.recv() => {
                 let t = received.unwrap().message;
                 truths.push((t.header.stamp_ns, t.pose.x_m, t.pose.y_m));
+                last_truth = Some((t.pose.x_m, t.pose.y_m, t.pose.yaw_rad));
             }
             received = poses.recv() => {
                 let p = received.unwrap().message;
@@ -528,8 +587,9 @@ async fn office_run_with(
             }
         }
     }
+    let metrics = scrape(metrics_port).unwrap_or_default();
     let _ = std::fs::remove_dir_all(&dir);
-    out
+    (out, metrics)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -619,6 +679,61 @@ async fn with_no_initial_pose_the_localiser_finds_the_robot_and_tracks_it() {
         after.len()
     );
     assert!(worst < 0.5, "worst error after relocalising {worst} m");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn a_localiser_told_where_the_robot_is_tracks_it_from_there_and_refuses_a_pose_off_its_map() {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
+    let _serial = common::serial();
+    // With no pose the corridor keeps the localiser searching for about 25 s (above). At 4 s
+    // it is told a pose outside the map, which it refuses; at 7 s one 0.18 m and 4 deg from
+    // the truth, known to 0.2 m and 5 deg (`set-pose`'s default).
+    let setup = Setup {
+        tell: vec![
+            (4, Tell::At([100.0, 100.0, 0.0])),
+            (7, Tell::FromTruth([0.15, -0.1, 4.0])),
+        ],
+        ..Setup::default()
+    };
+    let (run, metrics) = office_run_scraped(&[], 13, setup).await;
+    let first = run
+        .iter()
+        .position(|(s, _)| *s != LocaliserStatus::Relocalising)
+        .unwrap_or_else(|| panic!("never told: {:?}", &run[run.len().saturating_sub(5)..]));
+    // Searching until told (the pose off the map changed nothing), then tracking from the
+    // pose told, matched across its uncertainty first.
+    let tracking = run[first..]
+        .iter()
+        .position(|(s, _)| *s == LocaliserStatus::Tracking)
+        .expect("never tracking after being told");
+    assert!(
+        tracking < 5
+            && run[first..first + tracking]
+                .iter()
+                .all(|(s, _)| *s == LocaliserStatus::Initialising),
+        "{:?}",
+        &run[first..first + tracking + 1]
+    );
+    let (after, rmse, worst) = tracking_errors(&run[first..]);
+    println!(
+        "told after {first} poses; then {} tracked, RMSE {rmse:.3} m, worst {worst:.3} m",
+        after.len()
+    );
+    assert!(after.len() > 100, "{} poses tracked", after.len());
+    assert!(worst < 0.3 && rmse < 0.05, "RMSE {rmse} m, worst {worst} m");
+    let count = |name: &str| common::metric(&metrics, name).unwrap_or(0.0);
+    assert_eq!(
+        count("lidarfleet_localise_initial_poses_total"),
+        1.0,
+        "{metrics}"
+    );
+    assert_eq!(
+        count("lidarfleet_localise_initial_poses_refused_total"),
+        1.0,
+        "{metrics}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

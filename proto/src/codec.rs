@@ -38,10 +38,11 @@ pub enum MessageKind {
     GroundTruthPose = 10,
     Vibration = 11,
     ServoAngle = 12,
+    InitialPose = 13,
 }
 
 impl MessageKind {
-    const ALL: [MessageKind; 12] = [
+    const ALL: [MessageKind; 13] = [
         MessageKind::LaserScan,
         MessageKind::PointCloud,
         MessageKind::Imu,
@@ -54,6 +55,7 @@ impl MessageKind {
         MessageKind::GroundTruthPose,
         MessageKind::Vibration,
         MessageKind::ServoAngle,
+        MessageKind::InitialPose,
     ];
 
     /// The kind whose tag is `tag`, if any.
@@ -76,6 +78,7 @@ impl MessageKind {
             MessageKind::GroundTruthPose => "ground_truth_pose",
             MessageKind::Vibration => "vibration",
             MessageKind::ServoAngle => "servo_angle",
+            MessageKind::InitialPose => "initial_pose",
         }
     }
 }
@@ -311,6 +314,7 @@ mod tests {
         round_trip(testutil::truth());
         round_trip(testutil::vibration());
         round_trip(testutil::servo());
+        round_trip(testutil::initial_pose());
     }
 
     #[test]
@@ -416,6 +420,7 @@ mod tests {
         let _ = decode::<crate::safety::SafetyState>(bytes);
         let _ = decode::<crate::safety::HazardList>(bytes);
         let _ = decode::<crate::localisation::PoseEstimate>(bytes);
+        let _ = decode::<crate::localisation::InitialPose>(bytes);
         let _ = peek_header(bytes);
     }
 

@@ -11,6 +11,7 @@
 //! fleet/<robot>/servo/<servo>/angle      servo tilt          (ServoAngle)
 //! fleet/<robot>/camera/<camera>/detections                   (CameraDetections)
 //! fleet/<robot>/pose                     localisation        (PoseEstimate)
+//! fleet/<robot>/pose/initial             where to start again (InitialPose; to localise)
 //! fleet/<robot>/safety/state             go / slow / stop    (SafetyState)
 //! fleet/<robot>/safety/hazards           hazards             (HazardList; lossless)
 //! fleet/<robot>/safety/hazards/history   queryable: the hazard lists sent last, for recovery
@@ -154,6 +155,10 @@ pub fn camera_detections(robot: &RobotId, camera: &str) -> String {
 
 pub fn pose(robot: &RobotId) -> String {
     stream(robot, "pose")
+}
+
+pub fn initial_pose(robot: &RobotId) -> String {
+    stream(robot, "pose/initial")
 }
 
 pub fn safety_state(robot: &RobotId) -> String {

@@ -4,7 +4,8 @@
 //!
 //! - [`sensors`]: raw sensor data ([`sensors::LaserScan`], [`sensors::PointCloud`],
 //!   [`sensors::Imu`], [`sensors::WheelOdometry`], [`sensors::CameraDetections`]);
-//! - [`localisation`]: [`localisation::PoseEstimate`] (pose, covariance, quality, status);
+//! - [`localisation`]: [`localisation::PoseEstimate`] (pose, covariance, quality, status) and
+//!   [`localisation::InitialPose`] (where the localiser starts again);
 //! - [`safety`]: [`safety::SafetyState`], [`safety::HazardList`], [`safety::Alert`];
 //! - [`sim`]: [`sim::GroundTruthPose`], published by the simulator on its own key and read only
 //!   by evaluation code.

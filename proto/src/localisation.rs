@@ -85,6 +85,36 @@ pub struct PoseEstimate {
     pub status: LocaliserStatus,
 }
 
+/// Where an operator (or a fleet manager) says a robot is: the localiser starts again from
+/// it, as ROS's `initialpose` restarts AMCL. The localiser matches its next scans across
+/// `sigma` before it tracks, and refuses a pose outside its map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InitialPose {
+    pub header: Header,
+    /// The localiser's map frame ([`Frame::Map`]); another frame is refused.
+    pub frame: Frame,
+    pub pose: Pose2,
+    /// How well it is known, one deviation: x and y in metres, yaw in radians (all zero:
+    /// exactly).
+    pub sigma: [f64; 3],
+}
+
+impl Message for InitialPose {
+    const KIND: MessageKind = MessageKind::InitialPose;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.header.validate()?;
+        finite("pose", &[self.pose.x_m, self.pose.y_m, self.pose.yaw_rad])?;
+        finite("sigma", &self.sigma)?;
+        if let Some((k, s)) = self.sigma.iter().enumerate().find(|(_, s)| **s < 0.0) {
+            return Err(format!("sigma[{k}] is negative: {s}"));
+        }
+        Ok(())
+    }
+}
+
 impl Message for PoseEstimate {
     const KIND: MessageKind = MessageKind::PoseEstimate;
     fn header(&self) -> &Header {

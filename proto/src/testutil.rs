@@ -1,7 +1,7 @@
 //! One valid example of every message, for round-trip and fuzz tests.
 
 use crate::header::{Frame, Header};
-use crate::localisation::{LocaliserStatus, Pose2, PoseEstimate};
+use crate::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
 use crate::safety::{
     Alert, Hazard, HazardKind, HazardList, InputAge, OrientedBox, SafetyDecision, SafetyState,
     Severity,
@@ -109,6 +109,19 @@ pub fn pose() -> PoseEstimate {
         covariance: [0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.001],
         match_quality: 0.93,
         status: LocaliserStatus::Tracking,
+    }
+}
+
+pub fn initial_pose() -> InitialPose {
+    InitialPose {
+        header: header(),
+        frame: Frame::Map,
+        pose: Pose2 {
+            x_m: 3.0,
+            y_m: 6.0,
+            yaw_rad: 0.1,
+        },
+        sigma: [0.2, 0.2, 0.09],
     }
 }
 

@@ -3,7 +3,7 @@
 use std::marker::PhantomData;
 
 use crate::keys::{self, RobotId};
-use crate::localisation::PoseEstimate;
+use crate::localisation::{InitialPose, PoseEstimate};
 use crate::safety::{Alert, HazardList, SafetyState};
 use crate::sensors::{
     CameraDetections, Imu, LaserScan, PointCloud, ServoAngle, Vibration, WheelOdometry,
@@ -96,6 +96,10 @@ pub fn camera_detections(robot: &RobotId, camera: &str) -> Topic<CameraDetection
 }
 pub fn pose(robot: &RobotId) -> Topic<PoseEstimate> {
     Topic::new(keys::pose(robot), DeliveryClass::Status)
+}
+/// To the localiser: reliable, and rare.
+pub fn initial_pose(robot: &RobotId) -> Topic<InitialPose> {
+    Topic::new(keys::initial_pose(robot), DeliveryClass::Status)
 }
 pub fn safety_state(robot: &RobotId) -> Topic<SafetyState> {
     Topic::new(keys::safety_state(robot), DeliveryClass::SafetyCritical)

@@ -56,7 +56,7 @@ use lidarfleet_localise::mapping::{GrowthParams, MapExtension, MapParams, PosedS
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::TrackerParams;
 use lidarfleet_proto::localisation::wrap_angle as wrap;
-use lidarfleet_proto::localisation::{LocaliserStatus, Pose2, PoseEstimate};
+use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::sensors::WheelOdometry;
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
@@ -282,35 +282,28 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         confirm_deg: args.confirm_deg,
         trial_scans: args.relocalise_trial_scans,
     };
-    // Wider than this is not knowing where the robot is: leave out --initial-pose, and the
-    // whole map is searched.
-    let initial_sigma = match args.initial_sigma.as_slice() {
-        [xy, yaw] if (0.0..=2.0).contains(xy) && (0.0..=45.0).contains(yaw) => {
-            [*xy, *xy, yaw.to_radians()]
-        }
-        other => anyhow::bail!(
-            "--initial-sigma wants xy_m,yaw_deg, at most 2 m and 45 deg (wider: leave out \
-             --initial-pose and the whole map is searched), got {other:?}"
-        ),
-    };
     let start = match args.initial_pose.as_slice() {
-        [] => Start::Unknown,
-        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Start::At {
-            pose: Pose2 {
-                x_m: *x,
-                y_m: *y,
-                yaw_rad: yaw.to_radians(),
-            },
-            sigma: initial_sigma,
-        },
-        other => {
-            anyhow::bail!("--initial-pose wants x,y,yaw_deg (three finite numbers), got {other:?}")
+        [] => {
+            given_sigma(&args.initial_sigma, "--initial-sigma")?;
+            Start::Unknown
+        }
+        pose => {
+            let (pose, sigma) = given_pose(
+                (pose, "--initial-pose"),
+                (&args.initial_sigma, "--initial-sigma"),
+            )?;
+            Start::At { pose, sigma }
         }
     };
     let mut localiser = Localiser::new(params, start);
-    let mut growth = args
-        .extend_map
-        .then(|| Growth::new(map, walls, args.write_extended_map.clone(), &ctx.metrics));
+    let mut growth = args.extend_map.then(|| {
+        Growth::new(
+            map.clone(),
+            walls,
+            args.write_extended_map.clone(),
+            &ctx.metrics,
+        )
+    });
     let mut scans = Subscriber::declare(
         &ctx.session,
         &topics::projected(&robot, &args.sensor),
@@ -319,6 +312,21 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     .await?;
     let odometry =
         Subscriber::declare(&ctx.session, &topics::odometry(&robot), &ctx.metrics).await?;
+    let mut told =
+        Subscriber::declare(&ctx.session, &topics::initial_pose(&robot), &ctx.metrics).await?;
+    let restarts: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_initial_poses",
+        "Initial poses taken from `pose/initial`: the localiser started again from each",
+        restarts.clone(),
+    );
+    let restarts_refused: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_initial_poses_refused",
+        "Initial poses refused (another frame than the map's, outside the map, or known too \
+         poorly to track from); the localiser went on as it was",
+        restarts_refused.clone(),
+    );
     // Odometry is read as it comes, also while a scan is being matched or searched for, and
     // each scan takes the odometry of its own stamp.
     let history = Arc::new(Mutex::new(OdometryHistory::new(ODOMETRY_SPAN_NS)));
@@ -368,7 +376,33 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         if odometry_task.is_finished() {
             return odometry_task.await?.context("odometry");
         }
-        let scan = scans.recv().await?.message;
+        let scan = tokio::select! {
+            scan = scans.recv() => scan?.message,
+            message = told.recv() => {
+                match start_at(&message?.message, &map) {
+                    Ok(start) => {
+                        restarts.inc();
+                        if let Start::At { pose, sigma } = start {
+                            tracing::info!(
+                                "told the robot is at ({:.2}, {:.2}, {:.1} deg), known to {:.2} m \
+                                 and {:.1} deg: starting again from there",
+                                pose.x_m,
+                                pose.y_m,
+                                pose.yaw_rad.to_degrees(),
+                                sigma[0].max(sigma[1]),
+                                sigma[2].to_degrees()
+                            );
+                        }
+                        localiser.restart(start);
+                    }
+                    Err(why) => {
+                        restarts_refused.inc();
+                        tracing::warn!("initial pose refused: {why}");
+                    }
+                }
+                continue;
+            }
+        };
         if let Some(rebuilt) = growth.as_mut().and_then(Growth::finished) {
             field = rebuilt.await?;
         }
@@ -494,6 +528,186 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             growth.offer(scan.header.stamp_ns, pose, &covariance, &points_kept);
         }
     }
+}
+
+/// An initial pose known to more than this is no pose to track from: the whole map is
+/// searched instead.
+const MAX_SIGMA_M: f64 = 2.0;
+const MAX_SIGMA_DEG: f64 = 45.0;
+
+/// Whether a pose known to within `xy_m` and `yaw_rad` (one deviation) can be tracked from.
+fn knowable(xy_m: f64, yaw_rad: f64) -> bool {
+    (0.0..=MAX_SIGMA_M).contains(&xy_m) && (0.0..=MAX_SIGMA_DEG.to_radians()).contains(&yaw_rad)
+}
+
+/// A pose given as x,y,yaw_deg known to `sigma` given as xy_m,yaw_deg, each named by its
+/// option.
+fn given_pose(
+    (pose, pose_option): (&[f64], &str),
+    (sigma, sigma_option): (&[f64], &str),
+) -> anyhow::Result<(Pose2, [f64; 3])> {
+    let sigma = given_sigma(sigma, sigma_option)?;
+    match pose {
+        [x, y, yaw] if [x, y, yaw].iter().all(|v| v.is_finite()) => Ok((
+            Pose2 {
+                x_m: *x,
+                y_m: *y,
+                yaw_rad: wrap(yaw.to_radians()),
+            },
+            sigma,
+        )),
+        other => {
+            anyhow::bail!("{pose_option} wants x,y,yaw_deg (three finite numbers), got {other:?}")
+        }
+    }
+}
+
+/// A pose's uncertainty given as xy_m,yaw_deg (`option` names it): x, y in metres and yaw in
+/// radians. Wider than [`knowable`] is not knowing where the robot is.
+fn given_sigma(sigma: &[f64], option: &str) -> anyhow::Result<[f64; 3]> {
+    match sigma {
+        [xy, yaw] if knowable(*xy, yaw.to_radians()) => Ok([*xy, *xy, yaw.to_radians()]),
+        other => anyhow::bail!(
+            "{option} wants xy_m,yaw_deg, at most {MAX_SIGMA_M} m and {MAX_SIGMA_DEG} deg \
+             (wider: give no pose, and the whole map is searched), got {other:?}"
+        ),
+    }
+}
+
+/// `lidarfleet set-pose`.
+#[derive(Debug, Clone, Args)]
+pub struct SetPoseArgs {
+    #[command(flatten)]
+    pub node: NodeArgs,
+    /// Where the robot is, in its localiser's map frame: x,y,yaw_deg.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        required = true
+    )]
+    pub pose: Vec<f64>,
+    /// How well: xy_m,yaw_deg (one deviation); 0,0 takes the pose as exact.
+    #[arg(long, value_delimiter = ',', default_value = "0.2,5")]
+    pub sigma: Vec<f64>,
+    /// How long to wait for the robot's localiser to be reachable, then for its next pose.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
+}
+
+/// Tells a robot's localiser where the robot is (as RViz's "2D Pose Estimate" tells AMCL):
+/// one [`InitialPose`] on `fleet/<robot>/pose/initial`, once the localiser subscribes to it;
+/// then prints the first pose the localiser publishes for a scan taken after it (stamps are
+/// the sensors' clocks, which are this host's unless a recording is played back with its
+/// own).
+pub async fn set_pose(args: SetPoseArgs) -> anyhow::Result<()> {
+    use std::time::Duration;
+
+    let robot: RobotId = args.node.member("localise").parse().context("--robot")?;
+    let (pose, sigma) = given_pose((&args.pose, "--pose"), (&args.sigma, "--sigma"))?;
+    anyhow::ensure!(
+        args.timeout_s > 0.0 && args.timeout_s.is_finite(),
+        "--timeout-s must be positive, got {}",
+        args.timeout_s
+    );
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    let session = lidarfleet_bus::open_session(&args.node.transport)
+        .await
+        .context("opening the Zenoh session")?;
+    let metrics = lidarfleet_bus::Metrics::new("set-pose", robot.as_str());
+    let out = Publisher::declare(&session, &topics::initial_pose(&robot), &metrics).await?;
+    let mut poses = Subscriber::declare(&session, &topics::pose(&robot), &metrics).await?;
+    let reached = tokio::time::timeout(timeout, async {
+        while !out.has_subscribers().await {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await;
+    anyhow::ensure!(
+        reached.is_ok(),
+        "no localiser subscribes to {} within {} s",
+        out.key(),
+        args.timeout_s
+    );
+    let now_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    out.put(&InitialPose {
+        header: Header::new(robot.as_str(), "set-pose".to_string(), 0, now_ns),
+        frame: Frame::Map,
+        pose,
+        sigma,
+    })
+    .await?;
+    println!(
+        "told {robot}'s localiser: ({:.2}, {:.2}, {:.1} deg), known to {} m and {} deg",
+        pose.x_m,
+        pose.y_m,
+        pose.yaw_rad.to_degrees(),
+        sigma[0],
+        sigma[2].to_degrees()
+    );
+    let after = async {
+        loop {
+            let p = poses.recv().await?.message;
+            if p.header.stamp_ns >= now_ns {
+                return Ok::<_, BusError>(p);
+            }
+        }
+    };
+    match tokio::time::timeout(timeout, after).await {
+        Ok(received) => {
+            let p = received?;
+            println!(
+                "its next pose: ({:.2}, {:.2}, {:.1} deg), {:?}, match quality {:.2}",
+                p.pose.x_m,
+                p.pose.y_m,
+                p.pose.yaw_rad.to_degrees(),
+                p.status,
+                p.match_quality
+            );
+        }
+        Err(_) => println!(
+            "no pose from it for a scan taken since within {} s (is it receiving scans?)",
+            args.timeout_s
+        ),
+    }
+    if let Err(e) = session.close().await {
+        tracing::warn!("closing the Zenoh session: {e}");
+    }
+    Ok(())
+}
+
+/// Where an initial pose on `pose/initial` says the localiser starts again, or why it cannot.
+fn start_at(told: &InitialPose, map: &OccupancyMap) -> Result<Start, String> {
+    let InitialPose {
+        frame, pose, sigma, ..
+    } = told;
+    if *frame != Frame::Map {
+        return Err(format!("in the {frame:?} frame, not the map's"));
+    }
+    if map.cell_of(pose.x_m, pose.y_m).is_none() {
+        return Err(format!(
+            "({:.2}, {:.2}) is outside the map",
+            pose.x_m, pose.y_m
+        ));
+    }
+    if !(knowable(sigma[0], sigma[2]) && knowable(sigma[1], sigma[2])) {
+        return Err(format!(
+            "known only to {:.2} m, {:.2} m and {:.1} deg: at most {MAX_SIGMA_M} m and \
+             {MAX_SIGMA_DEG} deg can be tracked from",
+            sigma[0],
+            sigma[1],
+            sigma[2].to_degrees()
+        ));
+    }
+    Ok(Start::At {
+        pose: Pose2 {
+            yaw_rad: wrap(pose.yaw_rad),
+            ..*pose
+        },
+        sigma: *sigma,
+    })
 }
 
 /// `--extend-map`: the map grown by the scans the localiser tracks, its distance field rebuilt
@@ -675,3 +889,43 @@ fn lock(
 /// their stamps, and each was searched for alone, so no window ever grew. A minute at 50 Hz is
 /// 3000 readings.
 const ODOMETRY_SPAN_NS: u64 = 60_000_000_000;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn told(frame: Frame, x_m: f64, sigma: [f64; 3]) -> InitialPose {
+        InitialPose {
+            header: Header::new("r1", "test".to_string(), 1, 1),
+            frame,
+            pose: Pose2 {
+                x_m,
+                y_m: 1.0,
+                yaw_rad: 7.0,
+            },
+            sigma,
+        }
+    }
+
+    #[test]
+    fn an_initial_pose_is_taken_only_in_the_map_frame_on_the_map_and_known_well_enough() {
+        // 4 x 4 m from (0, 0).
+        let map = OccupancyMap::new_free(80, 80, 0.05, 0.0, 0.0);
+        let sigma = [0.2, 0.2, 5f64.to_radians()];
+        let start = start_at(&told(Frame::Map, 2.0, sigma), &map).unwrap();
+        let Start::At { pose, sigma: taken } = start else {
+            panic!("{start:?}")
+        };
+        assert_eq!((pose.x_m, pose.y_m, taken), (2.0, 1.0, sigma));
+        assert!((pose.yaw_rad - (7.0 - std::f64::consts::TAU)).abs() < 1e-12);
+        for (bad, named) in [
+            (told(Frame::Odom, 2.0, sigma), "frame"),
+            (told(Frame::Map, 5.0, sigma), "outside the map"),
+            (told(Frame::Map, 2.0, [3.0, 0.2, 0.1]), "known only to"),
+            (told(Frame::Map, 2.0, [0.2, 0.2, 1.0]), "known only to"),
+        ] {
+            let why = start_at(&bad, &map).unwrap_err();
+            assert!(why.contains(named), "{why}");
+        }
+    }
+}

@@ -172,6 +172,15 @@ impl Localiser {
         self
     }
 
+    /// Starts again from `start` (where an operator says the robot is), as [`Self::new`]
+    /// would: whatever it was doing (tracking, searching, a fix on trial) is dropped. The
+    /// odometry reading at the last scan is kept, so the next scan is predicted by the motion
+    /// since, as [`Self::with_odometry`] does.
+    pub fn restart(&mut self, start: Start) {
+        let odometry = self.odometry_at_last_scan;
+        *self = Self::new(self.params.clone(), start).with_odometry(odometry);
+    }
+
     pub fn is_relocalising(&self) -> bool {
         matches!(self.mode, Mode::Relocalising)
     }
@@ -453,6 +462,39 @@ mod tests {
         let mut not_told = Localiser::new(LocaliserParams::default(), exactly);
         let update = drive_on(&mut not_told, world, 1, None);
         assert!(update.poor, "{update:?}");
+    }
+
+    #[test]
+    fn a_searching_localiser_told_where_the_robot_is_tracks_it_from_there() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let world = (&map, &field, &matcher);
+        let mut localiser = Localiser::new(LocaliserParams::default(), Start::Unknown);
+        for k in 0..2 {
+            let update = drive_on(&mut localiser, world, k, None);
+            assert_eq!(update.status, LocaliserStatus::Relocalising, "scan {k}");
+        }
+        // Told, between scans 1 and 2, a pose 0.15 m and 4 deg off scan 1's, known to 0.2 m and
+        // 5 deg: the next scan is predicted from it by odometry's motion since scan 1, matched
+        // across that uncertainty, and tracked.
+        let told = Pose2 {
+            x_m: drive(1).0.x_m + 0.1,
+            y_m: drive(1).0.y_m - 0.1,
+            yaw_rad: 4f64.to_radians(),
+        };
+        localiser.restart(Start::At {
+            pose: told,
+            sigma: [0.2, 0.2, 5f64.to_radians()],
+        });
+        assert!(!localiser.is_relocalising());
+        let update = drive_on(&mut localiser, world, 2, None);
+        assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+        assert!(error(update.pose, drive(2).0) < 0.02, "{update:?}");
+        // Told again, with no pose: it searches the whole map.
+        localiser.restart(Start::Unknown);
+        let update = drive_on(&mut localiser, world, 3, None);
+        assert_eq!(update.status, LocaliserStatus::Relocalising, "{update:?}");
     }
 
     #[test]
