@@ -313,6 +313,7 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
     }
     end_to_end_latency_from_both_robots_to_the_base();
     the_router_refuses_strangers_and_impersonators();
+    an_operator_on_the_base_tells_a_robot_where_it_is();
     a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
     every_process_reconnects_after_the_router_restarts();
     a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete();
@@ -369,6 +370,107 @@ fn end_to_end_latency_from_both_robots_to_the_base() {
             }
         }
     });
+}
+
+/// An operator's tool on the base station (its identity, through the router) tells r1's
+/// localiser where r1 is, as `lidarfleet set-pose` does: r1's localiser, which may still be
+/// searching (the robots start with no pose), tracks from it at once, and counts it.
+fn an_operator_on_the_base_tells_a_robot_where_it_is() {
+    use lidarfleet_bus::{Metrics, Publisher, Subscriber};
+    use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
+    use lidarfleet_proto::sim::GroundTruthPose;
+    use lidarfleet_proto::{topics, Frame, Header, RobotId};
+
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let session = router_client().await;
+        let metrics = Metrics::new("test", "compose");
+        let r1 = RobotId::new("r1").unwrap();
+        let mut truths: Subscriber<GroundTruthPose> =
+            Subscriber::declare(&session, &topics::ground_truth(&r1), &metrics)
+                .await
+                .unwrap();
+        let mut poses: Subscriber<PoseEstimate> =
+            Subscriber::declare(&session, &topics::pose(&r1), &metrics)
+                .await
+                .unwrap();
+        let tell = Publisher::declare(&session, &topics::initial_pose(&r1), &metrics)
+            .await
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !tell.has_subscribers().await {
+            assert!(Instant::now() < deadline, "r1's localiser never subscribed");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let truth = truths.recv().await.unwrap().message;
+        tell.put(&InitialPose {
+            header: Header::new("base", "compose-test".to_string(), 1, truth.header.stamp_ns),
+            frame: Frame::Map,
+            pose: Pose2 {
+                x_m: truth.pose.x_m + 0.1,
+                y_m: truth.pose.y_m - 0.1,
+                yaw_rad: truth.pose.yaw_rad + 3f64.to_radians(),
+            },
+            sigma: [0.2, 0.2, 5f64.to_radians()],
+        })
+        .await
+        .unwrap();
+        // The poses of scans taken from 0.5 s after: each compared with the latest truth.
+        let from_ns = truth.header.stamp_ns + 500_000_000;
+        let mut latest = truth.pose;
+        let mut tracked = Vec::new();
+        let end = tokio::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            tokio::select! {
+                t = truths.recv() => latest = t.unwrap().message.pose,
+                p = poses.recv() => {
+                    let p = p.unwrap().message;
+                    if p.header.stamp_ns >= from_ns {
+                        let error = (p.pose.x_m - latest.x_m).hypot(p.pose.y_m - latest.y_m);
+                        tracked.push((p.status, error));
+                    }
+                }
+                _ = tokio::time::sleep_until(end) => break,
+            }
+        }
+        println!(
+            "told r1 where it is: then {} poses, the first {:?}",
+            tracked.len(),
+            &tracked[..tracked.len().min(3)]
+        );
+        assert!(
+            tracked.len() > 50,
+            "{} poses from r1 after telling it",
+            tracked.len()
+        );
+        // Tracking from it (a scan now and then not matched says Degraded), never searching.
+        let matched: Vec<f64> = tracked
+            .iter()
+            .filter(|(s, _)| *s == LocaliserStatus::Tracking)
+            .map(|(_, e)| *e)
+            .collect();
+        assert!(
+            10 * matched.len() >= 9 * tracked.len()
+                && tracked.iter().all(|(s, _)| matches!(
+                    s,
+                    LocaliserStatus::Tracking | LocaliserStatus::Degraded
+                ))
+                && matched.iter().all(|e| *e < 0.3),
+            "{tracked:?}"
+        );
+    });
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let taken = query("lidarfleet_localise_initial_poses_total{host=\"r1\"}");
+        if taken.iter().any(|(_, v)| *v == 1.0) {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "r1's localiser did not count it: {taken:?}"
+        );
+        std::thread::sleep(Duration::from_secs(3));
+    }
 }
 
 /// `GET /metrics` of a process of the robot whose simulator container is `sim_service`, from
