@@ -537,6 +537,11 @@ struct Walk {
     refined: usize,
 }
 
+/// About how many of a scan's points a walk refines its pose on ([`IcpParams::most_points`]):
+/// as many as its likelihood is cast from ([`log_likelihood`]). A push-broom scan has 600 or
+/// more; a level scanner's 180 (the Intel log) are refined on all of them.
+const WALK_POINTS: usize = 300;
+
 /// How many of a window's latest scans carry their own places to its search
 /// ([`ScanWindow::push_and_relocalise`]).
 const CARRIED_SCANS: usize = 6;
@@ -830,6 +835,14 @@ impl ScanWindow {
             add(a);
         }
         let first = self.scans.front().map_or(0, |s| s.id);
+        // Only the poses of a walk's steps count, scored on the points its likelihood casts.
+        // A Willow relocalisation took 10-15 % less time (up to 35 % while this machine ran
+        // slow) with every place the same; the office's 30 % less (docs/BENCHMARKS.md,
+        // thirty-seventh session).
+        let walk_icp = IcpParams {
+            most_points: WALK_POINTS,
+            ..icp
+        };
         let walks = map_in_parallel(&starts, |a| {
             let mut steps = vec![Step {
                 id: latest.id,
@@ -864,7 +877,7 @@ impl ScanWindow {
                     sigma: matcher.params.link_sigma(back),
                 };
                 let b = if later.matched {
-                    align(field, &earlier.points, from, &icp)
+                    align(field, &earlier.points, from, &walk_icp)
                 } else {
                     align_turned(
                         field,
@@ -872,7 +885,7 @@ impl ScanWindow {
                         from,
                         &[0.0, 4.0, -4.0],
                         Some(&link),
-                        &icp,
+                        &walk_icp,
                     )
                 };
                 steps.push(Step {

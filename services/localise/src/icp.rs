@@ -43,6 +43,12 @@ pub struct IcpParams {
     /// grown (`--extend-map`) from 2.93-3.02 cm to 2.83-2.93 cm. The search over the whole
     /// map refines its places with both sides matched ([`crate::global`]).
     pub one_sided_walls: bool,
+    /// Iterate on about this many of the scan's points, evenly thinned (0: all of them); the
+    /// score and covariance are of all of them, at the pose the thinned ones reach. A search's
+    /// walk back through its window ([`crate::global`]) refines each of its places at each
+    /// scan, from three headings: its likelihood is cast from about 300 points, and so are
+    /// its fits.
+    pub most_points: usize,
 }
 
 impl Default for IcpParams {
@@ -57,6 +63,7 @@ impl Default for IcpParams {
             orientation_trim_rad: 10f64.to_radians(),
             orientation_kernel: Kernel::GemanMcClure,
             one_sided_walls: true,
+            most_points: 0,
         }
     }
 }
@@ -147,10 +154,18 @@ pub fn align_with_prior(
     params: &IcpParams,
     prior: Option<&Prior>,
 ) -> Alignment {
+    let stride = match params.most_points {
+        0 => 1,
+        most => points.len().div_ceil(most).max(1),
+    };
+    // Each point iterated on stands for `stride` of the scan's: the prior weighs as much
+    // against them as against the whole scan.
     let prior_weight = prior.map(|p| {
         (
             p.pose,
-            Vector3::from_fn(|i, _| (params.huber_m / p.sigma[i].max(1e-9)).powi(2)),
+            Vector3::from_fn(|i, _| {
+                (params.huber_m / p.sigma[i].max(1e-9)).powi(2) / stride as f64
+            }),
         )
     });
     let mut pose = initial;
@@ -186,7 +201,7 @@ pub fn align_with_prior(
         let (mut h, mut g) = (Matrix3::zeros(), Vector3::zeros());
         let mut used = 0usize;
         let (s, c) = pose.yaw_rad.sin_cos();
-        for (k, p) in points.iter().enumerate() {
+        for (k, p) in points.iter().enumerate().step_by(stride) {
             let (x, y) = (
                 pose.x_m + c * p[0] - s * p[1],
                 pose.y_m + s * p[0] + c * p[1],
@@ -701,6 +716,54 @@ pub(crate) mod tests {
                 "{independent:?} {default:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_scan_thinned_for_its_iterations_settles_where_the_whole_scan_does_and_is_scored_whole() {
+        // The corridor below, the prediction 0.1 m across it and held there at 1 cm: the
+        // match is the scan's pull across the corridor against the prior's.
+        let mut map = OccupancyMap::new_free(800, 40, 0.05, 0.0, 0.0);
+        map.fill_rect(0.0, 0.0, 40.0, 0.1, Cell::Occupied);
+        map.fill_rect(0.0, 1.9, 40.0, 2.0, Cell::Occupied);
+        map.fill_rect(19.0, 0.1, 19.1, 0.6, Cell::Occupied);
+        let field = DistanceField::new(&map, 1.0);
+        let truth = Pose2 {
+            x_m: 20.0,
+            y_m: 1.0,
+            yaw_rad: 0.02,
+        };
+        let points = scan(&map, truth, 0.005, 3);
+        let predicted = Pose2 { y_m: 1.1, ..truth };
+        let prior = Prior {
+            pose: predicted,
+            sigma: [0.01, 0.01, 1f64.to_radians()],
+        };
+        let whole = align_with_prior(
+            &field,
+            &points,
+            predicted,
+            &IcpParams::default(),
+            Some(&prior),
+        );
+        let thinned = IcpParams {
+            most_points: points.len() / 4,
+            ..IcpParams::default()
+        };
+        let a = align_with_prior(&field, &points, predicted, &thinned, Some(&prior));
+        // The prior pulls the whole scan 2 cm its way; a quarter of the points, each standing
+        // for four, is pulled as far.
+        assert!(whole.pose.y_m - truth.y_m > 0.01, "{whole:?}");
+        assert!(
+            (a.pose.y_m - whole.pose.y_m).abs() < 0.002,
+            "{a:?} against {whole:?}"
+        );
+        assert!(
+            (a.pose.x_m - whole.pose.x_m).abs() < 0.005,
+            "{a:?} against {whole:?}"
+        );
+        // Scored on every point, not the quarter.
+        assert!(a.inliers > points.len() / 2, "{a:?}");
+        assert_eq!(a.inliers, whole.inliers);
     }
 
     #[test]
