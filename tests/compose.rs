@@ -386,14 +386,6 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
         let session = router_client().await;
         let metrics = Metrics::new("test", "compose");
         let r1 = RobotId::new("r1").unwrap();
-        let mut truths: Subscriber<GroundTruthPose> =
-            Subscriber::declare(&session, &topics::ground_truth(&r1), &metrics)
-                .await
-                .unwrap();
-        let mut poses: Subscriber<PoseEstimate> =
-            Subscriber::declare(&session, &topics::pose(&r1), &metrics)
-                .await
-                .unwrap();
         let tell = Publisher::declare(&session, &topics::initial_pose(&r1), &metrics)
             .await
             .unwrap();
@@ -402,6 +394,16 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
             assert!(Instant::now() < deadline, "r1's localiser never subscribed");
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
+        // Subscribed only now: what queued while waiting would be seconds old (a CI run told
+        // r1 a pose 1 m behind it so).
+        let mut truths: Subscriber<GroundTruthPose> =
+            Subscriber::declare(&session, &topics::ground_truth(&r1), &metrics)
+                .await
+                .unwrap();
+        let mut poses: Subscriber<PoseEstimate> =
+            Subscriber::declare(&session, &topics::pose(&r1), &metrics)
+                .await
+                .unwrap();
         let truth = truths.recv().await.unwrap().message;
         tell.put(&InitialPose {
             header: Header::new("base", "compose-test".to_string(), 1, truth.header.stamp_ns),
@@ -415,24 +417,29 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
         })
         .await
         .unwrap();
-        // The poses of scans taken from 0.5 s after: each compared with the latest truth.
+        // The poses of scans taken from 0.5 s after, each compared with the truth nearest in
+        // time (the containers share the host's clock).
         let from_ns = truth.header.stamp_ns + 500_000_000;
-        let mut latest = truth.pose;
-        let mut tracked = Vec::new();
+        let (mut seen, mut published) = (vec![truth], Vec::new());
         let end = tokio::time::Instant::now() + Duration::from_secs(10);
         loop {
             tokio::select! {
-                t = truths.recv() => latest = t.unwrap().message.pose,
-                p = poses.recv() => {
-                    let p = p.unwrap().message;
-                    if p.header.stamp_ns >= from_ns {
-                        let error = (p.pose.x_m - latest.x_m).hypot(p.pose.y_m - latest.y_m);
-                        tracked.push((p.status, error));
-                    }
-                }
+                t = truths.recv() => seen.push(t.unwrap().message),
+                p = poses.recv() => published.push(p.unwrap().message),
                 _ = tokio::time::sleep_until(end) => break,
             }
         }
+        let tracked: Vec<(LocaliserStatus, f64)> = published
+            .iter()
+            .filter(|p| p.header.stamp_ns >= from_ns)
+            .filter_map(|p| {
+                let t = seen
+                    .iter()
+                    .min_by_key(|t| t.header.stamp_ns.abs_diff(p.header.stamp_ns))?;
+                let error = (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m);
+                Some((p.status, error))
+            })
+            .collect();
         println!(
             "told r1 where it is: then {} poses, the first {:?}",
             tracked.len(),

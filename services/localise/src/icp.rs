@@ -720,18 +720,11 @@ pub(crate) mod tests {
 
     #[test]
     fn a_scan_thinned_for_its_iterations_settles_where_the_whole_scan_does_and_is_scored_whole() {
-        // The corridor below, the prediction 0.1 m across it and held there at 1 cm: the
-        // match is the scan's pull across the corridor against the prior's.
-        let mut map = OccupancyMap::new_free(800, 40, 0.05, 0.0, 0.0);
-        map.fill_rect(0.0, 0.0, 40.0, 0.1, Cell::Occupied);
-        map.fill_rect(0.0, 1.9, 40.0, 2.0, Cell::Occupied);
+        // A corridor with a stub of wall along it, the prediction 0.1 m across it and held
+        // there at 1 cm: the match is the scan's pull across the corridor against the prior's.
+        let mut map = corridor();
         map.fill_rect(19.0, 0.1, 19.1, 0.6, Cell::Occupied);
-        let field = DistanceField::new(&map, 1.0);
-        let truth = Pose2 {
-            x_m: 20.0,
-            y_m: 1.0,
-            yaw_rad: 0.02,
-        };
+        let (field, truth) = (DistanceField::new(&map, 1.0), in_the_corridor());
         let points = scan(&map, truth, 0.005, 3);
         let predicted = Pose2 { y_m: 1.1, ..truth };
         let prior = Prior {
@@ -766,18 +759,27 @@ pub(crate) mod tests {
         assert_eq!(a.inliers, whole.inliers);
     }
 
-    #[test]
-    fn a_prior_holds_only_the_directions_the_scan_leaves_open() {
-        // A corridor 1.6 m wide and 40 m long: its walls fix y and yaw, not x.
+    /// A corridor 1.6 m wide and 40 m long: its walls fix y and yaw, not x.
+    fn corridor() -> OccupancyMap {
         let mut map = OccupancyMap::new_free(800, 40, 0.05, 0.0, 0.0);
         map.fill_rect(0.0, 0.0, 40.0, 0.1, Cell::Occupied);
         map.fill_rect(0.0, 1.9, 40.0, 2.0, Cell::Occupied);
-        let field = DistanceField::new(&map, 1.0);
-        let truth = Pose2 {
+        map
+    }
+
+    /// Midway along [`corridor`], turned a little.
+    fn in_the_corridor() -> Pose2 {
+        Pose2 {
             x_m: 20.0,
             y_m: 1.0,
             yaw_rad: 0.02,
-        };
+        }
+    }
+
+    #[test]
+    fn a_prior_holds_only_the_directions_the_scan_leaves_open() {
+        let map = corridor();
+        let (field, truth) = (DistanceField::new(&map, 1.0), in_the_corridor());
         let points = scan(&map, truth, 0.005, 3);
         let predicted = Pose2 {
             x_m: 20.3,
