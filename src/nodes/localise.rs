@@ -629,9 +629,7 @@ pub async fn set_pose(args: SetPoseArgs) -> anyhow::Result<()> {
         out.key(),
         args.timeout_s
     );
-    let now_ns = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
+    let now_ns = lidarfleet_bus::clock::now_ns();
     out.put(&InitialPose {
         header: Header::new(robot.as_str(), "set-pose".to_string(), 0, now_ns),
         frame: Frame::Map,

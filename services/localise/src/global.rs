@@ -538,8 +538,9 @@ struct Walk {
 }
 
 /// About how many of a scan's points a walk refines its pose on ([`IcpParams::most_points`]):
-/// as many as its likelihood is cast from ([`log_likelihood`]). A push-broom scan has 600 or
-/// more; a level scanner's 180 (the Intel log) are refined on all of them.
+/// as many as its likelihood is cast from ([`log_likelihood`]). A Willow push-broom scan has
+/// 370-470 (every second one is used); a level scanner's 180 (the Intel log) are refined on
+/// all of them.
 const WALK_POINTS: usize = 300;
 
 /// How many of a window's latest scans carry their own places to its search

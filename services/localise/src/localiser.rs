@@ -475,7 +475,7 @@ mod tests {
             let update = drive_on(&mut localiser, world, k, None);
             assert_eq!(update.status, LocaliserStatus::Relocalising, "scan {k}");
         }
-        // Told, between scans 1 and 2, a pose 0.15 m and 4 deg off scan 1's, known to 0.2 m and
+        // Told, between scans 1 and 2, a pose 0.14 m and 4 deg off scan 1's, known to 0.2 m and
         // 5 deg: the next scan is predicted from it by odometry's motion since scan 1, matched
         // across that uncertainty, and tracked.
         let told = Pose2 {
