@@ -38,7 +38,9 @@
 //! long search would have been linked to whatever odometry had been read by then (once the
 //! odometry queue overflowed during the search, seconds old), metres from where it was taken.
 //! Where the history does not reach a scan's stamp yet but the stream is alive, the scan waits
-//! up to 50 ms for it ([`odometry_at`]).
+//! up to 50 ms for it ([`odometry_at`]). Where the robot's odometry has a gap at a scan's
+//! stamp (a cut link, a stalled publisher), the scan is held back, not matched, so that the
+//! next scan with odometry is predicted by the whole motion through the gap ([`OdometryGap`]).
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -350,6 +352,15 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Scans with no odometry at their stamp (none yet, or none within 100 ms of it)",
         without_odometry.clone(),
     );
+    let held: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_scans_held_for_odometry",
+        "Scans not matched because the robot's odometry, heard before, had a gap at their stamp \
+         (a cut link, a stalled publisher): the next scan with odometry is predicted by the \
+         whole motion since (see `OdometryGap`)",
+        held.clone(),
+    );
+    let mut gap = OdometryGap::default();
     let odometry_task = tokio::spawn(follow_odometry(odometry, history.clone(), reorders));
     let out = Publisher::declare(&ctx.session, &topics::pose(&robot), &ctx.metrics).await?;
     let poor: Counter = Counter::default();
@@ -407,6 +418,41 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             field = rebuilt.await?;
         }
         let odom_now = odometry_at(&history, scan.header.stamp_ns).await?;
+        if odom_now.is_some() {
+            if let Some((held, over)) = gap.closed(Instant::now()) {
+                tracing::info!(
+                    "odometry back: {held} scans held over {:.1} s, this one predicted by the \
+                     motion since the last before them",
+                    over.as_secs_f64()
+                );
+            }
+        } else {
+            let heard = lock(&history)?.newest().is_some();
+            match gap.scan_without_odometry(heard, Instant::now()) {
+                WithoutOdometry::Hold { first } => {
+                    held.inc();
+                    if first {
+                        tracing::warn!(
+                            "no odometry at the scans' stamps (the newest reading is older): \
+                             holding the scans back until it returns (or {ODOMETRY_GAP_SCANS} \
+                             have come over {} s), so that the next is predicted by all the \
+                             motion since",
+                            ODOMETRY_GAP_HOLD.as_secs_f64()
+                        );
+                    }
+                    continue;
+                }
+                WithoutOdometry::GiveUp => {
+                    tracing::warn!(
+                        "no odometry for {ODOMETRY_GAP_SCANS} scans over {} s: where the \
+                         robot went meanwhile is unknown, relocalising",
+                        ODOMETRY_GAP_HOLD.as_secs_f64()
+                    );
+                    localiser.restart(Start::Unknown);
+                }
+                WithoutOdometry::Unpredicted => {}
+            }
+        }
         if odom_now.is_none() {
             without_odometry.inc();
             unpredicted_in_a_row += 1;
@@ -842,6 +888,77 @@ async fn follow_odometry(
 /// Scans without odometry in a row (a second at 40 Hz) before the localiser warns of it.
 const UNPREDICTED_WARNING: u32 = 40;
 
+/// The scans of a robot whose odometry has been heard, but which has none at their stamps: a
+/// gap in its stream (a link cut, a stalled publisher), or odometry gone for good.
+///
+/// Matched without odometry, such a scan is predicted from the last pose, however far the
+/// robot drove meanwhile, and the step of the next scan with odometry starts from none: the
+/// motion through the gap is lost. A robot localised on the base station, cut off for 10 s
+/// while driving along the office corridor, was then published as tracking 11 m behind where
+/// it was, the corridor fitting its scans there as well (the Compose test). Held back instead,
+/// the gap's scans leave the last scan's odometry reading in place, so the first scan after
+/// it is predicted by odometry's whole motion since: a long step, matched across its drift.
+/// Odometry is a running total, and loses nothing by readings that never arrived.
+///
+/// Scans are held until they have kept coming without odometry for [`ODOMETRY_GAP_HOLD`] and
+/// [`ODOMETRY_GAP_SCANS`]; then odometry is taken to be gone, where the robot went is unknown,
+/// and the localiser relocalises. Both, because scans stop with odometry when the whole link
+/// is cut (a CI run held 10 scans over 10.8 s), and come back in a burst of those queued
+/// (58 held in 0.1 s).
+#[derive(Debug, Default)]
+struct OdometryGap {
+    /// When the first scan of the gap was held, and how many have been.
+    since: Option<(Instant, u64)>,
+    given_up: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WithoutOdometry {
+    /// Not matched: the next scan with odometry carries the motion through the gap. `first` of
+    /// this gap.
+    Hold { first: bool },
+    /// Held for [`ODOMETRY_GAP_HOLD`] already: relocalise, then match without odometry.
+    GiveUp,
+    /// Matched from the last pose (a robot without odometry, or one that gave up on it).
+    Unpredicted,
+}
+
+impl OdometryGap {
+    /// A scan at `now` had odometry at its stamp: the scans held before it and for how long,
+    /// if any were.
+    fn closed(&mut self, now: Instant) -> Option<(u64, std::time::Duration)> {
+        let held = self
+            .since
+            .map(|(since, held)| (held, now.duration_since(since)));
+        *self = Self::default();
+        held
+    }
+
+    /// A scan arrived at `now` with no odometry at its stamp; `heard`: whether the robot's
+    /// odometry was ever received.
+    fn scan_without_odometry(&mut self, heard: bool, now: Instant) -> WithoutOdometry {
+        if !heard || self.given_up {
+            return WithoutOdometry::Unpredicted;
+        }
+        let (since, held) = self.since.get_or_insert((now, 0));
+        if now.duration_since(*since) < ODOMETRY_GAP_HOLD || *held < ODOMETRY_GAP_SCANS {
+            *held += 1;
+            WithoutOdometry::Hold { first: *held == 1 }
+        } else {
+            self.given_up = true;
+            WithoutOdometry::GiveUp
+        }
+    }
+}
+
+/// How long scans are held back for odometry that has a gap ([`OdometryGap`]): longer than the
+/// robot's link takes to come back through the router (within 5 s, docs/BENCHMARKS.md), as
+/// its odometry and scans reconnect separately.
+const ODOMETRY_GAP_HOLD: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// And how many scans at least ([`OdometryGap`]): a second and a quarter at 40 Hz.
+const ODOMETRY_GAP_SCANS: u64 = 50;
+
 /// How long a scan waits for odometry that is late, not missing.
 const ODOMETRY_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
 
@@ -903,6 +1020,49 @@ mod tests {
             },
             sigma,
         }
+    }
+
+    #[test]
+    fn scans_in_a_gap_of_odometry_are_held_until_it_returns_or_50_have_come_over_5_s() {
+        use std::time::Duration;
+        use WithoutOdometry::*;
+
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut gap = OdometryGap::default();
+        // A robot whose odometry was never heard is matched without it, as before.
+        assert_eq!(gap.scan_without_odometry(false, at(0)), Unpredicted);
+        assert_eq!(gap.closed(at(0)), None, "nothing held");
+        // A gap: held, then closed by a scan with odometry.
+        assert_eq!(gap.scan_without_odometry(true, at(0)), Hold { first: true });
+        assert_eq!(
+            gap.scan_without_odometry(true, at(4_900)),
+            Hold { first: false }
+        );
+        assert_eq!(gap.closed(at(5_000)), Some((2, Duration::from_secs(5))));
+        // A link cut: a scan, none for 10 s, then a few; still held.
+        for ms in [6_000, 16_000, 16_025, 16_050] {
+            let held = gap.scan_without_odometry(true, at(ms));
+            assert_eq!(held, Hold { first: ms == 6_000 }, "{ms}");
+        }
+        assert_eq!(
+            gap.closed(at(16_100)),
+            Some((4, Duration::from_millis(10_100)))
+        );
+        // Odometry gone: 50 scans held over 5 s, then given up on, then matched without
+        // odometry until it returns.
+        for k in 0..50 {
+            let held = gap.scan_without_odometry(true, at(20_000 + 100 * k));
+            assert_eq!(held, Hold { first: k == 0 }, "{k}");
+        }
+        assert_eq!(gap.scan_without_odometry(true, at(25_000)), GiveUp);
+        assert_eq!(gap.scan_without_odometry(true, at(25_025)), Unpredicted);
+        assert_eq!(gap.closed(at(26_000)), Some((50, Duration::from_secs(6))));
+        assert_eq!(
+            gap.scan_without_odometry(true, at(13_000)),
+            Hold { first: true },
+            "a new gap is held again"
+        );
     }
 
     #[test]

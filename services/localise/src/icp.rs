@@ -760,7 +760,7 @@ pub(crate) mod tests {
     }
 
     /// A corridor 1.6 m wide and 40 m long: its walls fix y and yaw, not x.
-    fn corridor() -> OccupancyMap {
+    pub(crate) fn corridor() -> OccupancyMap {
         let mut map = OccupancyMap::new_free(800, 40, 0.05, 0.0, 0.0);
         map.fill_rect(0.0, 0.0, 40.0, 0.1, Cell::Occupied);
         map.fill_rect(0.0, 1.9, 40.0, 2.0, Cell::Occupied);

@@ -389,7 +389,7 @@ impl Localiser {
 mod tests {
     use super::*;
     use crate::global::GlobalParams;
-    use crate::icp::tests::{room, scan};
+    use crate::icp::tests::{corridor, room, scan};
     use lidarfleet_formats::rosmap::OccupancyMap;
 
     fn pose(x_m: f64, y_m: f64, yaw_deg: f64) -> Pose2 {
@@ -462,6 +462,55 @@ mod tests {
         let mut not_told = Localiser::new(LocaliserParams::default(), exactly);
         let update = drive_on(&mut not_told, world, 1, None);
         assert!(update.poor, "{update:?}");
+    }
+
+    /// Why the service holds back the scans of a gap in odometry (a cut link) rather than
+    /// matching them without it (`OdometryGap` in `lidarfleet localise`).
+    #[test]
+    fn scans_left_out_of_a_gap_in_odometry_lose_no_motion_and_one_matched_without_it_does() {
+        let map = corridor();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let at = |x_m: f64| pose(x_m, 1.0, 0.0);
+        let odometry_origin = pose(-3.0, 1.0, 30.0);
+        let start = Start::At {
+            pose: at(5.0),
+            sigma: [0.0; 3],
+        };
+        let [mut held, mut unpredicted] = [0, 1].map(|_| {
+            Localiser::new(LocaliserParams::default(), start)
+                .with_odometry(Some(odometry_origin.compose(&at(5.0))))
+        });
+        let mut seed = 0;
+        let mut next = |localiser: &mut Localiser, x_m: f64, odometry: bool| {
+            seed += 1;
+            let points = scan(&map, at(x_m), 0.005, seed);
+            let reading = odometry.then(|| odometry_origin.compose(&at(x_m)));
+            localiser.update(&field, &matcher, points, reading)
+        };
+        for k in 1..=10 {
+            for localiser in [&mut held, &mut unpredicted] {
+                let update = next(localiser, 5.0 + 0.1 * f64::from(k), true);
+                assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+            }
+        }
+        // The robot drives 8 m with no odometry heard (nor scans); the first scan back, at
+        // 14 m, comes before its odometry does. Matched without it, from the last pose, it
+        // fits the corridor there, 8 m behind, and is taken.
+        let update = next(&mut unpredicted, 14.0, false);
+        assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+        assert!(error(update.pose, at(14.0)) > 7.5, "{update:?}");
+        // The next scans have odometry again: the one that held the gap's scan back is
+        // predicted by the whole 8 m and tracks; the other goes on 8 m behind, tracking.
+        for k in 1..=5 {
+            let x_m = 14.0 + 0.1 * f64::from(k);
+            let update = next(&mut held, x_m, true);
+            assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+            assert!(error(update.pose, at(x_m)) < 0.05, "{update:?}");
+            let update = next(&mut unpredicted, x_m, true);
+            assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+            assert!(error(update.pose, at(x_m)) > 7.5, "{update:?}");
+        }
     }
 
     #[test]

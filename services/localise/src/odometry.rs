@@ -14,6 +14,11 @@ use lidarfleet_proto::localisation::Pose2;
 /// How far past the newest reading a pose may be extrapolated (at its last speed).
 pub const MAX_EXTRAPOLATION_NS: u64 = 100_000_000;
 
+/// Readings further apart than this have a gap between them (a cut link, a stalled
+/// publisher): the robot's path through it is not known to be straight, and the stamps in it
+/// have no pose.
+pub const MAX_GAP_NS: u64 = 500_000_000;
+
 /// The readings of the last `span_ns`, oldest first.
 #[derive(Debug, Clone)]
 pub struct OdometryHistory {
@@ -57,7 +62,8 @@ impl OdometryHistory {
 
     /// The pose at `stamp_ns`: interpolated between the readings around it; past the newest by
     /// at most [`MAX_EXTRAPOLATION_NS`], extrapolated from the last two; `None` before the
-    /// oldest kept or further past the newest.
+    /// oldest kept, further past the newest, or where the readings it lies between (or, past
+    /// the newest, the last two) are more than [`MAX_GAP_NS`] apart.
     pub fn at(&self, stamp_ns: u64) -> Option<Pose2> {
         let k = self.readings.partition_point(|(s, _)| *s <= stamp_ns);
         let (before, after) = match k {
@@ -74,6 +80,12 @@ impl OdometryHistory {
                 (self.readings[self.readings.len() - 2], newest)
             }
         };
+        if stamp_ns == before.0 {
+            return Some(before.1);
+        }
+        if after.0 - before.0 > MAX_GAP_NS {
+            return None;
+        }
         let t = (stamp_ns as f64 - before.0 as f64) / (after.0 as f64 - before.0 as f64);
         let (a, b) = (before.1, after.1);
         Some(Pose2 {
@@ -116,6 +128,35 @@ mod tests {
         assert!((ahead.x_m - 0.06).abs() < 1e-9, "{ahead:?}");
         assert!(history.at(40_000_000 + MAX_EXTRAPOLATION_NS + 1).is_none());
         assert_eq!(history.at(0).unwrap(), pose(0.0, 170.0));
+    }
+
+    #[test]
+    fn a_stamp_in_a_gap_of_the_readings_has_no_pose() {
+        let mut history = OdometryHistory::new(60_000_000_000);
+        // 1 m/s, then nothing for 10 s (a cut link) while the robot turns a corner.
+        for k in 0..10u64 {
+            history.push(k * 20_000_000, pose(0.02 * k as f64, 0.0));
+        }
+        let resumed = 180_000_000 + 10_000_000_000;
+        history.push(resumed, pose(5.0, 90.0));
+        assert!(history.at(5_000_000_000).is_none(), "in the gap");
+        assert!(
+            history.at(resumed + 20_000_000).is_none(),
+            "extrapolated across it"
+        );
+        assert_eq!(history.at(resumed).unwrap(), pose(5.0, 90.0));
+        history.push(resumed + 20_000_000, pose(5.0, 91.0));
+        let ahead = history.at(resumed + 30_000_000).unwrap();
+        assert!(
+            (ahead.yaw_rad - 91.5f64.to_radians()).abs() < 1e-9,
+            "{ahead:?}"
+        );
+        assert_eq!(history.at(100_000_000).unwrap().x_m, 0.1);
+        assert_eq!(
+            history.at(180_000_000).unwrap().x_m,
+            0.18,
+            "the last before"
+        );
     }
 
     #[test]
