@@ -135,14 +135,19 @@ services:
     ipc: "service:r2-sim"
     volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
 
+  # r2 is a robot too small to localise itself: its localiser runs on the base station, a
+  # client of the router with the base's identity, taking r2's projected scans and odometry
+  # through r2's TLS link and publishing r2's poses back through it (DESIGN.md: localisation
+  # runs on the robot or the base).
   r2-localise:
     <<: *image
-    depends_on: [r2-sim]
-    environment: *r2
-    command: ["localise", "--map", "/maps/office.yaml", "--walls", "at-faces", "--listen", "tcp/127.0.0.1:7454", "--metrics-addr", "0.0.0.0:9104"]
-    network_mode: "service:r2-sim"
-    ipc: "service:r2-sim"
-    volumes: ["r2-tmp:/tmp", "./deploy/certs/r2:/certs:ro"]
+    depends_on: [router]
+    environment:
+      LIDARFLEET_ROBOT: r2
+      LIDARFLEET_TLS_DIR: /certs
+    command: ["localise", "--map", "/maps/office.yaml", "--walls", "at-faces", "--zenoh-mode", "client", "--connect", "tls/router:7447", "--metrics-addr", "0.0.0.0:9104"]
+    networks: [base]
+    volumes: ["./deploy/certs/base:/certs:ro"]
 
 networks:
   base:

@@ -10,11 +10,14 @@ scrape_configs:
     static_configs:
       - targets: ["router:9100", "monitor:9100"]
         labels: {host: base}
+      # r2's localiser runs on the base station (compose.yaml).
+      - targets: ["r2-localise:9104"]
+        labels: {host: base}
   - job_name: r1
     static_configs:
       - targets: ["r1-sim:9101", "r1-sim:9102", "r1-sim:9103", "r1-sim:9104"]
         labels: {host: r1}
   - job_name: r2
     static_configs:
-      - targets: ["r2-sim:9101", "r2-sim:9102", "r2-sim:9103", "r2-sim:9104"]
+      - targets: ["r2-sim:9101", "r2-sim:9102", "r2-sim:9103"]
         labels: {host: r2}

@@ -236,11 +236,17 @@ async fn next_state(
         .message
 }
 
-/// Stops the deployment however the test ends.
+/// Stops the deployment however the test ends; on a failure, first prints the end of every
+/// container's log (what a CI run leaves to go on).
 struct Down;
 
 impl Drop for Down {
     fn drop(&mut self) {
+        if std::thread::panicking() {
+            if let Some(mut c) = compose() {
+                let _ = c.args(["logs", "--no-color", "--tail", "40"]).status();
+            }
+        }
         if let Some(mut c) = compose() {
             let _ = c.args(["down", "-v", "--remove-orphans"]).output();
         }
@@ -313,10 +319,13 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
     }
     end_to_end_latency_from_both_robots_to_the_base();
     the_router_refuses_strangers_and_impersonators();
-    an_operator_on_the_base_tells_a_robot_where_it_is();
+    // r1 localises itself; r2's localiser runs on the base station (compose.yaml).
+    an_operator_on_the_base_tells_a_robot_where_it_is("r1", "r1");
+    an_operator_on_the_base_tells_a_robot_where_it_is("r2", "base");
     a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
     every_process_reconnects_after_the_router_restarts();
     a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete();
+    a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut();
 }
 
 /// Figures (docs/BENCHMARKS.md): from acquisition on a robot to receipt by a base-station
@@ -372,10 +381,12 @@ fn end_to_end_latency_from_both_robots_to_the_base() {
     });
 }
 
-/// An operator's tool on the base station (its identity, through the router) tells r1's
-/// localiser where r1 is, as `lidarfleet set-pose` does: r1's localiser, which may still be
-/// searching (the robots start with no pose), tracks from it at once, and counts it.
-fn an_operator_on_the_base_tells_a_robot_where_it_is() {
+/// An operator's tool on the base station (its identity, through the router) tells `robot`'s
+/// localiser, which runs on `host`, where the robot is, as `lidarfleet set-pose` does: the
+/// localiser, which may still be searching (the robots start with no pose), tracks from it at
+/// once, and counts it. Figures (docs/BENCHMARKS.md): the poses' latency from the scan's
+/// acquisition to a router client, which is where the robot's own processes get them too.
+fn an_operator_on_the_base_tells_a_robot_where_it_is(robot: &str, host: &str) {
     use lidarfleet_bus::{Metrics, Publisher, Subscriber};
     use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
     use lidarfleet_proto::sim::GroundTruthPose;
@@ -385,23 +396,26 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
     runtime.block_on(async {
         let session = router_client().await;
         let metrics = Metrics::new("test", "compose");
-        let r1 = RobotId::new("r1").unwrap();
-        let tell = Publisher::declare(&session, &topics::initial_pose(&r1), &metrics)
+        let id = RobotId::new(robot).unwrap();
+        let tell = Publisher::declare(&session, &topics::initial_pose(&id), &metrics)
             .await
             .unwrap();
         let deadline = Instant::now() + Duration::from_secs(30);
         while !tell.has_subscribers().await {
-            assert!(Instant::now() < deadline, "r1's localiser never subscribed");
+            assert!(
+                Instant::now() < deadline,
+                "{robot}'s localiser never subscribed"
+            );
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         // Subscribed only now: what queued while waiting would be seconds old (a CI run told
         // r1 a pose 1 m behind it so).
         let mut truths: Subscriber<GroundTruthPose> =
-            Subscriber::declare(&session, &topics::ground_truth(&r1), &metrics)
+            Subscriber::declare(&session, &topics::ground_truth(&id), &metrics)
                 .await
                 .unwrap();
         let mut poses: Subscriber<PoseEstimate> =
-            Subscriber::declare(&session, &topics::pose(&r1), &metrics)
+            Subscriber::declare(&session, &topics::pose(&id), &metrics)
                 .await
                 .unwrap();
         let truth = truths.recv().await.unwrap().message;
@@ -420,12 +434,16 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
         // The poses of scans taken from 0.5 s after, each compared with the truth nearest in
         // time (the containers share the host's clock).
         let from_ns = truth.header.stamp_ns + 500_000_000;
-        let (mut seen, mut published) = (vec![truth], Vec::new());
+        let (mut seen, mut published, mut latency_ms) = (vec![truth], Vec::new(), Vec::new());
         let end = tokio::time::Instant::now() + Duration::from_secs(10);
         loop {
             tokio::select! {
                 t = truths.recv() => seen.push(t.unwrap().message),
-                p = poses.recv() => published.push(p.unwrap().message),
+                p = poses.recv() => {
+                    let p = p.unwrap();
+                    latency_ms.push(p.latency_s * 1e3);
+                    published.push(p.message);
+                }
                 _ = tokio::time::sleep_until(end) => break,
             }
         }
@@ -440,14 +458,19 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
                 Some((p.status, error))
             })
             .collect();
+        latency_ms.sort_by(f64::total_cmp);
+        let at = |q: f64| latency_ms[((latency_ms.len() - 1) as f64 * q).round() as usize];
         println!(
-            "told r1 where it is: then {} poses, the first {:?}",
+            "told {robot} (localised on {host}) where it is: then {} poses, the first {:?}; \
+             latency from the scan's acquisition to a router client p50 {:.2} ms, p99 {:.2} ms",
             tracked.len(),
-            &tracked[..tracked.len().min(3)]
+            &tracked[..tracked.len().min(3)],
+            at(0.5),
+            at(0.99)
         );
         assert!(
             tracked.len() > 50,
-            "{} poses from r1 after telling it",
+            "{} poses from {robot} after telling it",
             tracked.len()
         );
         // Tracking from it (a scan now and then not matched says Degraded), never searching.
@@ -466,15 +489,20 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is() {
             "{tracked:?}"
         );
     });
+    // The localiser is where the deployment puts it, and counted the pose (Prometheus's
+    // instance is the process; only process_info says which robot it serves).
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let taken = query("lidarfleet_localise_initial_poses_total{host=\"r1\"}");
+        let taken = query(&format!(
+            "lidarfleet_localise_initial_poses_total and on (instance) \
+             lidarfleet_process_info{{process=\"localise\", robot=\"{robot}\", host=\"{host}\"}}"
+        ));
         if taken.iter().any(|(_, v)| *v == 1.0) {
             break;
         }
         assert!(
             Instant::now() < deadline,
-            "r1's localiser did not count it: {taken:?}"
+            "{robot}'s localiser on {host} did not count it: {taken:?}"
         );
         std::thread::sleep(Duration::from_secs(3));
     }
@@ -573,21 +601,7 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
     use lidarfleet_bus::{LosslessSubscriber, Metrics, Subscriber};
     use lidarfleet_proto::safety::{HazardList, SafetyState};
 
-    let id = String::from_utf8(
-        compose()
-            .unwrap()
-            .args(["ps", "-q", "r1-sim"])
-            .output()
-            .unwrap()
-            .stdout,
-    )
-    .unwrap()
-    .trim()
-    .to_string();
-    let network = inspect(
-        "r1-sim",
-        "{{range $name, $_ := .NetworkSettings.Networks}}{{$name}}{{end}}",
-    );
+    let (id, network) = container_and_network("r1-sim");
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let session = router_client().await;
@@ -717,6 +731,153 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
     });
 }
 
+/// The container running `service`, and the one network it is on.
+fn container_and_network(service: &str) -> (String, String) {
+    let id = String::from_utf8(
+        compose()
+            .unwrap()
+            .args(["ps", "-q", service])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap()
+    .trim()
+    .to_string();
+    let network = inspect(
+        service,
+        "{{range $name, $_ := .NetworkSettings.Networks}}{{$name}}{{end}}",
+    );
+    (id, network)
+}
+
+/// Link cut of a robot localised on the base station: r2's link is cut for 10 s, so its
+/// localiser on the base hears nothing of it while r2 drives on. Once the link is back the
+/// localiser picks r2 up again from its odometry, without a search: its poses are back within
+/// 10 s of reconnection, tracking, and none published as tracking is 0.3 m off the truth.
+/// (Before the localiser held back the scans that came back before r2's odometry did, it
+/// published r2 as tracking 11 m behind it, along the corridor.) Figures
+/// (docs/BENCHMARKS.md): when the poses come back.
+fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
+    let (id, network) = container_and_network("r2-sim");
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let session = router_client().await;
+        let before = poses_against_truth(&session, "r2", Duration::from_secs(3)).await;
+        println!("r2 before the cut: {}", summary(&before));
+        let cut = Command::new("docker")
+            .args(["network", "disconnect", &network, &id])
+            .status()
+            .unwrap();
+        assert!(cut.success(), "docker network disconnect failed");
+        tokio::time::sleep(Duration::from_secs(10)).await;
+        let reconnect = Command::new("docker")
+            .args(["network", "connect", "--alias", "r2-sim", &network, &id])
+            .status()
+            .unwrap();
+        assert!(reconnect.success(), "docker network connect failed");
+        let after = poses_against_truth(&session, "r2", Duration::from_secs(20)).await;
+        println!(
+            "r2 cut off 10 s, localised on the base, after reconnection: {}",
+            summary(&after)
+        );
+        let first = after.first().map(|p| p.0);
+        assert!(
+            first.is_some_and(|at| at < 10.0),
+            "r2's poses not back within 10 s of reconnection: {first:?}"
+        );
+        let tracking: Vec<&(f64, LocaliserStatus, f64)> = after
+            .iter()
+            .filter(|(_, s, _)| *s == LocaliserStatus::Tracking)
+            .collect();
+        assert!(
+            tracking.iter().all(|(_, _, e)| *e < 0.3),
+            "a pose published as tracking 0.3 m off or more: {after:?}"
+        );
+        assert!(
+            tracking.first().is_some_and(|(at, _, _)| *at < 10.0) && tracking.len() > 200,
+            "r2 not tracked again: {after:?}"
+        );
+    });
+}
+
+/// For `duration`, the poses `robot`'s localiser publishes for scans taken from now on: when
+/// each arrived (s from now), its status, and how far it is from the truth nearest in time.
+async fn poses_against_truth(
+    session: &zenoh::Session,
+    robot: &str,
+    duration: Duration,
+) -> Vec<(f64, lidarfleet_proto::localisation::LocaliserStatus, f64)> {
+    use lidarfleet_bus::{Metrics, Subscriber};
+    use lidarfleet_proto::localisation::PoseEstimate;
+    use lidarfleet_proto::sim::GroundTruthPose;
+    use lidarfleet_proto::{topics, RobotId};
+
+    let metrics = Metrics::new("test", "compose");
+    let id = RobotId::new(robot).unwrap();
+    let mut truths: Subscriber<GroundTruthPose> =
+        Subscriber::declare(session, &topics::ground_truth(&id), &metrics)
+            .await
+            .unwrap();
+    let mut poses: Subscriber<PoseEstimate> =
+        Subscriber::declare(session, &topics::pose(&id), &metrics)
+            .await
+            .unwrap();
+    let (started, from_ns) = (Instant::now(), lidarfleet_bus::clock::now_ns());
+    let (mut seen, mut published) = (Vec::new(), Vec::new());
+    let end = tokio::time::Instant::now() + duration;
+    loop {
+        tokio::select! {
+            t = truths.recv() => seen.push(t.unwrap().message),
+            p = poses.recv() => {
+                let p = p.unwrap().message;
+                if p.header.stamp_ns > from_ns {
+                    published.push((started.elapsed().as_secs_f64(), p));
+                }
+            }
+            _ = tokio::time::sleep_until(end) => break,
+        }
+    }
+    published
+        .iter()
+        .filter_map(|(at, p)| {
+            let t = seen
+                .iter()
+                .min_by_key(|t| t.header.stamp_ns.abs_diff(p.header.stamp_ns))?;
+            let error = (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m);
+            Some((*at, p.status, error))
+        })
+        .collect()
+}
+
+/// [`poses_against_truth`] in words: how many, when each status began, the worst tracking.
+fn summary(poses: &[(f64, lidarfleet_proto::localisation::LocaliserStatus, f64)]) -> String {
+    use lidarfleet_proto::localisation::LocaliserStatus;
+
+    let mut changes: Vec<String> = Vec::new();
+    let mut last = None;
+    for (at, status, error) in poses {
+        if last != Some(*status) {
+            changes.push(format!("{status:?} from {at:.2} s ({error:.3} m off)"));
+            last = Some(*status);
+        }
+    }
+    let tracking: Vec<f64> = poses
+        .iter()
+        .filter(|(_, s, _)| *s == LocaliserStatus::Tracking)
+        .map(|(_, _, e)| *e)
+        .collect();
+    format!(
+        "{} poses, {} tracking, the worst of them {:.3} m off; {}",
+        poses.len(),
+        tracking.len(),
+        tracking.iter().copied().fold(0.0, f64::max),
+        changes.join(", ")
+    )
+}
+
 async fn next_hazards(
     hazards: &mut lidarfleet_bus::LosslessSubscriber<lidarfleet_proto::safety::HazardList>,
 ) -> u64 {
@@ -730,8 +891,9 @@ async fn next_hazards(
 }
 
 /// Router restart: within 10 s of the router being back, with nothing restarted by hand, every
-/// process holds its liveliness token through it again (the monitor and the eight robot
-/// processes) and every robot process's output reaches a client of it.
+/// process holds its liveliness token through it again (the monitor, the seven robot
+/// processes and r2's localiser on the base) and every robot process's output reaches a
+/// client of it.
 fn every_process_reconnects_after_the_router_restarts() {
     use lidarfleet_bus::typed::RawSubscriber;
     use lidarfleet_bus::Metrics;
