@@ -387,77 +387,18 @@ fn end_to_end_latency_from_both_robots_to_the_base() {
 /// once, and counts it. Figures (docs/BENCHMARKS.md): the poses' latency from the scan's
 /// acquisition to a router client, which is where the robot's own processes get them too.
 fn an_operator_on_the_base_tells_a_robot_where_it_is(robot: &str, host: &str) {
-    use lidarfleet_bus::{Metrics, Publisher, Subscriber};
-    use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
-    use lidarfleet_proto::sim::GroundTruthPose;
-    use lidarfleet_proto::{topics, Frame, Header, RobotId};
+    use lidarfleet_proto::localisation::LocaliserStatus;
 
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let session = router_client().await;
-        let metrics = Metrics::new("test", "compose");
-        let id = RobotId::new(robot).unwrap();
-        let tell = Publisher::declare(&session, &topics::initial_pose(&id), &metrics)
-            .await
-            .unwrap();
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while !tell.has_subscribers().await {
-            assert!(
-                Instant::now() < deadline,
-                "{robot}'s localiser never subscribed"
-            );
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        // Subscribed only now: what queued while waiting would be seconds old (a CI run told
-        // r1 a pose 1 m behind it so).
-        let mut truths: Subscriber<GroundTruthPose> =
-            Subscriber::declare(&session, &topics::ground_truth(&id), &metrics)
-                .await
-                .unwrap();
-        let mut poses: Subscriber<PoseEstimate> =
-            Subscriber::declare(&session, &topics::pose(&id), &metrics)
-                .await
-                .unwrap();
-        let truth = truths.recv().await.unwrap().message;
-        tell.put(&InitialPose {
-            header: Header::new("base", "compose-test".to_string(), 1, truth.header.stamp_ns),
-            frame: Frame::Map,
-            pose: Pose2 {
-                x_m: truth.pose.x_m + 0.1,
-                y_m: truth.pose.y_m - 0.1,
-                yaw_rad: truth.pose.yaw_rad + 3f64.to_radians(),
-            },
-            sigma: [0.2, 0.2, 5f64.to_radians()],
-        })
-        .await
-        .unwrap();
-        // The poses of scans taken from 0.5 s after, each compared with the truth nearest in
-        // time (the containers share the host's clock).
-        let from_ns = truth.header.stamp_ns + 500_000_000;
-        let (mut seen, mut published, mut latency_ms) = (vec![truth], Vec::new(), Vec::new());
-        let end = tokio::time::Instant::now() + Duration::from_secs(10);
-        loop {
-            tokio::select! {
-                t = truths.recv() => seen.push(t.unwrap().message),
-                p = poses.recv() => {
-                    let p = p.unwrap();
-                    latency_ms.push(p.latency_s * 1e3);
-                    published.push(p.message);
-                }
-                _ = tokio::time::sleep_until(end) => break,
-            }
-        }
-        let tracked: Vec<(LocaliserStatus, f64)> = published
-            .iter()
-            .filter(|p| p.header.stamp_ns >= from_ns)
-            .filter_map(|p| {
-                let t = seen
-                    .iter()
-                    .min_by_key(|t| t.header.stamp_ns.abs_diff(p.header.stamp_ns))?;
-                let error = (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m);
-                Some((p.status, error))
-            })
-            .collect();
+        let told_at_ns = tell_where_it_is(&session, robot).await;
+        // The poses of scans taken from 0.5 s after.
+        let from_ns = told_at_ns + 500_000_000;
+        let judged = poses_against_truth(&session, robot, from_ns, Duration::from_secs(10)).await;
+        let tracked: Vec<(LocaliserStatus, f64)> =
+            judged.iter().map(|p| (p.status, p.off_m)).collect();
+        let mut latency_ms: Vec<f64> = judged.iter().map(|p| p.latency_ms).collect();
         latency_ms.sort_by(f64::total_cmp);
         let at = |q: f64| latency_ms[((latency_ms.len() - 1) as f64 * q).round() as usize];
         println!(
@@ -506,6 +447,49 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is(robot: &str, host: &str) {
         );
         std::thread::sleep(Duration::from_secs(3));
     }
+}
+
+/// Tells `robot`'s localiser, once it subscribes, a pose 0.14 m and 3 deg from the truth
+/// (known to 0.2 m and 5 deg), as `lidarfleet set-pose` does; the truth's stamp.
+async fn tell_where_it_is(session: &zenoh::Session, robot: &str) -> u64 {
+    use lidarfleet_bus::{Metrics, Publisher, Subscriber};
+    use lidarfleet_proto::localisation::{InitialPose, Pose2};
+    use lidarfleet_proto::sim::GroundTruthPose;
+    use lidarfleet_proto::{topics, Frame, Header, RobotId};
+
+    let metrics = Metrics::new("test", "compose");
+    let id = RobotId::new(robot).unwrap();
+    let tell = Publisher::declare(session, &topics::initial_pose(&id), &metrics)
+        .await
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !tell.has_subscribers().await {
+        assert!(
+            Instant::now() < deadline,
+            "{robot}'s localiser never subscribed"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Subscribed only now: what queued while waiting would be seconds old (a CI run told r1 a
+    // pose 1 m behind it so).
+    let mut truths: Subscriber<GroundTruthPose> =
+        Subscriber::declare(session, &topics::ground_truth(&id), &metrics)
+            .await
+            .unwrap();
+    let truth = truths.recv().await.unwrap().message;
+    tell.put(&InitialPose {
+        header: Header::new("base", "compose-test".to_string(), 1, truth.header.stamp_ns),
+        frame: Frame::Map,
+        pose: Pose2 {
+            x_m: truth.pose.x_m + 0.1,
+            y_m: truth.pose.y_m - 0.1,
+            yaw_rad: truth.pose.yaw_rad + 3f64.to_radians(),
+        },
+        sigma: [0.2, 0.2, 5f64.to_radians()],
+    })
+    .await
+    .unwrap();
+    truth.header.stamp_ns
 }
 
 /// `GET /metrics` of a process of the robot whose simulator container is `sim_service`, from
@@ -765,8 +749,31 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let session = router_client().await;
-        let before = poses_against_truth(&session, "r2", Duration::from_secs(3)).await;
+        let now_ns = lidarfleet_bus::clock::now_ns;
+        let mut before =
+            poses_against_truth(&session, "r2", now_ns(), Duration::from_secs(3)).await;
         println!("r2 before the cut: {}", summary(&before));
+        // What is tested is a cut while tracking. The steps before may have left r2 searching:
+        // in the Compose test, late in r1's 30 s cut, r2's odometry stopped reaching the base
+        // for 11 s while a few of its scans did (50 over 10.9 s), and r2's localiser gave up on
+        // it and relocalised (in two runs of three; not seen when r1 was cut by hand with
+        // only a monitor listening).
+        if before.iter().any(|p| p.status != LocaliserStatus::Tracking) {
+            let told_at_ns = tell_where_it_is(&session, "r2").await;
+            before = poses_against_truth(
+                &session,
+                "r2",
+                told_at_ns + 500_000_000,
+                Duration::from_secs(3),
+            )
+            .await;
+            println!("r2 told where it is again: {}", summary(&before));
+        }
+        assert!(
+            before.iter().all(|p| p.status == LocaliserStatus::Tracking),
+            "r2 not tracking before the cut: {}",
+            summary(&before)
+        );
         let cut = Command::new("docker")
             .args(["network", "disconnect", &network, &id])
             .status()
@@ -778,38 +785,50 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
             .status()
             .unwrap();
         assert!(reconnect.success(), "docker network connect failed");
-        let after = poses_against_truth(&session, "r2", Duration::from_secs(20)).await;
+        let after = poses_against_truth(&session, "r2", now_ns(), Duration::from_secs(20)).await;
         println!(
             "r2 cut off 10 s, localised on the base, after reconnection: {}",
             summary(&after)
         );
-        let first = after.first().map(|p| p.0);
+        let first = after.first().map(|p| p.at_s);
         assert!(
             first.is_some_and(|at| at < 10.0),
             "r2's poses not back within 10 s of reconnection: {first:?}"
         );
-        let tracking: Vec<&(f64, LocaliserStatus, f64)> = after
+        let tracking: Vec<&Judged> = after
             .iter()
-            .filter(|(_, s, _)| *s == LocaliserStatus::Tracking)
+            .filter(|p| p.status == LocaliserStatus::Tracking)
             .collect();
         assert!(
-            tracking.iter().all(|(_, _, e)| *e < 0.3),
+            tracking.iter().all(|p| p.off_m < 0.3),
             "a pose published as tracking 0.3 m off or more: {after:?}"
         );
         assert!(
-            tracking.first().is_some_and(|(at, _, _)| *at < 10.0) && tracking.len() > 200,
+            tracking.first().is_some_and(|p| p.at_s < 10.0) && tracking.len() > 200,
             "r2 not tracked again: {after:?}"
         );
     });
 }
 
-/// For `duration`, the poses `robot`'s localiser publishes for scans taken from now on: when
-/// each arrived (s from now), its status, and how far it is from the truth nearest in time.
+/// One pose a localiser published, judged against the simulator's truth.
+#[derive(Debug)]
+struct Judged {
+    /// When it arrived, from the start of [`poses_against_truth`].
+    at_s: f64,
+    status: lidarfleet_proto::localisation::LocaliserStatus,
+    /// How far it is from the truth nearest in time (the containers share the host's clock).
+    off_m: f64,
+    /// From the scan's acquisition to its arrival here.
+    latency_ms: f64,
+}
+
+/// For `duration`, the poses `robot`'s localiser publishes for scans taken from `from_ns` on.
 async fn poses_against_truth(
     session: &zenoh::Session,
     robot: &str,
+    from_ns: u64,
     duration: Duration,
-) -> Vec<(f64, lidarfleet_proto::localisation::LocaliserStatus, f64)> {
+) -> Vec<Judged> {
     use lidarfleet_bus::{Metrics, Subscriber};
     use lidarfleet_proto::localisation::PoseEstimate;
     use lidarfleet_proto::sim::GroundTruthPose;
@@ -825,16 +844,16 @@ async fn poses_against_truth(
         Subscriber::declare(session, &topics::pose(&id), &metrics)
             .await
             .unwrap();
-    let (started, from_ns) = (Instant::now(), lidarfleet_bus::clock::now_ns());
+    let started = Instant::now();
     let (mut seen, mut published) = (Vec::new(), Vec::new());
     let end = tokio::time::Instant::now() + duration;
     loop {
         tokio::select! {
             t = truths.recv() => seen.push(t.unwrap().message),
             p = poses.recv() => {
-                let p = p.unwrap().message;
-                if p.header.stamp_ns > from_ns {
-                    published.push((started.elapsed().as_secs_f64(), p));
+                let p = p.unwrap();
+                if p.message.header.stamp_ns >= from_ns {
+                    published.push((started.elapsed().as_secs_f64(), p.latency_s, p.message));
                 }
             }
             _ = tokio::time::sleep_until(end) => break,
@@ -842,32 +861,39 @@ async fn poses_against_truth(
     }
     published
         .iter()
-        .filter_map(|(at, p)| {
+        .filter_map(|(at_s, latency_s, p)| {
             let t = seen
                 .iter()
                 .min_by_key(|t| t.header.stamp_ns.abs_diff(p.header.stamp_ns))?;
-            let error = (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m);
-            Some((*at, p.status, error))
+            Some(Judged {
+                at_s: *at_s,
+                status: p.status,
+                off_m: (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m),
+                latency_ms: latency_s * 1e3,
+            })
         })
         .collect()
 }
 
 /// [`poses_against_truth`] in words: how many, when each status began, the worst tracking.
-fn summary(poses: &[(f64, lidarfleet_proto::localisation::LocaliserStatus, f64)]) -> String {
+fn summary(poses: &[Judged]) -> String {
     use lidarfleet_proto::localisation::LocaliserStatus;
 
     let mut changes: Vec<String> = Vec::new();
     let mut last = None;
-    for (at, status, error) in poses {
-        if last != Some(*status) {
-            changes.push(format!("{status:?} from {at:.2} s ({error:.3} m off)"));
-            last = Some(*status);
+    for p in poses {
+        if last != Some(p.status) {
+            changes.push(format!(
+                "{:?} from {:.2} s ({:.3} m off)",
+                p.status, p.at_s, p.off_m
+            ));
+            last = Some(p.status);
         }
     }
     let tracking: Vec<f64> = poses
         .iter()
-        .filter(|(_, s, _)| *s == LocaliserStatus::Tracking)
-        .map(|(_, _, e)| *e)
+        .filter(|p| p.status == LocaliserStatus::Tracking)
+        .map(|p| p.off_m)
         .collect();
     format!(
         "{} poses, {} tracking, the worst of them {:.3} m off; {}",
