@@ -349,7 +349,8 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let without_odometry: Counter = Counter::default();
     ctx.metrics.register(
         "lidarfleet_localise_scans_without_odometry",
-        "Scans with no odometry at their stamp (none yet, or none within 100 ms of it)",
+        "Scans matched with no odometry at their stamp: none heard yet, or given up on after \
+         a gap (see lidarfleet_localise_scans_held_for_odometry)",
         without_odometry.clone(),
     );
     let held: Counter = Counter::default();
@@ -917,7 +918,8 @@ enum WithoutOdometry {
     /// Not matched: the next scan with odometry carries the motion through the gap. `first` of
     /// this gap.
     Hold { first: bool },
-    /// Held for [`ODOMETRY_GAP_HOLD`] already: relocalise, then match without odometry.
+    /// [`ODOMETRY_GAP_SCANS`] held over [`ODOMETRY_GAP_HOLD`] already: relocalise, then
+    /// match without odometry.
     GiveUp,
     /// Matched from the last pose (a robot without odometry, or one that gave up on it).
     Unpredicted,
