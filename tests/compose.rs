@@ -609,18 +609,10 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
 
         let before = SafetyCounts::of_r1();
         let cut_at_ns = lidarfleet_bus::clock::now_ns();
-        let cut = Command::new("docker")
-            .args(["network", "disconnect", &network, &id])
-            .status()
-            .unwrap();
-        assert!(cut.success(), "docker network disconnect failed");
+        link("r1-sim", &id, &network, false);
         tokio::time::sleep(Duration::from_secs(30)).await;
         let during = SafetyCounts::of_r1();
-        let reconnect = Command::new("docker")
-            .args(["network", "connect", "--alias", "r1-sim", &network, &id])
-            .status()
-            .unwrap();
-        assert!(reconnect.success(), "docker network connect failed");
+        link("r1-sim", &id, &network, true);
         let reconnected = Instant::now();
 
         let seconds = during.at.duration_since(before.at).as_secs_f64();
@@ -735,6 +727,22 @@ fn container_and_network(service: &str) -> (String, String) {
     (id, network)
 }
 
+/// Cuts `service`'s container `id` off `network` (`linked` false) or joins it back under its
+/// service name, as [`container_and_network`] found them.
+fn link(service: &str, id: &str, network: &str, linked: bool) {
+    let mut docker = Command::new("docker");
+    docker.args(["network", if linked { "connect" } else { "disconnect" }]);
+    if linked {
+        docker.args(["--alias", service]);
+    }
+    let status = docker.args([network, id]).status().unwrap();
+    assert!(
+        status.success(),
+        "docker network {} of {service} failed",
+        if linked { "connect" } else { "disconnect" }
+    );
+}
+
 /// Link cut of a robot localised on the base station: r2's link is cut for 10 s, so its
 /// localiser on the base hears nothing of it while r2 drives on. Once the link is back the
 /// localiser picks r2 up again from its odometry, without a search: its poses are back within
@@ -774,17 +782,9 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
             "r2 not tracking before the cut: {}",
             summary(&before)
         );
-        let cut = Command::new("docker")
-            .args(["network", "disconnect", &network, &id])
-            .status()
-            .unwrap();
-        assert!(cut.success(), "docker network disconnect failed");
+        link("r2-sim", &id, &network, false);
         tokio::time::sleep(Duration::from_secs(10)).await;
-        let reconnect = Command::new("docker")
-            .args(["network", "connect", "--alias", "r2-sim", &network, &id])
-            .status()
-            .unwrap();
-        assert!(reconnect.success(), "docker network connect failed");
+        link("r2-sim", &id, &network, true);
         let after = poses_against_truth(&session, "r2", now_ns(), Duration::from_secs(20)).await;
         println!(
             "r2 cut off 10 s, localised on the base, after reconnection: {}",
