@@ -281,9 +281,8 @@ pub fn align_with_prior(
     let inliers = inliers(field, points, pose, params.inlier_m);
     // What the scan says, and the prior at its deviations: the prior's weight in the solve
     // above is how hard it pulls, not how much it knows.
-    let mut information = scan_covariance(field, points, pose, params)
-        .and_then(|c| c.try_inverse())
-        .unwrap_or_else(Matrix3::zeros);
+    let mut information =
+        scan_information(field, points, pose, params).unwrap_or_else(Matrix3::zeros);
     if let Some(prior) = prior {
         for (i, s) in prior.sigma.iter().enumerate() {
             information[(i, i)] += s.max(1e-9).powi(-2);
@@ -458,10 +457,12 @@ fn huber_weight(d: f64, huber_m: f64) -> f64 {
 /// whose NEES should average 3.
 pub const COVARIANCE_INFLATION: f64 = 9.0;
 
-/// The covariance of the pose the scan alone gives at `pose` (row-major, x, y, yaw): the
-/// Gauss-Newton normal matrix's inverse times the residuals' variance, times
-/// `params.covariance_inflation`. `None` if fewer than four points reach a wall.
-fn scan_covariance(
+/// What the scan alone tells of the pose at `pose` (x, y, yaw), the inverse of its covariance:
+/// the Gauss-Newton normal matrix over the residuals' variance, over
+/// `params.covariance_inflation`. `None` if fewer than four points reach a wall. Singular
+/// where the scan leaves a direction open (along a corridor): it still tells the others,
+/// which the prior's information added to it completes.
+fn scan_information(
     field: &DistanceField,
     points: &[[f64; 2]],
     pose: Pose2,
@@ -478,7 +479,7 @@ fn scan_covariance(
         return None;
     }
     let variance = (sum_squares / (used - 3) as f64).max(1e-12);
-    Some(h.try_inverse()? * variance * params.covariance_inflation)
+    Some(h / (variance * params.covariance_inflation))
 }
 
 /// How many of `points` lie within `inlier_m` of a wall at `pose`.
