@@ -363,7 +363,7 @@ fn set_pose_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 12] = [
         (
             &["localise", "--log", "x", "--global", "--extend-map"],
             "--extend-map",
@@ -391,6 +391,20 @@ fn the_evaluations_refuse_bad_options_naming_them() {
         (
             &["localise-sim", "--kidnap-every-m", "5", "--kidnap-m", "nan"],
             "--kidnap-m",
+        ),
+        (
+            &["localise-sim", "--odometry-gap-every-m=-20"],
+            "--odometry-gap-every-m",
+        ),
+        (
+            &[
+                "localise-sim",
+                "--odometry-gap-every-m",
+                "20",
+                "--odometry-gap-s",
+                "0",
+            ],
+            "--odometry-gap-s",
         ),
     ];
     refused_naming(&["eval"], &cases);

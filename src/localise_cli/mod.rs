@@ -29,6 +29,7 @@ use rand_distr::{Distribution, Normal};
 use crate::nodes::localise::covariance_inflation;
 
 mod each_scan;
+mod gaps;
 mod growing;
 mod kidnap;
 mod peer;
@@ -119,6 +120,17 @@ pub struct EvalSimArgs {
     /// `--extend-map` does.
     #[arg(long)]
     pub extend_map: bool,
+    /// Every this many metres, give the tracker neither scans nor odometry for
+    /// `--odometry-gap-s` (a cut link: the `localise` service holds such a gap's scans back),
+    /// so that the next scan is predicted by odometry's whole motion through the gap; reports
+    /// how far off the poses after each gap are (0: no gaps). The tracker alone: the other
+    /// drives here hear everything.
+    #[arg(long, default_value_t = 0.0)]
+    pub odometry_gap_every_m: f64,
+    /// How long each gap is (16 s: the Compose test's 10 s cut and the 6 s its link takes to
+    /// come back).
+    #[arg(long, default_value_t = 16.0)]
+    pub odometry_gap_s: f64,
     /// After the table, the figures as one JSON object on the last line.
     #[arg(long)]
     pub json: bool,

@@ -14,6 +14,7 @@ use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
 
+use super::gaps::Gaps;
 use super::growing::Growing;
 use super::kidnap::Kidnapping;
 use super::track::print_consistency;
@@ -44,6 +45,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         (args.relocalise_every_m > 0.0).then(|| Relocalising::new(&map, &field, &args));
     let mut kidnapping = (args.kidnap_every_m != 0.0)
         .then(|| Kidnapping::new(&map, &field, &args))
+        .transpose()?;
+    let mut gaps = (args.odometry_gap_every_m != 0.0)
+        .then(|| Gaps::new(&args))
         .transpose()?;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
@@ -76,12 +80,21 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         .iter()
                         .map(|p| [f64::from(p.x_m), f64::from(p.y_m)])
                         .collect();
+                    let truth = sim.true_pose(0);
+                    let stamp_ns = scan.header.stamp_ns;
+                    // In a gap the tracker hears nothing; the next scan's step spans it.
+                    let in_gap = gaps
+                        .as_mut()
+                        .is_some_and(|g| g.in_gap(stamp_ns, travelled, truth));
                     let step = match (odom_at_scan, odom_now) {
                         (Some(before), Some(now)) if !args.no_odometry => {
                             Some(before.between(&now))
                         }
                         _ => None,
                     };
+                    if in_gap {
+                        continue;
+                    }
                     odom_at_scan = odom_now;
                     if let Some(relocalising) = relocalising.as_mut() {
                         let odometry = odom_now.unwrap_or(Pose2::IDENTITY);
@@ -95,6 +108,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let field = growing.as_ref().map_or(&field, |g| &g.field);
                     let track = tracker.update(field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    if let Some(gaps) = gaps.as_mut() {
+                        gaps.judge(stamp_ns, track.pose, &track.covariance, track.status, truth);
+                    }
                     if let Some(growing) = growing.as_mut().filter(|_| track.accepted) {
                         let stamp_s = scan.header.stamp_ns as f64 * 1e-9;
                         let scan = PosedScan::from_points(stamp_s, track.pose, &points);
@@ -177,6 +193,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     }
     if let Some(kidnapping) = &kidnapping {
         kidnapping.report(&mut figures);
+    }
+    if let Some(gaps) = &gaps {
+        gaps.report(&mut figures);
     }
     if args.json {
         println!("{figures}");
