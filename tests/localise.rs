@@ -930,7 +930,7 @@ fn growing_the_willow_map_from_its_own_walls_leaves_the_tracking_as_it_was() {
 }
 
 /// The published covariance against the simulator's truth: a mean NEES near 3 and most poses
-/// within the 95 % bound (measured: Willow 2.6 and 95.7 %, the office 3.5 and 93.7 %; before
+/// within the 95 % bound (measured: Willow 2.8 and 93.8 %, the office 4.1 and 93.5 %; before
 /// the scan's points were counted as the fewer independent ones they are, 21.8 and 28.0, with
 /// 27.5 % within).
 fn assert_covariance_says_how_far_off(figures: &serde_json::Value) {
@@ -951,6 +951,30 @@ fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
     assert!(f("worst_m") < 0.3, "worst {} m", f("worst_m"));
     assert!(f("accepted_rate") > 0.9);
     assert_covariance_says_how_far_off(&figures);
+}
+
+/// Every 20 m the tracker hears neither scans nor odometry for 16 s (a cut link; the service
+/// holds such a gap's scans back), and the next scan is predicted by odometry's motion through
+/// it: 14-16 m along the office corridor, which its walls leave open.
+#[test]
+fn after_gaps_in_odometry_the_office_is_tracked_again_once_the_scans_pin_it() {
+    let figures = simulated_drive(&["--odometry-gap-every-m", "20"], "100");
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    // Measured (thirty-ninth session, seeds 1-3 over 200 m): the first pose after a gap 5 cm
+    // off (median), 17 cm at worst, along the corridor; published as tracking once the scans
+    // pin it (0-1.5 s later), 80-87 % of the poses of the 5 s after; none 0.3 m off. The
+    // covariance after the gaps: NEES 3.9-4.1, 89-91 % within the 95 % bound. Before, every
+    // pose after a gap was tracking, the first with the prediction's covariance, the next
+    // with a scan's: NEES 7.8-8.5, 83-84 % within.
+    assert!(f("gaps") >= 4.0, "{figures}");
+    assert_eq!(figures["gap_tracking_wrong"], 0, "{figures}");
+    assert!(f("gap_tracking_share") < 0.95, "{figures}");
+    assert!(f("gap_tracking_share") > 0.5, "{figures}");
+    assert!(
+        f("gap_nees_mean") < 6.0 && f("gap_nees_within_95") > 0.85,
+        "{figures}"
+    );
+    assert!(f("rmse_m") < 0.06, "{figures}");
 }
 
 #[test]

@@ -68,7 +68,9 @@ pub enum LocaliserStatus {
     /// Matches have been poor for too long; the pose is not to be trusted.
     Lost,
     /// The last scan was not matched (too few valid points, or a match refused where the scan
-    /// does not fit the prediction either): the pose is odometry's prediction.
+    /// does not fit the prediction either): the pose is odometry's prediction. Or, after a long
+    /// step of odometry (a gap in it), the scans since have not pinned the pose in every
+    /// direction (along a corridor): the covariance says how far off it may be.
     Degraded,
 }
 

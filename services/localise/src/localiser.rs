@@ -501,12 +501,15 @@ mod tests {
         assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
         assert!(error(update.pose, at(14.0)) > 7.5, "{update:?}");
         // The next scans have odometry again: the one that held the gap's scan back is
-        // predicted by the whole 8 m and tracks; the other goes on 8 m behind, tracking.
+        // predicted by the whole 8 m and follows the robot, `Degraded` (the plain corridor's
+        // walls never pin the pose along it after such a step, and its covariance says so);
+        // the other goes on 8 m behind, tracking.
         for k in 1..=5 {
             let x_m = 14.0 + 0.1 * f64::from(k);
             let update = next(&mut held, x_m, true);
-            assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+            assert_eq!(update.status, LocaliserStatus::Degraded, "{update:?}");
             assert!(error(update.pose, at(x_m)) < 0.05, "{update:?}");
+            assert!(update.covariance[0].sqrt() > 0.5, "{update:?}");
             let update = next(&mut unpredicted, x_m, true);
             assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
             assert!(error(update.pose, at(x_m)) > 7.5, "{update:?}");

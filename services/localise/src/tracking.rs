@@ -151,6 +151,40 @@ pub struct Tracker {
     /// Until a first match is accepted, how uncertain the pose it was given is (x, y in
     /// metres, yaw in radians); `None` once tracking.
     settling: Option<[f64; 3]>,
+    /// After a step of odometry whose prediction may be 0.3 m off (a gap in odometry: a cut
+    /// link, a restarted router), the pose is not pinned until the scans since have pinned it
+    /// ([`PINNED_SIGMA_M`]); meanwhile its covariance is what they have told, and it is not
+    /// published as tracking.
+    unpinned: bool,
+}
+
+/// A pose is pinned when it is known to within this (the larger deviation in the plane):
+/// three deviations are the 0.3 m at which a pose counts as wrong. A prediction known less
+/// well is not published as tracking until the scans pin it. After a gap in odometry in a
+/// corridor, the first scan pins the pose across the corridor and leaves it along it, where
+/// odometry's error through the gap stays until the scans see a doorway.
+pub const PINNED_SIGMA_M: f64 = 0.1;
+
+/// The larger deviation in the plane of a covariance (row-major x, y, yaw).
+fn plane_sigma_m(covariance: &[f64; 9]) -> f64 {
+    let (a, b, c) = (covariance[0], covariance[1], covariance[4]);
+    ((a + c) / 2.0 + ((a - c) / 2.0).hypot(b)).max(0.0).sqrt()
+}
+
+/// What is known after a match whose solve was pulled towards the prediction with deviations
+/// `pulled` and gave `matched` (the scan's information plus the pull's): the scan's
+/// information added to the prediction's own, `predicted` (a Kalman filter's update of the
+/// covariance). `None` if either does not invert.
+fn updated(matched: &[f64; 9], pulled: [f64; 3], predicted: &[f64; 9]) -> Option<[f64; 9]> {
+    let mut scan = covariance::to_matrix(matched).try_inverse()?;
+    for (i, s) in pulled.iter().enumerate() {
+        scan[(i, i)] -= s.max(1e-9).powi(-2);
+    }
+    let scan = (scan + scan.transpose()) * 0.5;
+    let known = (scan + covariance::to_matrix(predicted).try_inverse()?).try_inverse()?;
+    let known = covariance::from_matrix(&((known + known.transpose()) * 0.5));
+    (known.iter().all(|v| v.is_finite()) && known[0] > 0.0 && known[4] > 0.0 && known[8] > 0.0)
+        .then_some(known)
 }
 
 impl Tracker {
@@ -163,6 +197,7 @@ impl Tracker {
             poor_in_a_row: 0,
             unsupported_m: 0.0,
             settling: None,
+            unpinned: false,
         }
     }
 
@@ -219,6 +254,14 @@ impl Tracker {
             status: LocaliserStatus::Degraded,
             accepted: false,
         };
+        if self.settling.is_none()
+            && odometry_step.is_some_and(|step| {
+                let sigma = p.odometry_drift.widen(p.prediction_sigma, step);
+                sigma[0].max(sigma[1]) > PINNED_SIGMA_M
+            })
+        {
+            self.unpinned = true;
+        }
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
         let mut supported = false;
         if points.len() >= p.min_points {
@@ -231,7 +274,7 @@ impl Tracker {
             };
             // After scans that did not support the pose, odometry's drift has added up over
             // several steps, not one: the carried covariance says by how much.
-            let sigma = if self.poor_in_a_row > 0 && gated_by_sigma {
+            let sigma = if (self.poor_in_a_row > 0 || self.unpinned) && gated_by_sigma {
                 std::array::from_fn(|i| sigma[i].max(track.covariance[4 * i].sqrt()))
             } else {
                 sigma
@@ -287,8 +330,17 @@ impl Tracker {
                 && a.covariance.iter().all(|v| v.is_finite())
             {
                 track.pose = a.pose;
-                track.covariance = a.covariance;
                 track.accepted = true;
+                if self.unpinned {
+                    // What is known: the prediction's covariance narrowed by the scan's
+                    // information (a Kalman filter's update), not the solve's pull (which has
+                    // only its diagonal, and no part in the scan-rate pull's case).
+                    track.covariance =
+                        updated(&a.covariance, sigma, &track.covariance).unwrap_or(a.covariance);
+                    self.unpinned = plane_sigma_m(&track.covariance) > PINNED_SIGMA_M;
+                } else {
+                    track.covariance = a.covariance;
+                }
                 self.settling = None;
             } else if self.settling.is_some() {
                 track.status = LocaliserStatus::Initialising;
@@ -297,7 +349,7 @@ impl Tracker {
             // Neither matched nor fitting the prediction: the pose is odometry's alone, and
             // says so. On the Intel log's half split, driven in order, such poses published
             // as tracking were 104 of the 107 wrong ones.
-            if !supported && track.status == LocaliserStatus::Tracking {
+            if (!supported || self.unpinned) && track.status == LocaliserStatus::Tracking {
                 track.status = LocaliserStatus::Degraded;
             }
             if !track.accepted {
@@ -326,7 +378,54 @@ impl Tracker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::icp::tests::{room, scan};
+    use crate::icp::tests::{corridor, room, scan};
+
+    /// After a gap in odometry: a step of 8 m whose odometry fell 0.15 m short along a corridor
+    /// (its walls fix y and yaw, not x), then scans 2.5 cm apart; and a step of 3 m in a room.
+    #[test]
+    fn a_pose_after_a_long_step_of_odometry_is_tracking_once_the_scans_pin_it_and_not_before() {
+        let map = corridor();
+        let field = DistanceField::new(&map, 1.0);
+        let pose = |x_m: f64, y_m: f64| Pose2 {
+            x_m,
+            y_m,
+            yaw_rad: 0.0,
+        };
+        let mut tracker = Tracker::new(TrackerParams::default(), pose(10.0, 1.0));
+        let mut truth = pose(18.15, 1.0);
+        let track = tracker.update(&field, &scan(&map, truth, 0.005, 1), Some(pose(8.0, 0.0)));
+        assert!(track.accepted, "{track:?}");
+        assert_eq!(track.status, LocaliserStatus::Degraded, "{track:?}");
+        // Across the corridor the scan tells; along it odometry's drift over 8 m is all there
+        // is, and the covariance says so.
+        assert!((track.pose.y_m - truth.y_m).abs() < 0.01, "{track:?}");
+        assert!(track.covariance[4].sqrt() < 0.01, "{track:?}");
+        assert!(track.covariance[0].sqrt() > 0.3, "{track:?}");
+        let nees = covariance::nees(track.pose, truth, &track.covariance).unwrap();
+        assert!(nees < 3.0, "{nees} {track:?}");
+        // The corridor never pins it: not tracking however many scans come.
+        for k in 0..40 {
+            truth.x_m += 0.025;
+            let points = scan(&map, truth, 0.005, 2 + k);
+            let track = tracker.update(&field, &points, Some(pose(0.025, 0.0)));
+            assert_eq!(track.status, LocaliserStatus::Degraded, "{k}: {track:?}");
+            assert!(track.covariance[0].sqrt() > 0.3, "{k}: {track:?}");
+        }
+
+        // In a room with no symmetry the first scan pins a pose as far off.
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let mut tracker = Tracker::new(TrackerParams::default(), pose(2.0, 2.0));
+        let truth = pose(5.1, 2.05);
+        let track = tracker.update(&field, &scan(&map, truth, 0.005, 3), Some(pose(3.0, 0.0)));
+        assert_eq!(track.status, LocaliserStatus::Tracking, "{track:?}");
+        let off = (track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m);
+        assert!(off < 0.02, "{track:?}");
+        assert!(
+            plane_sigma_m(&track.covariance) < PINNED_SIGMA_M,
+            "{track:?}"
+        );
+    }
 
     #[test]
     fn a_scan_with_too_few_points_predicts_and_says_degraded() {
