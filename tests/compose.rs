@@ -816,7 +816,8 @@ struct Judged {
     /// When it arrived, from the start of [`poses_against_truth`].
     at_s: f64,
     status: lidarfleet_proto::localisation::LocaliserStatus,
-    /// How far it is from the truth nearest in time (the containers share the host's clock).
+    /// How far it is from the truth at its stamp (the containers share the host's clock),
+    /// interpolated between the truths either side of it.
     off_m: f64,
     /// From the scan's acquisition to its arrival here.
     latency_ms: f64,
@@ -859,20 +860,59 @@ async fn poses_against_truth(
             _ = tokio::time::sleep_until(end) => break,
         }
     }
-    published
-        .iter()
-        .filter_map(|(at_s, latency_s, p)| {
-            let t = seen
-                .iter()
-                .min_by_key(|t| t.header.stamp_ns.abs_diff(p.header.stamp_ns))?;
-            Some(Judged {
-                at_s: *at_s,
-                status: p.status,
-                off_m: (p.pose.x_m - t.pose.x_m).hypot(p.pose.y_m - t.pose.y_m),
-                latency_ms: latency_s * 1e3,
-            })
-        })
-        .collect()
+    // The truth crosses the same links as the scans, in its own queues: after a cut link the
+    // scans queued on the robot can arrive with the truth of their time dropped. A pose is
+    // judged only against the truths either side of its stamp, within 50 ms of it (the truth
+    // comes at 50 Hz); a truth seconds away would put a robot driving at 1 m/s metres off.
+    seen.sort_by_key(|t| t.header.stamp_ns);
+    let mut judged = Vec::new();
+    let mut unjudged = Vec::new();
+    for (at_s, latency_s, p) in &published {
+        let stamp_ns = p.header.stamp_ns;
+        let Some([x, y]) = truth_at(&seen, stamp_ns, 50_000_000) else {
+            unjudged.push(stamp_ns);
+            continue;
+        };
+        judged.push(Judged {
+            at_s: *at_s,
+            status: p.status,
+            off_m: (p.pose.x_m - x).hypot(p.pose.y_m - y),
+            latency_ms: latency_s * 1e3,
+        });
+    }
+    if let (Some(first), Some(last)) = (unjudged.first(), unjudged.last()) {
+        println!(
+            "{robot}: {} of {} poses not judged, no truth within 50 ms either side of their \
+             stamps ({:.2} to {:.2} s after the first stamp judged from)",
+            unjudged.len(),
+            published.len(),
+            first.saturating_sub(from_ns) as f64 * 1e-9,
+            last.saturating_sub(from_ns) as f64 * 1e-9,
+        );
+    }
+    judged
+}
+
+/// The true position at `stamp_ns`, between the truths (sorted by stamp) either side of it,
+/// each no further than `within_ns` from it.
+fn truth_at(
+    truths: &[lidarfleet_proto::sim::GroundTruthPose],
+    stamp_ns: u64,
+    within_ns: u64,
+) -> Option<[f64; 2]> {
+    let k = truths.partition_point(|t| t.header.stamp_ns < stamp_ns);
+    let after = truths.get(k)?;
+    if after.header.stamp_ns == stamp_ns {
+        return Some([after.pose.x_m, after.pose.y_m]);
+    }
+    let before = &truths[k.checked_sub(1)?];
+    let (t0, t1) = (before.header.stamp_ns, after.header.stamp_ns);
+    if stamp_ns - t0 > within_ns || t1 - stamp_ns > within_ns {
+        return None;
+    }
+    let f = (stamp_ns - t0) as f64 / (t1 - t0) as f64;
+    let (a, b) = (before.pose, after.pose);
+    Some([a.x_m + f * (b.x_m - a.x_m), a.y_m + f * (b.y_m - a.y_m)])
 }
 
 /// [`poses_against_truth`] in words: how many, when each status began, the worst tracking.
