@@ -620,8 +620,10 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
         let lists = during.hazard_lists - before.hazard_lists;
         let hazard_decisions = during.hazard_decisions - before.hazard_decisions;
         println!(
-            "cut off {seconds:.1} s: r1 published {rate:.1} safety states/s, {lists} hazard lists, \
+            "cut off {seconds:.1} s (from {:.1} s of Unix time, as the containers' logs are \
+             stamped): r1 published {rate:.1} safety states/s, {lists} hazard lists, \
              {hazard_decisions} stop/slow decisions for hazards, {} for inputs",
+            cut_at_ns as f64 * 1e-9,
             during.input_decisions - before.input_decisions
         );
         assert!(
@@ -707,6 +709,20 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
     });
 }
 
+/// The last 400 lines of `service`'s log that contain `text`.
+fn log_lines(service: &str, text: &str) -> Vec<String> {
+    let output = compose()
+        .unwrap()
+        .args(["logs", "--no-color", "--tail", "400", service])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&output.stdout)
+        .lines()
+        .filter(|line| line.contains(text))
+        .map(str::to_string)
+        .collect()
+}
+
 /// The container running `service`, and the one network it is on.
 fn container_and_network(service: &str) -> (String, String) {
     let id = String::from_utf8(
@@ -767,6 +783,11 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
         // it and relocalised (in two runs of three; not seen when r1 was cut by hand with
         // only a monitor listening).
         if before.iter().any(|p| p.status != LocaliserStatus::Tracking) {
+            // What r2's localiser said of its odometry meanwhile, with the times, to tell
+            // when the streams stopped against the steps' own times (printed above).
+            for line in log_lines("r2-localise", "odometry") {
+                println!("  {line}");
+            }
             let told_at_ns = tell_where_it_is(&session, "r2").await;
             before = poses_against_truth(
                 &session,
