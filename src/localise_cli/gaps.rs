@@ -1,4 +1,4 @@
-//! `eval localise-sim --odometry-gap-every-m`: every so many metres, the tracker is given
+//! `eval localise-sim --odometry-gap-every-m`: every so many metres after the last, the tracker is given
 //! neither scans nor odometry for `--odometry-gap-s` (a cut link, a router restart: the
 //! `localise` service holds the scans of such a gap back), and the first scan after it is
 //! predicted by odometry's whole motion through the gap, as the service's is. How far off the
@@ -59,12 +59,13 @@ impl Gaps {
         match self.until_ns {
             Some(until) if stamp_ns < until => return true,
             Some(_) => {
+                // The next gap comes `every_m` after this one ends.
                 self.until_ns = None;
+                self.next_m = travelled + self.every_m;
                 let gap = self.done.last_mut().expect("a gap that began");
                 gap.driven_m = travelled - gap.driven_m;
             }
             None if travelled >= self.next_m => {
-                self.next_m = travelled + self.every_m;
                 self.until_ns = Some(stamp_ns + self.length_ns);
                 self.done.push(Gap {
                     ended_ns: stamp_ns + self.length_ns,
@@ -175,6 +176,12 @@ impl Gaps {
             as f64
             / judged.iter().map(|g| g.poses.len()).sum::<usize>() as f64)
             .into();
+        let lost = judged
+            .iter()
+            .filter(|g| g.poses.iter().any(|p| p.3 == LocaliserStatus::Lost))
+            .count();
+        println!("gaps after which the tracker said it was lost: {lost}");
+        figures["gap_lost"] = lost.into();
         figures["gaps"] = judged.len().into();
         figures["gap_first_median_m"] = quantile(&firsts, 0.5).into();
         figures["gap_first_worst_m"] = firsts.last().copied().unwrap_or(0.0).into();

@@ -120,7 +120,7 @@ pub struct EvalSimArgs {
     /// `--extend-map` does.
     #[arg(long)]
     pub extend_map: bool,
-    /// Every this many metres, give the tracker neither scans nor odometry for
+    /// Every this many metres after the last gap, give the tracker neither scans nor odometry for
     /// `--odometry-gap-s` (a cut link: the `localise` service holds such a gap's scans back),
     /// so that the next scan is predicted by odometry's whole motion through the gap; reports
     /// how far off the poses after each gap are (0: no gaps). The tracker alone: the other
