@@ -50,6 +50,7 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         .then(|| Gaps::new(&args))
         .transpose()?;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
+    let mut gap_before = false;
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
     let mut estimates: Vec<Estimate> = Vec::new();
     let mut times_ms = Vec::new();
@@ -93,7 +94,11 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         _ => None,
                     };
                     if in_gap {
+                        gap_before = true;
                         continue;
+                    }
+                    if std::mem::take(&mut gap_before) {
+                        tracker.spans_gap();
                     }
                     odom_at_scan = odom_now;
                     if let Some(relocalising) = relocalising.as_mut() {

@@ -426,6 +426,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                      motion since the last before them",
                     over.as_secs_f64()
                 );
+                localiser.after_gap();
             }
         } else {
             let heard = lock(&history)?.newest().is_some();

@@ -181,6 +181,14 @@ impl Localiser {
         *self = Self::new(self.params.clone(), start).with_odometry(odometry);
     }
 
+    /// The next scan's odometry step spans a gap in the scans ([`Tracker::spans_gap`]).
+    pub fn after_gap(&mut self) {
+        match &mut self.mode {
+            Mode::Tracking(tracker) | Mode::Trial { tracker, .. } => tracker.spans_gap(),
+            Mode::Relocalising => {}
+        }
+    }
+
     pub fn is_relocalising(&self) -> bool {
         matches!(self.mode, Mode::Relocalising)
     }

@@ -156,7 +156,12 @@ pub struct Tracker {
     /// ([`PINNED_SIGMA_M`]); meanwhile its covariance is what they have told, and it is not
     /// published as tracking.
     unpinned: bool,
+    /// The next step spans a gap in the scans ([`Self::spans_gap`]).
+    spans_gap: bool,
 }
+
+/// The largest deviation of heading a prediction is matched across (see `Tracker::update`).
+const MOST_TRACKED_TURN_DEG: f64 = 10.0;
 
 /// A pose is pinned when it is known to within this (the larger deviation in the plane):
 /// three deviations are the 0.3 m at which a pose counts as wrong. A prediction known less
@@ -198,6 +203,7 @@ impl Tracker {
             unsupported_m: 0.0,
             settling: None,
             unpinned: false,
+            spans_gap: false,
         }
     }
 
@@ -232,6 +238,13 @@ impl Tracker {
         self.pose
     }
 
+    /// The next scan's step of odometry spans a gap in the scans (the service held a cut
+    /// link's scans back for want of odometry): the driving through it, which no scan saw,
+    /// does not count towards `lost_after_m` should that scan not support the pose.
+    pub fn spans_gap(&mut self) {
+        self.spans_gap = true;
+    }
+
     /// Moves the pose by `odometry_step` (the motion since the last scan, in the robot frame;
     /// `None` without odometry) and matches `points` (the scan in the robot frame) from there.
     pub fn update(
@@ -254,12 +267,13 @@ impl Tracker {
             status: LocaliserStatus::Degraded,
             accepted: false,
         };
-        if self.settling.is_none()
+        let spans_gap = std::mem::take(&mut self.spans_gap);
+        let long_step = self.settling.is_none()
             && odometry_step.is_some_and(|step| {
                 let sigma = p.odometry_drift.widen(p.prediction_sigma, step);
                 sigma[0].max(sigma[1]) > PINNED_SIGMA_M
-            })
-        {
+            });
+        if long_step {
             self.unpinned = true;
         }
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
@@ -279,6 +293,16 @@ impl Tracker {
             } else {
                 sigma
             };
+            // Odometry's drift model grows the heading's deviation with every metre driven:
+            // over a gap of 15 m, 86 deg, and the match would start from headings all round
+            // the circle, where a corridor fits turned about as well as straight. Matched
+            // from no more than this, a heading further off fails to match and the pose is
+            // lost and searched for.
+            let sigma = [
+                sigma[0],
+                sigma[1],
+                sigma[2].min(MOST_TRACKED_TURN_DEG.to_radians()),
+            ];
             let prior = Prior {
                 pose: predicted,
                 sigma,
@@ -363,7 +387,11 @@ impl Tracker {
             self.unsupported_m = 0.0;
         } else {
             self.poor_in_a_row += 1;
-            self.unsupported_m += odometry_step.map_or(0.0, |s| s.x_m.hypot(s.y_m));
+            // A gap's step is driving no scan saw, not driving the scans did not support:
+            // the scans after it have `lost_after` of them to pin the pose.
+            if !spans_gap {
+                self.unsupported_m += odometry_step.map_or(0.0, |s| s.x_m.hypot(s.y_m));
+            }
             if self.poor_in_a_row >= p.lost_after || self.unsupported_m >= p.lost_after_m {
                 track.status = LocaliserStatus::Lost;
             }
@@ -642,6 +670,44 @@ mod tests {
         assert_eq!(
             track.covariance,
             covariance::diagonal(TrackerParams::default().prediction_sigma)
+        );
+    }
+
+    #[test]
+    fn a_gap_s_step_that_no_scan_saw_is_not_driving_on_odometry_alone() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let start = Pose2 {
+            x_m: 2.0,
+            y_m: 3.0,
+            yaw_rad: 0.0,
+        };
+        // The first scan after 5 m of a gap fits nowhere (a circle the map does not have).
+        let circle: Vec<[f64; 2]> = (0..360)
+            .map(|k| {
+                let a = f64::from(k).to_radians();
+                [3.0 * a.cos(), 3.0 * a.sin()]
+            })
+            .collect();
+        let step = Pose2 {
+            x_m: 5.0,
+            ..Pose2::IDENTITY
+        };
+        let mut told = Tracker::new(TrackerParams::default(), start);
+        told.spans_gap();
+        assert_eq!(
+            told.update(&field, &circle, Some(step)).status,
+            LocaliserStatus::Degraded
+        );
+        // Told once: the next long step counts again.
+        assert_eq!(
+            told.update(&field, &circle, Some(step)).status,
+            LocaliserStatus::Lost
+        );
+        let mut not_told = Tracker::new(TrackerParams::default(), start);
+        assert_eq!(
+            not_told.update(&field, &circle, Some(step)).status,
+            LocaliserStatus::Lost
         );
     }
 
