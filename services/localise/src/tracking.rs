@@ -297,12 +297,15 @@ impl Tracker {
             // over a gap of 15 m, 86 deg, and the match would start from headings all round
             // the circle, where a corridor fits turned about as well as straight. Matched
             // from no more than this, a heading further off fails to match and the pose is
-            // lost and searched for.
-            let sigma = [
-                sigma[0],
-                sigma[1],
-                sigma[2].min(MOST_TRACKED_TURN_DEG.to_radians()),
-            ];
+            // lost and searched for. (A pose given by hand keeps the deviation it was given.)
+            let sigma = match self.settling {
+                Some(_) => sigma,
+                None => [
+                    sigma[0],
+                    sigma[1],
+                    sigma[2].min(MOST_TRACKED_TURN_DEG.to_radians()),
+                ],
+            };
             let prior = Prior {
                 pose: predicted,
                 sigma,
@@ -673,6 +676,16 @@ mod tests {
         );
     }
 
+    /// A scan of somewhere [`room`] does not have: a circle of 3 m.
+    fn unmapped_circle() -> Vec<[f64; 2]> {
+        (0..360)
+            .map(|k| {
+                let a = f64::from(k).to_radians();
+                [3.0 * a.cos(), 3.0 * a.sin()]
+            })
+            .collect()
+    }
+
     #[test]
     fn a_gap_s_step_that_no_scan_saw_is_not_driving_on_odometry_alone() {
         let map = room();
@@ -682,13 +695,8 @@ mod tests {
             y_m: 3.0,
             yaw_rad: 0.0,
         };
-        // The first scan after 5 m of a gap fits nowhere (a circle the map does not have).
-        let circle: Vec<[f64; 2]> = (0..360)
-            .map(|k| {
-                let a = f64::from(k).to_radians();
-                [3.0 * a.cos(), 3.0 * a.sin()]
-            })
-            .collect();
+        // The first scan after 5 m of a gap fits nowhere.
+        let circle = unmapped_circle();
         let step = Pose2 {
             x_m: 5.0,
             ..Pose2::IDENTITY
@@ -723,13 +731,8 @@ mod tests {
                 yaw_rad: 0.0,
             },
         );
-        // Scans a metre apart of somewhere the map does not have (a circle of 3 m).
-        let circle: Vec<[f64; 2]> = (0..360)
-            .map(|k| {
-                let a = f64::from(k).to_radians();
-                [3.0 * a.cos(), 3.0 * a.sin()]
-            })
-            .collect();
+        // Scans a metre apart of somewhere the map does not have.
+        let circle = unmapped_circle();
         let step = Pose2 {
             x_m: 1.0,
             ..Pose2::IDENTITY
@@ -818,13 +821,8 @@ mod tests {
         };
         let mut tracker =
             Tracker::with_uncertainty(TrackerParams::default(), given, [0.2, 0.2, 0.1]);
-        // A circle of 3 m: nothing like the room, anywhere near the given pose.
-        let circle: Vec<[f64; 2]> = (0..360)
-            .map(|k| {
-                let a = f64::from(k).to_radians();
-                [3.0 * a.cos(), 3.0 * a.sin()]
-            })
-            .collect();
+        // Nothing like the room, anywhere near the given pose.
+        let circle = unmapped_circle();
         let track = tracker.update(&field, &circle, None);
         assert_eq!(track.status, LocaliserStatus::Initialising);
         assert!(!track.accepted && track.pose == given, "{track:?}");
