@@ -19,7 +19,8 @@
 //! An `--initial-pose` is known only to `--initial-sigma` (0.2 m, 5 deg unless told): until a
 //! scan confirms it, scans are matched from headings across that uncertainty, pulled towards
 //! the pose with it, and may move it by up to three deviations (status `Initialising`); then
-//! tracking as above.
+//! tracking as above. A pose given on `pose/initial` (`lidarfleet set-pose`) is taken the same
+//! way, as where the robot was at its stamp: the next scan is predicted from the odometry there.
 //!
 //! With no `--initial-pose`, and after `--lost-after` poor scans in a row or `--lost-after-m`
 //! on odometry alone (`Lost`), the status is `Relocalising`: the scans since, up to the last
@@ -391,7 +392,8 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         let scan = tokio::select! {
             scan = scans.recv() => scan?.message,
             message = told.recv() => {
-                match start_at(&message?.message, &map) {
+                let message = message?.message;
+                match start_at(&message, &map) {
                     Ok(start) => {
                         restarts.inc();
                         if let Start::At { pose, sigma } = start {
@@ -405,7 +407,11 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                                 sigma[2].to_degrees()
                             );
                         }
-                        localiser.restart(start);
+                        // The pose is where the robot was at its stamp: the next scan is
+                        // predicted from the odometry there, and a gap's hold starts again.
+                        let reading = odometry_at(&history, message.header.stamp_ns).await?;
+                        localiser.restart_at(start, reading);
+                        gap.told(Instant::now());
                     }
                     Err(why) => {
                         restarts_refused.inc();
@@ -937,6 +943,16 @@ impl OdometryGap {
         held
     }
 
+    /// An operator said where the robot is at `now`: what is known of it starts there, so a
+    /// gap being held is held again, from the start, and given up on only
+    /// [`ODOMETRY_GAP_HOLD`] and [`ODOMETRY_GAP_SCANS`] later (before, the next scan could
+    /// give up at once and relocalise, dropping the pose just given).
+    fn told(&mut self, now: Instant) {
+        if let Some(since) = self.since.as_mut() {
+            *since = (now, 0);
+        }
+    }
+
     /// A scan arrived at `now` with no odometry at its stamp; `heard`: whether the robot's
     /// odometry was ever received.
     fn scan_without_odometry(&mut self, heard: bool, now: Instant) -> WithoutOdometry {
@@ -1058,9 +1074,16 @@ mod tests {
             let held = gap.scan_without_odometry(true, at(20_000 + 100 * k));
             assert_eq!(held, Hold { first: k == 0 }, "{k}");
         }
-        assert_eq!(gap.scan_without_odometry(true, at(25_000)), GiveUp);
-        assert_eq!(gap.scan_without_odometry(true, at(25_025)), Unpredicted);
-        assert_eq!(gap.closed(at(26_000)), Some((50, Duration::from_secs(6))));
+        // An operator's pose, 50 ms before the gap would be given up on: a hold starts again
+        // from there, for 5 s and 50 scans.
+        gap.told(at(24_950));
+        for k in 0..50 {
+            let held = gap.scan_without_odometry(true, at(25_000 + 100 * k));
+            assert_eq!(held, Hold { first: k == 0 }, "{k}");
+        }
+        assert_eq!(gap.scan_without_odometry(true, at(30_000)), GiveUp);
+        assert_eq!(gap.scan_without_odometry(true, at(30_025)), Unpredicted);
+        assert_eq!(gap.closed(at(30_950)), Some((50, Duration::from_secs(6))));
         assert_eq!(
             gap.scan_without_odometry(true, at(13_000)),
             Hold { first: true },

@@ -178,6 +178,15 @@ impl Localiser {
     /// since, as [`Self::with_odometry`] does.
     pub fn restart(&mut self, start: Start) {
         let odometry = self.odometry_at_last_scan;
+        self.restart_at(start, odometry);
+    }
+
+    /// Starts again from `start` as it was when the robot's odometry read `odometry` (the
+    /// reading at the stamp of an operator's pose): the next scan is predicted by the motion
+    /// since that reading, not since the last scan, which may be seconds older (scans held
+    /// through a gap in odometry). `None`: the reading is not known, and the next scan is
+    /// matched from `start` itself, across its uncertainty.
+    pub fn restart_at(&mut self, start: Start, odometry: Option<Pose2>) {
         *self = Self::new(self.params.clone(), start).with_odometry(odometry);
     }
 
@@ -555,6 +564,48 @@ mod tests {
         localiser.restart(Start::Unknown);
         let update = drive_on(&mut localiser, world, 3, None);
         assert_eq!(update.status, LocaliserStatus::Relocalising, "{update:?}");
+    }
+
+    /// An operator's pose given while the robot's scans are held for its odometry (a gap in
+    /// it): it is where the robot was at the pose's stamp, and the next scan is predicted from
+    /// it by the motion since then, not by the whole gap's since the last scan matched.
+    #[test]
+    fn a_pose_told_in_a_gap_is_predicted_on_from_the_odometry_at_its_own_stamp() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let world = (&map, &field, &matcher);
+        let (start, odometry) = drive(0);
+        let exactly = Start::At {
+            pose: start,
+            sigma: [0.0; 3],
+        };
+        let [mut at_its_stamp, mut at_the_last_scan] = [0, 1].map(|_| {
+            Localiser::new(LocaliserParams::default(), exactly).with_odometry(Some(odometry))
+        });
+        for localiser in [&mut at_its_stamp, &mut at_the_last_scan] {
+            let update = drive_on(localiser, world, 1, None);
+            assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+        }
+        // Scans 2 and 3 are held (no odometry yet at their stamps); the operator says where
+        // the robot was at scan 3, 0.14 m and 3 deg off, known to 0.2 m and 5 deg.
+        let (truth, reading) = drive(3);
+        let told = Start::At {
+            pose: Pose2 {
+                x_m: truth.x_m + 0.1,
+                y_m: truth.y_m - 0.1,
+                yaw_rad: truth.yaw_rad + 3f64.to_radians(),
+            },
+            sigma: [0.2, 0.2, 5f64.to_radians()],
+        };
+        at_its_stamp.restart_at(told, Some(reading));
+        at_the_last_scan.restart(told);
+        let update = drive_on(&mut at_its_stamp, world, 4, None);
+        assert_eq!(update.status, LocaliserStatus::Tracking, "{update:?}");
+        assert!(error(update.pose, drive(4).0) < 0.02, "{update:?}");
+        // Predicted on by the 1.5 m since scan 1, the other starts 1 m past the robot.
+        let update = drive_on(&mut at_the_last_scan, world, 4, None);
+        assert!(error(update.pose, drive(4).0) > 0.5, "{update:?}");
     }
 
     #[test]
