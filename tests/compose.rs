@@ -797,6 +797,14 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
             )
             .await;
             println!("r2 told where it is again: {}", summary(&before));
+            if before.iter().any(|p| p.status != LocaliserStatus::Tracking) {
+                // Everything r2's localiser said since, to tell a pose not taken from one
+                // taken and lost again.
+                let said = log_lines("r2-localise", "");
+                for line in &said[said.len().saturating_sub(30)..] {
+                    println!("  {line}");
+                }
+            }
         }
         assert!(
             before.iter().all(|p| p.status == LocaliserStatus::Tracking),
