@@ -577,6 +577,107 @@ impl SafetyCounts {
     }
 }
 
+/// When each sample on `key` arrived.
+async fn arrivals(
+    session: &zenoh::Session,
+    key: &str,
+) -> std::sync::Arc<std::sync::Mutex<Vec<Instant>>> {
+    let times = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = times.clone();
+    session
+        .declare_subscriber(key)
+        .callback(move |_| sink.lock().unwrap().push(Instant::now()))
+        .background()
+        .await
+        .unwrap();
+    times
+}
+
+/// The longest time between arrivals in `from..to` (counting from `from` and to `to`), and
+/// when after `from` it ended.
+fn longest_gap(times: &[Instant], from: Instant, to: Instant) -> (Duration, Duration) {
+    let mut edges = vec![from];
+    edges.extend(times.iter().filter(|t| (from..to).contains(*t)));
+    edges.push(to);
+    edges
+        .windows(2)
+        .map(|w| (w[1].duration_since(w[0]), w[1].duration_since(from)))
+        .max()
+        .unwrap_or_default()
+}
+
+/// Samples, every 100 ms, where the threads of the main process of each of `services` sleep in
+/// the kernel (`/proc/<pid>/task/*/wchan`), and gives the spells of 0.5 s or more outside the
+/// runtimes' own waits (`epoll`, futexes) and timers' sleeps as "service/thread in wchan from a
+/// to b s" (from `from`). Before Zenoh's linger was set to 0 (`.cargo/config.toml`), the
+/// router's two receiving threads slept in `wait_woken` (a socket's close waiting out its
+/// linger) from the end of r1's leases to the end of its cut.
+struct ThreadSleeps;
+
+impl ThreadSleeps {
+    fn watch(
+        services: &[&str],
+        from: Instant,
+        duration: Duration,
+    ) -> std::thread::JoinHandle<String> {
+        let pids: Vec<(String, String)> = services
+            .iter()
+            .map(|service| (service.to_string(), inspect(service, "{{.State.Pid}}")))
+            .collect();
+        std::thread::spawn(move || {
+            // (service, thread, wchan) -> (first seen, last seen)
+            let mut spells: Vec<((String, String, String), (f64, f64))> = Vec::new();
+            while from.elapsed() < duration {
+                let at = from.elapsed().as_secs_f64();
+                for (service, pid) in &pids {
+                    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+                        continue;
+                    };
+                    for task in tasks.flatten() {
+                        let read = |name: &str| {
+                            std::fs::read_to_string(task.path().join(name))
+                                .unwrap_or_default()
+                                .trim()
+                                .to_string()
+                        };
+                        let wchan = read("wchan");
+                        if wchan.is_empty()
+                            || wchan == "0"
+                            || wchan.contains("epoll")
+                            || wchan.contains("futex")
+                            || wchan.contains("nanosleep")
+                        {
+                            continue;
+                        }
+                        let key = (service.clone(), read("comm"), wchan);
+                        match spells
+                            .iter_mut()
+                            .rev()
+                            .find(|(k, (_, last))| *k == key && at - *last < 0.35)
+                        {
+                            Some((_, (_, last))) => *last = at,
+                            None => spells.push((key, (at, at))),
+                        }
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let said: Vec<String> = spells
+                .iter()
+                .filter(|(_, (first, last))| last - first >= 0.5)
+                .map(|((service, thread, wchan), (first, last))| {
+                    format!("{service}/{thread} in {wchan} from {first:.1} to {last:.1} s")
+                })
+                .collect();
+            if said.is_empty() {
+                "none for 0.5 s or more".into()
+            } else {
+                said.join(", ")
+            }
+        })
+    }
+}
+
 /// Link cut: r1's simulator container (whose network namespace the robot's processes share)
 /// leaves its network for 30 s. On the robot, safety goes on at its full rate on local inputs
 /// and still decides on hazards; after reconnection the base station hears r1 again within 5 s,
@@ -607,6 +708,14 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
             seqs.push(next_hazards(&mut hazards).await);
         }
 
+        // r2, on its own network, must not notice r1's cut: when its odometry reaches this
+        // client, and where the router's and r2's simulator's threads sleep meanwhile (a
+        // runtime thread asleep in the kernel, not in its poll, holds its runtime's other tasks
+        // up).
+        let r2 = lidarfleet_proto::RobotId::new("r2").unwrap();
+        let r2_odometry = arrivals(&session, &lidarfleet_proto::keys::odometry(&r2)).await;
+        let cut = Instant::now();
+        let sleeps = ThreadSleeps::watch(&["router", "r2-sim"], cut, Duration::from_secs(30));
         let before = SafetyCounts::of_r1();
         let cut_at_ns = lidarfleet_bus::clock::now_ns();
         link("r1-sim", &id, &network, false);
@@ -614,6 +723,20 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
         let during = SafetyCounts::of_r1();
         link("r1-sim", &id, &network, true);
         let reconnected = Instant::now();
+        let (gap, gap_at) = longest_gap(&r2_odometry.lock().unwrap(), cut, reconnected);
+        println!(
+            "r2's odometry at the base during r1's cut: longest gap {:.2} s, ending {:.1} s \
+             into the cut; threads asleep outside their poll: {}",
+            gap.as_secs_f64(),
+            gap_at.as_secs_f64(),
+            sleeps.join().unwrap()
+        );
+        // (11 s, before the linger was set to 0: r2's localiser on the base gave up on it.)
+        assert!(
+            gap < Duration::from_millis(1500),
+            "r2's odometry stopped reaching the base for {:.1} s during r1's cut",
+            gap.as_secs_f64()
+        );
 
         let seconds = during.at.duration_since(before.at).as_secs_f64();
         let rate = (during.states - before.states) / seconds;
@@ -778,10 +901,10 @@ fn a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut() {
             poses_against_truth(&session, "r2", now_ns(), Duration::from_secs(3)).await;
         println!("r2 before the cut: {}", summary(&before));
         // What is tested is a cut while tracking. The steps before may have left r2 searching:
-        // in the Compose test, late in r1's 30 s cut, r2's odometry stopped reaching the base
-        // for 11 s while a few of its scans did (50 over 10.9 s), and r2's localiser gave up on
-        // it and relocalised (in two runs of three; not seen when r1 was cut by hand with
-        // only a monitor listening).
+        // before Zenoh's linger was set to 0, late in r1's 30 s cut, r2's odometry stopped
+        // reaching the base for up to 11 s while a few of its scans did, and r2's localiser
+        // gave up on it and relocalised (in about half the runs). Should anything else leave it
+        // so, it is told where it is again.
         if before.iter().any(|p| p.status != LocaliserStatus::Tracking) {
             // What r2's localiser said of its odometry meanwhile, with the times, to tell
             // when the streams stopped against the steps' own times (printed above).

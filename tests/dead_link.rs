@@ -8,11 +8,12 @@
 //! router closes both links; r2's odometry, through the same router, must keep arriving, and
 //! r1's and r3's must come back once the link does.
 //!
-//! Written to test a suspicion from the Compose test (docs/BENCHMARKS.md: r2's streams stopped
-//! at the base for 11 s late in r1's cut): that closing a dead link blocks the router's
-//! receiving threads for Zenoh's 10 s linger. Over plain TCP the close does block a thread for
-//! 10 s, but not one that forwards; over TLS nothing blocks. Needs root and `ip netns`; skipped,
-//! saying so, without them.
+//! Kept as a check of the router alone. The stall the Compose test showed (docs/BENCHMARKS.md:
+//! r2's streams stopped at the base for up to 11 s late in r1's cut, with both of the router's
+//! receiving threads asleep in closes waiting out Zenoh's 10 s linger; the build now sets it
+//! to 0, `.cargo/config.toml`) did not show here before that change, over plain TCP or TLS,
+//! with clients or peers, even where both threads were seen asleep so for 10 s. Needs root and
+//! `ip netns`; skipped, saying so, without them.
 
 #![allow(clippy::unwrap_used)]
 
@@ -227,6 +228,24 @@ async fn a_robot_gone_silently_does_not_stall_the_router_for_the_others() {
         .iter()
         .map(|robot| sim(namespace.lidarfleet(), robot, &router, &certs.0))
         .collect();
+    // And, behind the cut too, a process that the router sends a stream to (r2's): Zenoh's
+    // queue to it holds data when the link dies, as the router's to a robot's processes do.
+    let _listener = Process::start(
+        namespace
+            .lidarfleet()
+            .args([
+                "monitor",
+                "--robot",
+                "r2",
+                "--zenoh-mode",
+                "client",
+                "--connect",
+                &router,
+            ])
+            .arg("--tls-dir")
+            .arg(certs.0.join("base"))
+            .stdout(std::process::Stdio::null()),
+    );
     let _r2 = sim(lidarfleet(), "r2", &router, &certs.0);
     let options = lidarfleet_bus::TransportOptions {
         mode: lidarfleet_bus::Mode::Client,
