@@ -138,13 +138,13 @@ impl Kidnapping {
         let (e_m, e_deg) = pose_error(update.pose, truth);
         let wrong = failed((e_m, e_deg));
         match update.event {
-            Some(Event::Lost) if self.carried => {
+            Some(Event::Lost { .. }) if self.carried => {
                 self.carried = false;
                 if let Some(kidnap) = self.kidnaps.last_mut() {
                     kidnap.lost_after_m = Some(travelled - kidnap.at_m);
                 }
             }
-            Some(Event::Lost) => self.lost_uncarried += 1,
+            Some(Event::Lost { .. }) => self.lost_uncarried += 1,
             Some(Event::Searched(_)) => self.search_ms.push(ms),
             Some(Event::Refused(_)) => self.refused += 1,
             Some(Event::Relocalised(_)) => {

@@ -146,7 +146,7 @@ pub(super) fn eval_track(
                     );
                 }
             }
-            Some(Event::Lost) => {
+            Some(Event::Lost { .. }) => {
                 lost += 1;
                 println!("lost at scan {k} of {n_test}");
             }

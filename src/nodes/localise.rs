@@ -508,9 +508,13 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             poor.inc();
         }
         match &update.event {
-            Some(Event::Lost) => {
+            Some(Event::Lost {
+                poor_scans,
+                driven_m,
+            }) => {
                 tracing::warn!(
-                    "{} poor scans in a row, or {} m on odometry alone: lost, relocalising",
+                    "{poor_scans} poor scans in a row over {driven_m:.2} m of odometry (lost \
+                     after {} scans or {} m): lost, relocalising",
                     args.lost_after,
                     args.lost_after_m
                 )

@@ -105,8 +105,10 @@ pub struct Update {
 /// What changed with a scan, for the service's log and metrics.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
-    /// Poor scans in a row: relocalising from the next scan.
-    Lost,
+    /// Poor scans in a row: relocalising from the next scan. `poor_scans` neither matched nor
+    /// fitted the prediction, over `driven_m` of odometry (the one that reached its limit says
+    /// why).
+    Lost { poor_scans: u32, driven_m: f64 },
     /// The map was searched; no fix taken.
     Searched(Relocalisation),
     /// A fix has been on trial for [`LocaliserParams::trial_scans`] scans, all accepted:
@@ -229,6 +231,7 @@ impl Localiser {
         match &mut self.mode {
             Mode::Tracking(tracker) => {
                 let track = tracker.update(field, &points, step);
+                let (poor_scans, driven_m) = tracker.unsupported();
                 let lost = track.status == LocaliserStatus::Lost;
                 if lost {
                     self.mode = Mode::Relocalising;
@@ -241,7 +244,10 @@ impl Localiser {
                     covariance: track.covariance,
                     status: track.status,
                     poor: !track.accepted,
-                    event: lost.then_some(Event::Lost),
+                    event: lost.then_some(Event::Lost {
+                        poor_scans,
+                        driven_m,
+                    }),
                 }
             }
             Mode::Relocalising => self.relocalise(field, matcher, points, odometry),

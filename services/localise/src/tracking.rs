@@ -234,6 +234,13 @@ impl Tracker {
         }
     }
 
+    /// The scans in a row that neither matched nor fitted the prediction, and the metres
+    /// odometry drove over them (what [`TrackerParams::lost_after`] and
+    /// [`TrackerParams::lost_after_m`] are compared with).
+    pub fn unsupported(&self) -> (u32, f64) {
+        (self.poor_in_a_row, self.unsupported_m)
+    }
+
     pub fn pose(&self) -> Pose2 {
         self.pose
     }
