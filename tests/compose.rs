@@ -577,35 +577,6 @@ impl SafetyCounts {
     }
 }
 
-/// When each sample on `key` arrived.
-async fn arrivals(
-    session: &zenoh::Session,
-    key: &str,
-) -> std::sync::Arc<std::sync::Mutex<Vec<Instant>>> {
-    let times = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-    let sink = times.clone();
-    session
-        .declare_subscriber(key)
-        .callback(move |_| sink.lock().unwrap().push(Instant::now()))
-        .background()
-        .await
-        .unwrap();
-    times
-}
-
-/// The longest time between arrivals in `from..to` (counting from `from` and to `to`), and
-/// when after `from` it ended.
-fn longest_gap(times: &[Instant], from: Instant, to: Instant) -> (Duration, Duration) {
-    let mut edges = vec![from];
-    edges.extend(times.iter().filter(|t| (from..to).contains(*t)));
-    edges.push(to);
-    edges
-        .windows(2)
-        .map(|w| (w[1].duration_since(w[0]), w[1].duration_since(from)))
-        .max()
-        .unwrap_or_default()
-}
-
 /// Samples, every 100 ms, where the threads of the main process of each of `services` sleep in
 /// the kernel (`/proc/<pid>/task/*/wchan`), and gives the spells of 0.5 s or more outside the
 /// runtimes' own waits (`epoll`, futexes) and timers' sleeps as "service/thread in wchan from a
@@ -625,8 +596,9 @@ impl ThreadSleeps {
             .map(|service| (service.to_string(), inspect(service, "{{.State.Pid}}")))
             .collect();
         std::thread::spawn(move || {
-            // (service, thread, wchan) -> (first seen, last seen)
-            let mut spells: Vec<((String, String, String), (f64, f64))> = Vec::new();
+            // (service, thread, wchan), and when first and last seen so.
+            type Sleeping = (String, String, String);
+            let mut spells: Vec<(Sleeping, (f64, f64))> = Vec::new();
             while from.elapsed() < duration {
                 let at = from.elapsed().as_secs_f64();
                 for (service, pid) in &pids {
@@ -713,7 +685,7 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
         // runtime thread asleep in the kernel, not in its poll, holds its runtime's other tasks
         // up).
         let r2 = lidarfleet_proto::RobotId::new("r2").unwrap();
-        let r2_odometry = arrivals(&session, &lidarfleet_proto::keys::odometry(&r2)).await;
+        let r2_odometry = common::arrivals(&session, &lidarfleet_proto::keys::odometry(&r2)).await;
         let cut = Instant::now();
         let sleeps = ThreadSleeps::watch(&["router", "r2-sim"], cut, Duration::from_secs(30));
         let before = SafetyCounts::of_r1();
@@ -723,19 +695,19 @@ fn a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete(
         let during = SafetyCounts::of_r1();
         link("r1-sim", &id, &network, true);
         let reconnected = Instant::now();
-        let (gap, gap_at) = longest_gap(&r2_odometry.lock().unwrap(), cut, reconnected);
+        let gap = common::Gap::in_arrivals(&r2_odometry.lock().unwrap(), cut, reconnected);
         println!(
             "r2's odometry at the base during r1's cut: longest gap {:.2} s, ending {:.1} s \
              into the cut; threads asleep outside their poll: {}",
-            gap.as_secs_f64(),
-            gap_at.as_secs_f64(),
+            gap.longest.as_secs_f64(),
+            gap.ending.as_secs_f64(),
             sleeps.join().unwrap()
         );
         // (11 s, before the linger was set to 0: r2's localiser on the base gave up on it.)
         assert!(
-            gap < Duration::from_millis(1500),
+            gap.longest < Duration::from_millis(1500),
             "r2's odometry stopped reaching the base for {:.1} s during r1's cut",
-            gap.as_secs_f64()
+            gap.longest.as_secs_f64()
         );
 
         let seconds = during.at.duration_since(before.at).as_secs_f64();

@@ -21,10 +21,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{free_port, lidarfleet, Process};
+use common::{free_port, lidarfleet, Gap, Process};
 use lidarfleet_proto::{keys, RobotId};
 
 /// A network namespace with a veth pair to the host, deleted (with the pair) when dropped.
@@ -162,44 +161,11 @@ fn sim(mut command: Command, robot: &str, router: &str, certs: &Path) -> Process
     Process::start(command.arg(certs.join(robot)))
 }
 
-/// When each sample on `key` arrived.
-async fn arrivals(session: &zenoh::Session, key: &str) -> Arc<Mutex<Vec<Instant>>> {
-    let times = Arc::new(Mutex::new(Vec::new()));
-    let sink = times.clone();
-    session
-        .declare_subscriber(key)
-        .callback(move |_| sink.lock().unwrap().push(Instant::now()))
-        .background()
-        .await
-        .unwrap();
-    times
-}
-
-/// The longest time between arrivals in `from..to` (counting from `from` and to `to`), and how
-/// many arrived.
-fn longest_gap(times: &[Instant], from: Instant, to: Instant) -> (Duration, usize) {
-    let inside: Vec<Instant> = times
-        .iter()
-        .copied()
-        .filter(|t| (from..to).contains(t))
-        .collect();
-    let mut edges = vec![from];
-    edges.extend(&inside);
-    edges.push(to);
-    let gap = edges
-        .windows(2)
-        .map(|w| w[1].duration_since(w[0]))
-        .max()
-        .unwrap_or_default();
-    (gap, inside.len())
-}
-
 /// The robots behind the link that is cut.
 const GONE: [&str; 2] = ["r1", "r3"];
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_robot_gone_silently_does_not_stall_the_router_for_the_others() {
-    let _serial = common::serial();
     let namespace = match Namespace::create() {
         Ok(namespace) => namespace,
         Err(why) => {
@@ -256,7 +222,9 @@ async fn a_robot_gone_silently_does_not_stall_the_router_for_the_others() {
     let session = lidarfleet_bus::open_session(&options).await.unwrap();
     let mut heard = Vec::new();
     for robot in GONE.iter().chain(["r2"].iter()) {
-        heard.push(arrivals(&session, &keys::odometry(&RobotId::new(*robot).unwrap())).await);
+        heard.push(
+            common::arrivals(&session, &keys::odometry(&RobotId::new(*robot).unwrap())).await,
+        );
     }
     let r2 = heard.pop().unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -285,11 +253,17 @@ async fn a_robot_gone_silently_does_not_stall_the_router_for_the_others() {
     tokio::time::sleep(Duration::from_secs(24)).await;
     let back = Instant::now();
     namespace.link(true);
-    let (normal, _) = longest_gap(&r2.lock().unwrap(), before, cut);
-    let (stalled, count) = longest_gap(&r2.lock().unwrap(), cut, back);
+    let normal = Gap::in_arrivals(&r2.lock().unwrap(), before, cut).longest;
+    let Gap {
+        longest: stalled,
+        count,
+        ..
+    } = Gap::in_arrivals(&r2.lock().unwrap(), cut, back);
     let while_cut: Vec<usize> = heard
         .iter()
-        .map(|times| longest_gap(&times.lock().unwrap(), cut + Duration::from_secs(1), back).1)
+        .map(|times| {
+            Gap::in_arrivals(&times.lock().unwrap(), cut + Duration::from_secs(1), back).count
+        })
         .collect();
     println!(
         "r2's odometry at the router's client: longest gap {:.3} s in the 3 s before {GONE:?} \

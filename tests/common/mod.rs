@@ -152,3 +152,49 @@ pub async fn assert_r2_cannot_speak_for_r1(base: &zenoh::Session, r2: &zenoh::Se
         "r2's identity published under fleet/r1/**"
     );
 }
+
+/// When each sample on `key` arrived at `session`.
+pub async fn arrivals(
+    session: &zenoh::Session,
+    key: &str,
+) -> std::sync::Arc<std::sync::Mutex<Vec<Instant>>> {
+    let times = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = times.clone();
+    session
+        .declare_subscriber(key)
+        .callback(move |_| sink.lock().unwrap().push(Instant::now()))
+        .background()
+        .await
+        .unwrap();
+    times
+}
+
+/// The longest silence of a stream over a time span.
+pub struct Gap {
+    /// The longest time between arrivals, counting from the span's start and to its end.
+    pub longest: Duration,
+    /// When, after the span's start, that longest time ended.
+    pub ending: Duration,
+    /// Arrivals within the span.
+    pub count: usize,
+}
+
+impl Gap {
+    /// Of the arrivals `times` within `from..to`.
+    pub fn in_arrivals(times: &[Instant], from: Instant, to: Instant) -> Self {
+        let mut edges = vec![from];
+        edges.extend(times.iter().filter(|t| (from..to).contains(*t)));
+        let count = edges.len() - 1;
+        edges.push(to);
+        let (longest, ending) = edges
+            .windows(2)
+            .map(|w| (w[1].duration_since(w[0]), w[1].duration_since(from)))
+            .max()
+            .unwrap_or_default();
+        Self {
+            longest,
+            ending,
+            count,
+        }
+    }
+}
