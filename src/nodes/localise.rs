@@ -363,6 +363,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         held.clone(),
     );
     let mut gap = OdometryGap::default();
+    let mut silence = ScanSilence::default();
     let odometry_task = tokio::spawn(follow_odometry(odometry, history.clone(), reorders));
     let out = Publisher::declare(&ctx.session, &topics::pose(&robot), &ctx.metrics).await?;
     let poor: Counter = Counter::default();
@@ -460,6 +461,14 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 }
                 WithoutOdometry::Unpredicted => {}
             }
+        }
+        if let Some(silent) = silence.matched(scan.header.stamp_ns) {
+            tracing::info!(
+                "scans back after {:.1} s without any: the step of odometry across is driving no \
+                 scan saw",
+                silent.as_secs_f64()
+            );
+            localiser.after_gap();
         }
         if odom_now.is_none() {
             without_odometry.inc();
@@ -974,6 +983,32 @@ impl OdometryGap {
     }
 }
 
+/// Scans more than this apart (by their stamps) had a silence between them: a cut link, a
+/// stalled sensor ([`ScanSilence`]).
+const SCAN_SILENCE: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// The stamp of the newest scan matched, to tell a silence in the scans that no gap in odometry
+/// showed: when a link is cut, scans and odometry stop together, and where odometry comes back
+/// first no scan is held ([`OdometryGap`]). The step across such a silence is driving no scan
+/// saw, as a gap's is (`Localiser::after_gap`): in the Compose test, the first scan back after
+/// r2's 10 s cut did not match, its 4.1 m step counted as driven on odometry alone, and r2 was
+/// said lost at once and searched for, 15 s in the office corridor.
+#[derive(Debug, Default)]
+struct ScanSilence {
+    newest_ns: Option<u64>,
+}
+
+impl ScanSilence {
+    /// A scan stamped `stamp_ns` is to be matched: how long the scans were silent before it,
+    /// if longer than [`SCAN_SILENCE`]. (A scan older than the newest changes nothing.)
+    fn matched(&mut self, stamp_ns: u64) -> Option<std::time::Duration> {
+        let newest = self.newest_ns.unwrap_or(stamp_ns);
+        self.newest_ns = Some(newest.max(stamp_ns));
+        let silent = std::time::Duration::from_nanos(stamp_ns.saturating_sub(newest));
+        (silent > SCAN_SILENCE).then_some(silent)
+    }
+}
+
 /// How long scans are held back for odometry that has a gap ([`OdometryGap`]): longer than the
 /// robot's link takes to come back through the router (within 5 s, docs/BENCHMARKS.md), as
 /// its odometry and scans reconnect separately.
@@ -1043,6 +1078,25 @@ mod tests {
             },
             sigma,
         }
+    }
+
+    #[test]
+    fn a_silence_of_over_a_second_between_scans_is_told_once() {
+        let ms = |ms: u64| ms * 1_000_000;
+        let mut silence = ScanSilence::default();
+        for k in 0..40 {
+            assert_eq!(silence.matched(ms(25 * k)), None, "{k}");
+        }
+        // The scans skipped while a search ran are no silence; a cut link's 10 s are.
+        assert_eq!(silence.matched(ms(975 + 900)), None);
+        assert_eq!(
+            silence.matched(ms(1_875 + 10_000)),
+            Some(std::time::Duration::from_secs(10))
+        );
+        assert_eq!(silence.matched(ms(11_900)), None);
+        // One older than the newest (out of order) neither counts nor moves the newest back.
+        assert_eq!(silence.matched(ms(5_000)), None);
+        assert_eq!(silence.matched(ms(11_925)), None);
     }
 
     #[test]
