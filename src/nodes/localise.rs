@@ -426,6 +426,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
             field = rebuilt.await?;
         }
         let odom_now = odometry_at(&history, scan.header.stamp_ns).await?;
+        let mut gap_told = false;
         if odom_now.is_some() {
             if let Some((held, over)) = gap.closed(Instant::now()) {
                 tracing::info!(
@@ -434,6 +435,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                     over.as_secs_f64()
                 );
                 localiser.after_gap();
+                gap_told = true;
             }
         } else {
             let heard = lock(&history)?.newest().is_some();
@@ -462,7 +464,9 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 WithoutOdometry::Unpredicted => {}
             }
         }
-        if let Some(silent) = silence.matched(scan.header.stamp_ns) {
+        // A gap that held scans is a silence of the scans matched too: told once.
+        let silent = silence.matched(scan.header.stamp_ns);
+        if let Some(silent) = silent.filter(|_| !gap_told) {
             tracing::info!(
                 "scans back after {:.1} s without any: the step of odometry across is driving no \
                  scan saw",
