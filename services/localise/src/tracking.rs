@@ -3,6 +3,7 @@
 
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
+use nalgebra::{Matrix3, Vector3};
 
 use crate::covariance;
 use crate::field::DistanceField;
@@ -176,20 +177,61 @@ fn plane_sigma_m(covariance: &[f64; 9]) -> f64 {
     ((a + c) / 2.0 + ((a - c) / 2.0).hypot(b)).max(0.0).sqrt()
 }
 
-/// What is known after a match whose solve was pulled towards the prediction with deviations
-/// `pulled` and gave `matched` (the scan's information plus the pull's): the scan's
-/// information added to the prediction's own, `predicted` (a Kalman filter's update of the
-/// covariance). `None` if either does not invert.
-fn updated(matched: &[f64; 9], pulled: [f64; 3], predicted: &[f64; 9]) -> Option<[f64; 9]> {
+/// The information a match's scan alone holds: that of its solve, `matched` (its covariance),
+/// less the pull towards the prediction with deviations `pulled`. `None` if `matched` does not
+/// invert.
+fn scan_information(matched: &[f64; 9], pulled: [f64; 3]) -> Option<Matrix3<f64>> {
     let mut scan = covariance::to_matrix(matched).try_inverse()?;
     for (i, s) in pulled.iter().enumerate() {
         scan[(i, i)] -= s.max(1e-9).powi(-2);
     }
-    let scan = (scan + scan.transpose()) * 0.5;
+    Some((scan + scan.transpose()) * 0.5)
+}
+
+/// Whether a covariance and a gain are usable: finite, with positive variances.
+fn usable(known: &Matrix3<f64>, gain: &Matrix3<f64>) -> bool {
+    known.iter().chain(gain.iter()).all(|v| v.is_finite()) && (0..3).all(|i| known[(i, i)] > 0.0)
+}
+
+/// What is known after a match whose solve was pulled towards the prediction with deviations
+/// `pulled` and gave `matched` (the scan's information plus the pull's): the scan's
+/// information added to the prediction's own, `predicted` (a Kalman filter's update of the
+/// covariance), and how much of the match's move from the prediction that information
+/// carries (the filter's gain, `(P^-1 + I)^-1 I` for the scan's information `I`). `None` if
+/// either does not invert.
+fn updated(
+    matched: &[f64; 9],
+    pulled: [f64; 3],
+    predicted: &[f64; 9],
+) -> Option<([f64; 9], Matrix3<f64>)> {
+    let scan = scan_information(matched, pulled)?;
     let known = (scan + covariance::to_matrix(predicted).try_inverse()?).try_inverse()?;
-    let known = covariance::from_matrix(&((known + known.transpose()) * 0.5));
-    (known.iter().all(|v| v.is_finite()) && known[0] > 0.0 && known[4] > 0.0 && known[8] > 0.0)
-        .then_some(known)
+    let known = (known + known.transpose()) * 0.5;
+    let gain = known * scan;
+    usable(&known, &gain).then(|| (covariance::from_matrix(&known), gain))
+}
+
+/// [`updated`]'s gain where the pull is all the prediction knows: the match's covariance
+/// times the scan's information.
+fn gain(matched: &[f64; 9], pulled: [f64; 3]) -> Option<Matrix3<f64>> {
+    let known = covariance::to_matrix(matched);
+    let gain = known * scan_information(matched, pulled)?;
+    usable(&known, &gain).then_some(gain)
+}
+
+/// `from` moved by `gain` times the move from it to `to` (x, y, yaw in the map frame).
+fn moved_by(from: Pose2, to: Pose2, gain: &Matrix3<f64>) -> Pose2 {
+    let d = gain
+        * Vector3::new(
+            to.x_m - from.x_m,
+            to.y_m - from.y_m,
+            wrap(to.yaw_rad - from.yaw_rad),
+        );
+    Pose2 {
+        x_m: from.x_m + d.x,
+        y_m: from.y_m + d.y,
+        yaw_rad: wrap(from.yaw_rad + d.z),
+    }
 }
 
 impl Tracker {
@@ -368,11 +410,33 @@ impl Tracker {
                 if self.unpinned {
                     // What is known: the prediction's covariance narrowed by the scan's
                     // information (a Kalman filter's update), not the solve's pull (which has
-                    // only its diagonal, and no part in the scan-rate pull's case).
-                    track.covariance =
-                        updated(&a.covariance, sigma, &track.covariance).unwrap_or(a.covariance);
+                    // only its diagonal, and no part in the scan-rate pull's case). And the
+                    // pose moves from the prediction only as far as that information
+                    // carries it: along a corridor a solve pulled by a prior a metre wide
+                    // slides where trimmed points dragged it while iterating, and ends
+                    // there with no information along it at all. After a gap in the
+                    // simulated office such a slide of 0.17 m in one scan, then a doorway
+                    // matched from there, left a tracking pose 0.2-0.5 m off for 4 s.
+                    match updated(&a.covariance, sigma, &track.covariance) {
+                        Some((known, gain)) => {
+                            track.pose = moved_by(predicted, a.pose, &gain);
+                            track.covariance = known;
+                        }
+                        None => track.covariance = a.covariance,
+                    }
                     self.unpinned = plane_sigma_m(&track.covariance) > PINNED_SIGMA_M;
                 } else {
+                    // The same at scan rate, where the pull is the prediction's whole
+                    // uncertainty: the match keeps its covariance, and moves the pose only
+                    // where the scan has information. In the simulated office, where the
+                    // robot overtook a person by a door, ICP slid the pose 1-2.4 cm a scan
+                    // along the corridor for 25 scans, each ending with no information along
+                    // it, and left it 0.5 m off (`eval localise-sim --distance-m 300`, at
+                    // 246 s); with the gain, 0.36 m, and the 100 m drive's worst pose went
+                    // from 17.5 to 4.6 cm (docs/BENCHMARKS.md, "Forty-second session").
+                    if let Some(gain) = gain(&a.covariance, sigma) {
+                        track.pose = moved_by(predicted, a.pose, &gain);
+                    }
                     track.covariance = a.covariance;
                 }
                 self.settling = None;
@@ -833,5 +897,38 @@ mod tests {
         let track = tracker.update(&field, &circle, None);
         assert_eq!(track.status, LocaliserStatus::Initialising);
         assert!(!track.accepted && track.pose == given, "{track:?}");
+    }
+
+    #[test]
+    fn a_match_moves_the_pose_only_where_its_scan_has_information() {
+        // A corridor along x: the scan pins y and the heading, and holds nothing along x, where
+        // the match's deviation is the pull's own 2 cm.
+        let pulled = [0.02, 0.02, 0.5f64.to_radians()];
+        let matched = covariance::diagonal([0.02, 0.003, 0.1f64.to_radians()]);
+        let pose = |x_m, y_m, yaw_deg: f64| Pose2 {
+            x_m,
+            y_m,
+            yaw_rad: yaw_deg.to_radians(),
+        };
+        let predicted = pose(10.0, 6.0, 0.0);
+        let slid = pose(10.03, 6.01, 0.3);
+        let moved = moved_by(predicted, slid, &gain_of(&matched, pulled));
+        assert!((moved.x_m - predicted.x_m).abs() < 1e-6, "{moved:?}");
+        // Across and in heading the scan knows far more than the pull: nearly all of it.
+        assert!((moved.y_m - slid.y_m).abs() < 0.001, "{moved:?}");
+        assert!(
+            (moved.yaw_rad - slid.yaw_rad).abs() < 0.1f64.to_radians(),
+            "{moved:?}"
+        );
+
+        // Where the scan does see along x (a doorway), as much of the move is kept as it knows.
+        let matched = covariance::diagonal([0.01, 0.003, 0.1f64.to_radians()]);
+        let moved = moved_by(predicted, slid, &gain_of(&matched, pulled));
+        let kept = (moved.x_m - predicted.x_m) / (slid.x_m - predicted.x_m);
+        assert!((kept - 0.75).abs() < 1e-6, "kept {kept}");
+    }
+
+    fn gain_of(matched: &[f64; 9], pulled: [f64; 3]) -> Matrix3<f64> {
+        gain(matched, pulled).expect("a usable gain")
     }
 }
