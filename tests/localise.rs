@@ -943,14 +943,17 @@ fn assert_covariance_says_how_far_off(figures: &serde_json::Value) {
     );
 }
 
+/// 260 m: 246 s in, the robot overtakes a person walking beside it past the north door at
+/// x = 21 m, who once dragged the pose 0.5 m along the corridor.
 #[test]
-fn the_default_robot_is_tracked_over_100_m_of_the_built_in_office() {
-    let figures = simulated_drive(&[], "100");
+fn the_default_robot_is_tracked_over_260_m_of_the_built_in_office() {
+    let figures = simulated_drive(&[], "260");
     let f = |k: &str| figures[k].as_f64().unwrap();
-    // Measured: RMSE 2.0 cm, worst 18 cm, 100 % accepted (seeds 1-3); the goal is
-    // 5 cm. The error along the corridor grows between doorways and is corrected at each.
-    assert!(f("rmse_m") < 0.05, "RMSE {} m", f("rmse_m"));
-    assert!(f("worst_m") < 0.3, "worst {} m", f("worst_m"));
+    // Measured (forty-second session, seed 1): RMSE 1.36 cm, worst 7.5 cm, 99.96 % accepted;
+    // the goal is 5 cm. Before a match moved the pose only where its scan had
+    // information and a move it could not explain was refused: RMSE 4.5 cm, worst 0.51 m.
+    assert!(f("rmse_m") < 0.03, "RMSE {} m", f("rmse_m"));
+    assert!(f("worst_m") < 0.15, "worst {} m", f("worst_m"));
     assert!(f("accepted_rate") > 0.9);
     assert_covariance_says_how_far_off(&figures);
 }

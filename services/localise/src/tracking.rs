@@ -7,7 +7,9 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::covariance;
 use crate::field::DistanceField;
-use crate::icp::{align_turned, align_with_prior, inliers, turns_across, IcpParams, Prior};
+use crate::icp::{
+    align_turned, align_with_prior, inliers, turns_across, Alignment, IcpParams, Prior,
+};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackerParams {
@@ -219,6 +221,45 @@ fn gain(matched: &[f64; 9], pulled: [f64; 3]) -> Option<Matrix3<f64>> {
     usable(&known, &gain).then_some(gain)
 }
 
+/// A match's move from the prediction whose normalised square (against the prediction's
+/// covariance and the match's together, over x, y and yaw) is beyond this is one neither
+/// explains: the chi-squared distribution's 99.9th percentile for 3 degrees of freedom.
+const UNEXPLAINED_MOVE: f64 = 16.27;
+
+/// Where the gain along a match's move in the plane is under this, the scan knows less about
+/// the move than the prediction does.
+const WEAK_GAIN: f64 = 0.5;
+
+/// Whether `matched`'s move from `predicted` is one its scan knows little about (the gain along
+/// it under [`WEAK_GAIN`], with the solve pulled by `pulled`) and neither the prediction's
+/// covariance (`carried`) nor the match's own explains ([`UNEXPLAINED_MOVE`]).
+fn unexplained_move(
+    predicted: Pose2,
+    matched: &Alignment,
+    carried: &[f64; 9],
+    pulled: [f64; 3],
+) -> bool {
+    let d = Vector3::new(
+        matched.pose.x_m - predicted.x_m,
+        matched.pose.y_m - predicted.y_m,
+        wrap(matched.pose.yaw_rad - predicted.yaw_rad),
+    );
+    let Some(gain) = gain(&matched.covariance, pulled) else {
+        return false;
+    };
+    let moved = d.x.hypot(d.y);
+    if moved < 1e-9 {
+        return false;
+    }
+    let along = Vector3::new(d.x / moved, d.y / moved, 0.0);
+    if (along.transpose() * gain * along)[(0, 0)] >= WEAK_GAIN {
+        return false;
+    }
+    let both = covariance::to_matrix(carried) + covariance::to_matrix(&matched.covariance);
+    both.try_inverse()
+        .is_some_and(|inverse| (d.transpose() * inverse * d)[(0, 0)] > UNEXPLAINED_MOVE)
+}
+
 /// `from` moved by `gain` times the move from it to `to` (x, y, yaw in the map frame).
 fn moved_by(from: Pose2, to: Pose2, gain: &Matrix3<f64>) -> Pose2 {
     let d = gain
@@ -391,15 +432,26 @@ impl Tracker {
             } else {
                 (p.max_jump_m, p.max_turn_deg.to_radians())
             };
-            // ICP minimises a robust cost, not the inlier count: clutter the map lacks can pull
-            // it to a pose that fits fewer points than the prediction did. Such a match is
-            // refused.
             let at_prediction = inliers(field, points, predicted, p.icp.inlier_m);
             let jump = (a.pose.x_m - predicted.x_m).hypot(a.pose.y_m - predicted.y_m);
             let turn = wrap(a.pose.yaw_rad - predicted.yaw_rad);
             track.score = a.score;
             track.status = LocaliserStatus::Tracking;
+            // ICP minimises a robust cost, not the inlier count: clutter the map lacks can pull
+            // it to a pose that fits fewer points than the prediction did. Such a match is
+            // refused. So is one whose move neither the prediction's uncertainty nor the
+            // match's own explains, made where the scan knows less than the prediction, while
+            // the scan still fits the prediction: a person walking beside the robot past a
+            // door drags ICP along the corridor, scan after scan, onto where the person's
+            // returns lie beside the wall (`unexplained_move`).
+            let fits_prediction = at_prediction as f64 >= p.min_score * points.len() as f64;
+            let unexplained = self.settling.is_none()
+                && !self.unpinned
+                && gated_by_sigma
+                && fits_prediction
+                && unexplained_move(predicted, &a, &track.covariance, sigma);
             if a.score >= p.min_score
+                && !unexplained
                 && a.inliers + points.len() / 50 >= at_prediction
                 && jump <= max_jump_m
                 && turn.abs() <= max_turn_rad
@@ -443,7 +495,7 @@ impl Tracker {
             } else if self.settling.is_some() {
                 track.status = LocaliserStatus::Initialising;
             }
-            supported = track.accepted || at_prediction as f64 >= p.min_score * points.len() as f64;
+            supported = track.accepted || fits_prediction;
             // Neither matched nor fitting the prediction: the pose is odometry's alone, and
             // says so. On the Intel log's half split, driven in order, such poses published
             // as tracking were 104 of the 107 wrong ones.
@@ -930,5 +982,48 @@ mod tests {
 
     fn gain_of(matched: &[f64; 9], pulled: [f64; 3]) -> Matrix3<f64> {
         gain(matched, pulled).expect("a usable gain")
+    }
+
+    #[test]
+    fn a_big_move_on_little_information_is_unexplained_and_one_the_scan_knows_is_not() {
+        let pulled = [0.02, 0.02, 0.5f64.to_radians()];
+        let carried = covariance::diagonal([0.02, 0.004, 0.4f64.to_radians()]);
+        let predicted = Pose2 {
+            x_m: 22.0,
+            y_m: 6.9,
+            yaw_rad: std::f64::consts::PI,
+        };
+        let matched = |dx: f64, sigma_x: f64| Alignment {
+            pose: Pose2 {
+                x_m: predicted.x_m + dx,
+                ..predicted
+            },
+            score: 0.8,
+            inliers: 400,
+            iterations: 10,
+            covariance: covariance::diagonal([sigma_x, 0.004, 0.4f64.to_radians()]),
+        };
+        // 12 cm along the corridor on a scan that knows little along it (1.7 cm against the
+        // pull's 2): the person's drag.
+        assert!(unexplained_move(
+            predicted,
+            &matched(0.12, 0.017),
+            &carried,
+            pulled
+        ));
+        // 2 cm on the same: within what the prediction allows.
+        assert!(!unexplained_move(
+            predicted,
+            &matched(0.02, 0.017),
+            &carried,
+            pulled
+        ));
+        // 12 cm where a doorway pins the pose along the corridor (5 mm): the scan knows.
+        assert!(!unexplained_move(
+            predicted,
+            &matched(0.12, 0.005),
+            &carried,
+            pulled
+        ));
     }
 }
