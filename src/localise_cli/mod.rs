@@ -131,6 +131,10 @@ pub struct EvalSimArgs {
     /// come back).
     #[arg(long, default_value_t = 16.0)]
     pub odometry_gap_s: f64,
+    /// Leave the world's people out: how much of the error they cause (in the built-in office,
+    /// one walking past a door beside the robot once dragged the pose 0.5 m).
+    #[arg(long)]
+    pub no_people: bool,
     /// After the table, the figures as one JSON object on the last line.
     #[arg(long)]
     pub json: bool,

@@ -227,6 +227,9 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
     if let Some(map) = &args.map {
         config.world.map = Some(map.clone());
     }
+    if args.no_people {
+        config.world.people.clear();
+    }
     // Nothing stops the robot here (no safety), so boxes standing on its route (the built-in
     // office puts one there for the safety demo) would be driven through: they are left out.
     let route = config.world.routes[0].waypoints_m.clone();
