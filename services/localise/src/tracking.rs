@@ -239,11 +239,7 @@ fn unexplained_move(
     carried: &[f64; 9],
     pulled: [f64; 3],
 ) -> bool {
-    let d = Vector3::new(
-        matched.pose.x_m - predicted.x_m,
-        matched.pose.y_m - predicted.y_m,
-        wrap(matched.pose.yaw_rad - predicted.yaw_rad),
-    );
+    let d = difference(predicted, matched.pose);
     let Some(gain) = gain(&matched.covariance, pulled) else {
         return false;
     };
@@ -260,14 +256,18 @@ fn unexplained_move(
         .is_some_and(|inverse| (d.transpose() * inverse * d)[(0, 0)] > UNEXPLAINED_MOVE)
 }
 
+/// The move from `from` to `to` (x, y, yaw in the map frame).
+fn difference(from: Pose2, to: Pose2) -> Vector3<f64> {
+    Vector3::new(
+        to.x_m - from.x_m,
+        to.y_m - from.y_m,
+        wrap(to.yaw_rad - from.yaw_rad),
+    )
+}
+
 /// `from` moved by `gain` times the move from it to `to` (x, y, yaw in the map frame).
 fn moved_by(from: Pose2, to: Pose2, gain: &Matrix3<f64>) -> Pose2 {
-    let d = gain
-        * Vector3::new(
-            to.x_m - from.x_m,
-            to.y_m - from.y_m,
-            wrap(to.yaw_rad - from.yaw_rad),
-        );
+    let d = gain * difference(from, to);
     Pose2 {
         x_m: from.x_m + d.x,
         y_m: from.y_m + d.y,
