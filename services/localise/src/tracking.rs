@@ -159,6 +159,9 @@ pub struct Tracker {
     /// ([`PINNED_SIGMA_M`]); meanwhile its covariance is what they have told, and it is not
     /// published as tracking.
     unpinned: bool,
+    /// Driven (by odometry) since the pose was given, fixed or last pinned: a match's move is
+    /// refused as unexplained only past [`UNEXPLAINED_AFTER_M`].
+    pinned_m: f64,
     /// The next step spans a gap in the scans ([`Self::spans_gap`]).
     spans_gap: bool,
 }
@@ -230,6 +233,13 @@ const UNEXPLAINED_MOVE: f64 = 16.27;
 /// the move than the prediction does.
 const WEAK_GAIN: f64 = 0.5;
 
+/// A pose just given, fixed or pinned after a gap may be wrong with a covariance that says
+/// otherwise (one scan's match at a doorway can pin it 0.3 m off along a corridor): for this
+/// far the scans may still move it as before, unrefused. In the Compose test, with the
+/// refusal from the moment of pinning, such a pose after r2's cut stayed 0.29-0.33 m off for
+/// 1.9 s, where before the scans after had pulled it back within 0.1 s.
+const UNEXPLAINED_AFTER_M: f64 = 2.0;
+
 /// Whether `matched`'s move from `predicted` is one its scan knows little about (the gain along
 /// it under [`WEAK_GAIN`], with the solve pulled by `pulled`) and neither the prediction's
 /// covariance (`carried`) nor the match's own explains ([`UNEXPLAINED_MOVE`]).
@@ -286,6 +296,7 @@ impl Tracker {
             unsupported_m: 0.0,
             settling: None,
             unpinned: false,
+            pinned_m: 0.0,
             spans_gap: false,
         }
     }
@@ -365,6 +376,7 @@ impl Tracker {
             });
         if long_step {
             self.unpinned = true;
+            self.pinned_m = 0.0;
         }
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
         let mut supported = false;
@@ -447,6 +459,7 @@ impl Tracker {
             let fits_prediction = at_prediction as f64 >= p.min_score * points.len() as f64;
             let unexplained = self.settling.is_none()
                 && !self.unpinned
+                && self.pinned_m >= UNEXPLAINED_AFTER_M
                 && gated_by_sigma
                 && fits_prediction
                 && unexplained_move(predicted, &a, &track.covariance, sigma);
@@ -521,6 +534,11 @@ impl Tracker {
             if self.poor_in_a_row >= p.lost_after || self.unsupported_m >= p.lost_after_m {
                 track.status = LocaliserStatus::Lost;
             }
+        }
+        // (A gap's own step is not driving since the pose was pinned, even when its first scan
+        // pins it.)
+        if !self.unpinned && !long_step {
+            self.pinned_m += odometry_step.map_or(0.0, |s| s.x_m.hypot(s.y_m));
         }
         track.pose.yaw_rad = wrap(track.pose.yaw_rad);
         self.pose = track.pose;
