@@ -131,6 +131,11 @@ pub struct EvalSimArgs {
     /// come back).
     #[arg(long, default_value_t = 16.0)]
     pub odometry_gap_s: f64,
+    /// Drive as robot N of the fleet (the sim service's `--fleet-index`): robots share a route
+    /// from different starts, so in the built-in office 1 is the Compose test's r2, which starts
+    /// at the corridor's east end heading west.
+    #[arg(long, default_value_t = 0)]
+    pub fleet_index: usize,
     /// Leave the world's people out: how much of the error they cause (in the built-in office,
     /// one walking past a door beside the robot once dragged the pose 0.5 m).
     #[arg(long)]

@@ -216,6 +216,7 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
         lidar3d: None,
         camera: None,
         truth_hz: 200.0,
+        first_robot_index: args.fleet_index,
         ..SimConfig::default()
     };
     if let Some(path) = &args.world {
@@ -232,7 +233,9 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
     }
     // Nothing stops the robot here (no safety), so boxes standing on its route (the built-in
     // office puts one there for the safety demo) would be driven through: they are left out.
-    let route = config.world.routes[0].waypoints_m.clone();
+    let routes = &config.world.routes;
+    anyhow::ensure!(!routes.is_empty(), "the world has no route to drive");
+    let route = routes[args.fleet_index % routes.len()].waypoints_m.clone();
     let removed = config.world.boxes.len();
     config.world.boxes.retain(|b| {
         let reach = 0.5 * b.size_m[0].hypot(b.size_m[1]) + 0.4;
