@@ -140,15 +140,18 @@ fn a_map_grown_by_the_scans_localised_in_it_holds_the_rooms_its_own_scans_never_
     assert!(f("map_scans_added") > 400.0, "{figures}");
     assert!(f("map_rebuilds") > 400.0, "{figures}");
     // Driven in order through the service's tracking, growing the map from what it tracks:
-    // 336 of the 455 poses published as tracking, none wrong (308, none wrong, not grown).
-    // Before a match moved the pose only where its scan had information, 349 and 312.
+    // 322 of the 455 poses published as tracking, none wrong (305, none wrong, not grown).
+    // Before the scans after a long step of odometry told the pose along their weakest
+    // direction only as far as their likelihood did, 336 and 308, none wrong; before a match
+    // moved the pose only where its scan had information, 349 and 312.
     let Some(tracked) = intel(&["--split", "half", "--track", "--extend-map"]) else {
         return;
     };
     let t = |k: &str| tracked[k].as_f64().unwrap();
-    assert!(t("tracking_rate") > 0.72, "{tracked}");
+    // (291 scans added to the map, 328 before: fewer are tracked.)
+    assert!(t("tracking_rate") > 0.69, "{tracked}");
     assert!(t("tracking_wrong") <= 2.0, "{tracked}");
-    assert!(t("map_scans_added") > 300.0, "{tracked}");
+    assert!(t("map_scans_added") > 250.0, "{tracked}");
 }
 
 /// With no initial pose, on the split. The second half of the log often stands in
@@ -965,16 +968,43 @@ fn the_default_robot_is_tracked_over_260_m_of_the_built_in_office() {
 fn after_gaps_in_odometry_the_office_is_tracked_again_once_the_scans_pin_it() {
     let figures = simulated_drive(&["--odometry-gap-every-m", "20"], "200");
     let f = |k: &str| figures[k].as_f64().unwrap();
-    // Measured (thirty-ninth session, seeds 1-3): the first pose after a gap 4-5 cm off
-    // (median), 17-19 cm at worst, along the corridor; published as tracking once the scans
-    // pin it, 81-93 % of the poses of the 5 s after; none 0.3 m off, none lost. Before, every
-    // pose after a gap was tracking, and their covariance said less (NEES 13-15 against
-    // 4.6-12.5, 76-79 % within the 95 % bound against 85-91 %).
+    // Measured (forty-third session, seeds 1-3): the worst tracking pose of the 5 s after a
+    // gap 7.7-17.3 cm off (21-28 cm before the scans after a gap told the pose along a
+    // corridor only as far as their likelihood did); published as tracking once the scans pin
+    // it, 68 % of those poses (81-93 % before); none 0.3 m off, none lost; NEES 7.3-8.4,
+    // 91-92 % within the 95 % bound. (Thirty-ninth session: before that, every pose after a gap
+    // was tracking, and their covariance said less: NEES 13-15, 76-79 % within the bound.)
     assert!(f("gaps") >= 4.0, "{figures}");
     assert_eq!(figures["gap_tracking_wrong"], 0, "{figures}");
     assert_eq!(figures["gap_lost"], 0, "{figures}");
     assert!((0.5..0.97).contains(&f("gap_tracking_share")), "{figures}");
     assert!(f("gap_nees_within_95") > 0.8, "{figures}");
+}
+
+/// The Compose test's r2 (robot 1 of the fleet, starting at the corridor's east end) with a
+/// gap every 13 m: one gap spans the turn at the east end, and the first scan after it sees a
+/// doorway from 0.47 m along the corridor. ICP's solve there stops at the edge of what the
+/// beams rule out and claims to know the pose to centimetres; that scan alone pinned the pose
+/// 0.47 m off as tracking (NEES 47), as in the Compose runs where r2 was published as tracking
+/// 0.29-0.33 m off after its cut. The scans after a gap now tell the pose along their weakest
+/// direction only as far as their likelihood does.
+#[test]
+fn after_a_gap_across_the_turn_r2_is_not_pinned_where_its_scans_only_bound_it() {
+    let figures = simulated_drive(
+        &["--fleet-index", "1", "--odometry-gap-every-m", "13"],
+        "200",
+    );
+    let f = |k: &str| figures[k].as_f64().unwrap();
+    // Measured (forty-third session, seeds 1-3): none of the tracking poses of the 5 s after
+    // each of the 7 gaps 0.3 m off, the worst 6.8-15.3 cm, 69 % of those poses tracking,
+    // their NEES 2.7 (95-96 % within the 95 % bound). Before: 39 poses 0.3 m off, the
+    // worst 0.48 m, NEES 21.1 (seed 1).
+    assert!(f("gaps") >= 6.0, "{figures}");
+    assert_eq!(figures["gap_tracking_wrong"], 0, "{figures}");
+    assert!(f("gap_tracking_worst_m") < 0.2, "{figures}");
+    assert_eq!(figures["gap_lost"], 0, "{figures}");
+    assert!(f("gap_tracking_share") > 0.5, "{figures}");
+    assert!(f("gap_nees_mean") < 4.0, "{figures}");
 }
 
 #[test]

@@ -7,9 +7,11 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::covariance;
 use crate::field::DistanceField;
+use crate::global::GlobalParams;
 use crate::icp::{
     align_turned, align_with_prior, inliers, turns_across, Alignment, IcpParams, Prior,
 };
+use crate::likelihood::log_likelihood;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackerParams {
@@ -198,18 +200,12 @@ fn usable(known: &Matrix3<f64>, gain: &Matrix3<f64>) -> bool {
     known.iter().chain(gain.iter()).all(|v| v.is_finite()) && (0..3).all(|i| known[(i, i)] > 0.0)
 }
 
-/// What is known after a match whose solve was pulled towards the prediction with deviations
-/// `pulled` and gave `matched` (the scan's information plus the pull's): the scan's
-/// information added to the prediction's own, `predicted` (a Kalman filter's update of the
-/// covariance), and how much of the match's move from the prediction that information
-/// carries (the filter's gain, `(P^-1 + I)^-1 I` for the scan's information `I`). `None` if
-/// either does not invert.
-fn updated(
-    matched: &[f64; 9],
-    pulled: [f64; 3],
-    predicted: &[f64; 9],
-) -> Option<([f64; 9], Matrix3<f64>)> {
-    let scan = scan_information(matched, pulled)?;
+/// What is known after a match whose scan alone holds the information `scan`
+/// ([`scan_information`]): it added to the prediction's own, `predicted` (a Kalman filter's
+/// update of the covariance), and how much of the match's move from the prediction that
+/// information carries (the filter's gain, `(P^-1 + I)^-1 I`). `None` if either does not
+/// invert.
+fn updated(scan: &Matrix3<f64>, predicted: &[f64; 9]) -> Option<([f64; 9], Matrix3<f64>)> {
     let known = (scan + covariance::to_matrix(predicted).try_inverse()?).try_inverse()?;
     let known = (known + known.transpose()) * 0.5;
     let gain = known * scan;
@@ -264,6 +260,210 @@ fn unexplained_move(
     let both = covariance::to_matrix(carried) + covariance::to_matrix(&matched.covariance);
     both.try_inverse()
         .is_some_and(|inverse| (d.transpose() * inverse * d)[(0, 0)] > UNEXPLAINED_MOVE)
+}
+
+/// After a gap in odometry the scan is also matched from starts this far apart along the
+/// direction in the plane its information knows least (along a corridor): from 0.3 m along
+/// a corridor, a doorway can hold ICP in a wrong minimum whose information claims to pin the
+/// pose.
+const ALONG_STEP_M: f64 = 0.2;
+
+/// Those starts reach this many deviations of the carried covariance in the plane either side
+/// of the prediction, and no further than [`MOST_ALONG_M`].
+const ALONG_REACH: f64 = 2.5;
+const MOST_ALONG_M: f64 = 1.2;
+
+/// Two matches further apart than this in the plane are different places: half the 0.3 m at
+/// which a pose counts as wrong.
+const RIVAL_APART_M: f64 = 0.15;
+
+/// Where the most likely match's share of the tempered likelihood (the global search's,
+/// [`GlobalParams::tempering`]) against its best rival is under this, the scan cannot tell the
+/// two places apart.
+const TELLS_APART: f64 = 0.95;
+
+/// How far either side of a match its scan's likelihood is looked at to say what the scan
+/// knows along its weakest direction ([`likelihood_information`]).
+const PROFILE_M: [f64; 3] = [0.1, 0.2, 0.3];
+
+/// The unit direction in the plane (x, y, 0) that the information `scan` knows least.
+fn weakest(scan: &Matrix3<f64>) -> Vector3<f64> {
+    let (a, b, c) = (scan[(0, 0)], scan[(0, 1)], scan[(1, 1)]);
+    // The major axis of the 2 x 2 block is at half the angle of (a - c, 2b); the minor one is
+    // square to it.
+    let (sin, cos) = (0.5 * (2.0 * b).atan2(a - c)).sin_cos();
+    Vector3::new(-sin, cos, 0.0)
+}
+
+/// The unit direction in the plane (x, y, 0) that `covariance` (row-major x, y, yaw) knows
+/// least, where it knows it at least twice less well (in deviation) than the direction square
+/// to it; `None` where it knows the plane about alike (just after a gap).
+///
+/// Once a scan after a gap has pinned the pose across a corridor, its weakest direction is
+/// the one each later scan's is capped along: a scan's own weakest direction turns by a degree
+/// or so from scan to scan with clutter, and the information across the corridor, 10^5 times
+/// more, then constrains a line turned by as much each time; a few such lines cross, and pinned
+/// the pose 1 m off along a corridor of pillars alike (unit test below).
+fn least_known(covariance: &[f64; 9]) -> Option<Vector3<f64>> {
+    let (a, b, c) = (covariance[0], covariance[1], covariance[4]);
+    let mean = 0.5 * (a + c);
+    let spread = (0.5 * (a - c)).hypot(b);
+    let (sin, cos) = (0.5 * (2.0 * b).atan2(a - c)).sin_cos();
+    (mean + spread > 4.0 * (mean - spread).max(0.0)).then(|| Vector3::new(cos, sin, 0.0))
+}
+
+/// `pose` moved by `t` along the unit direction `along` in the plane.
+fn shifted(pose: Pose2, along: &Vector3<f64>, t: f64) -> Pose2 {
+    Pose2 {
+        x_m: pose.x_m + t * along.x,
+        y_m: pose.y_m + t * along.y,
+        ..pose
+    }
+}
+
+/// The starts [`ALONG_STEP_M`] apart along `along` (a unit direction in the plane) either side
+/// of `predicted` (which is not among them), out to [`ALONG_REACH`] of the larger deviation
+/// of `carried` (row-major x, y, yaw), turned to `yaw_rad`.
+fn starts_along(
+    predicted: Pose2,
+    yaw_rad: f64,
+    along: &Vector3<f64>,
+    carried: &[f64; 9],
+) -> Vec<Pose2> {
+    let reach = (ALONG_REACH * plane_sigma_m(carried)).min(MOST_ALONG_M);
+    let most = (reach / ALONG_STEP_M).floor() as i32;
+    (-most..=most)
+        .filter(|k| *k != 0)
+        .map(|k| Pose2 {
+            yaw_rad,
+            ..shifted(predicted, along, f64::from(k) * ALONG_STEP_M)
+        })
+        .collect()
+}
+
+/// Of `first` and ICP's matches (with `params`, pulled by `prior`) from `starts`, the most
+/// likely (the scan's [`log_likelihood`] and the prior's density there), and, if the scan
+/// cannot tell it from the most likely match over [`RIVAL_APART_M`] away ([`TELLS_APART`]),
+/// that rival.
+fn most_likely_along(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    first: Alignment,
+    starts: &[Pose2],
+    prior: &Prior,
+    params: &IcpParams,
+) -> (Alignment, Option<Alignment>) {
+    let likely = |a: &Alignment| log_likelihood(field, points, a.pose) + prior.log_density(a.pose);
+    let mut matches = vec![(first, likely(&first))];
+    for start in starts {
+        let a = align_with_prior(field, points, *start, params, Some(prior));
+        let apart = |b: &(Alignment, f64)| {
+            (a.pose.x_m - b.0.pose.x_m).hypot(a.pose.y_m - b.0.pose.y_m) >= 0.01
+        };
+        if matches.iter().all(apart) {
+            matches.push((a, likely(&a)));
+        }
+    }
+    let (best, most) = matches
+        .iter()
+        .copied()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap_or((first, 0.0));
+    let tempering = GlobalParams::default().tempering;
+    let rival = matches
+        .iter()
+        .filter(|(a, _)| {
+            (a.pose.x_m - best.pose.x_m).hypot(a.pose.y_m - best.pose.y_m) > RIVAL_APART_M
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .filter(|(_, l)| 1.0 / (1.0 + (tempering * (l - most)).exp()) < TELLS_APART)
+        .map(|(a, _)| *a);
+    (best, rival)
+}
+
+/// What the scan's likelihood says it knows along `along` (a unit direction in the plane)
+/// about `at`: for each of [`PROFILE_M`], the information of a Gaussian whose log falls as far
+/// as the tempered log-likelihood falls on the side it falls less (0 where it does not fall),
+/// the most of them. ICP's own information counts every point the solve weighs, clutter in a
+/// doorway included, whose pull may hold the pose 0.3 m from where the walls put it; the
+/// likelihood counts only points that fit the map where they land. And a scan that only
+/// bounds the pose knows nothing Gaussian about it: heading down a corridor, beams that would
+/// pass through a wall ahead rule out every place further on, and leave every place behind
+/// alike (the simulated office's likelihood falls by 1,400 nats within 0.5 m ahead of such a
+/// match and by none over 1.5 m behind it).
+fn likelihood_information(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    at: Pose2,
+    along: &Vector3<f64>,
+) -> f64 {
+    let tempering = GlobalParams::default().tempering;
+    let here = log_likelihood(field, points, at);
+    PROFILE_M
+        .iter()
+        .map(|t| {
+            let ahead = log_likelihood(field, points, shifted(at, along, *t));
+            let behind = log_likelihood(field, points, shifted(at, along, -t));
+            (2.0 * tempering * (here - ahead.max(behind)) / (t * t)).max(0.0)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// After a gap in odometry, what the scan of the match `a` (pulled by `pulled`) knows: its
+/// information ([`scan_information`]), along the direction in the plane it knows least no
+/// more than its likelihood says ([`likelihood_information`]), or nothing if it fits a
+/// `rival` place along it as well as `a`. Each scan after the gap adds it to what the scans
+/// before told, until the pose is pinned. `None` if the match's covariance does not invert.
+fn told(
+    field: &DistanceField,
+    points: &[[f64; 2]],
+    a: &Alignment,
+    rival: bool,
+    pulled: [f64; 3],
+    carried: &[f64; 9],
+) -> Option<Matrix3<f64>> {
+    let scan = scan_information(&a.covariance, pulled)?;
+    let along = least_known(carried).unwrap_or_else(|| weakest(&scan));
+    // A rival lies along that direction (the starts it was found from do): capped along the
+    // line between the two instead, the scan's information across the corridor, hundreds of
+    // times more, leaks onto the corridor's axis wherever the line is turned from it at all
+    // (0.166 m apart and 3 mm across, it pinned the pose 0.3 m off in the simulated office).
+    let most = if rival {
+        0.0
+    } else {
+        likelihood_information(field, points, a.pose, &along)
+    };
+    Some(capped(&scan, &along, most))
+}
+
+/// The frame of `along` (a unit vector in the plane), the direction square to it in the plane
+/// and the heading, as columns.
+fn frame_of(along: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::from_columns(&[*along, Vector3::new(-along.y, along.x, 0.0), Vector3::z()])
+}
+
+/// `scan` (an information matrix, x, y, yaw) holding no more than `most` along `along` (a
+/// unit vector in the plane): in the frame of `along`, the square to it in the plane and the
+/// heading, its row and column for `along` scaled down, which keeps it positive semi-definite
+/// and leaves what it holds square to `along` as it was.
+fn capped(scan: &Matrix3<f64>, along: &Vector3<f64>, most: f64) -> Matrix3<f64> {
+    let frame = frame_of(along);
+    let mut local = frame.transpose() * scan * frame;
+    let held = local[(0, 0)];
+    if held > 0.0 && held <= most {
+        return *scan;
+    }
+    // (Nothing held, or less: what the solve's pull took away was all there was.)
+    let scale = if held > 0.0 {
+        (most.max(0.0) / held).sqrt()
+    } else {
+        0.0
+    };
+    for i in 0..3 {
+        local[(0, i)] *= scale;
+        local[(i, 0)] *= scale;
+    }
+    frame * local * frame.transpose()
 }
 
 /// The move from `from` to `to` (x, y, yaw in the map frame).
@@ -412,16 +612,16 @@ impl Tracker {
                 pose: predicted,
                 sigma,
             };
+            // From starts degrees or decimetres off, walls lie further from their returns
+            // than the clutter trimming at scan rate allows: ICP's default trimming there.
+            let wide = IcpParams {
+                max_distance_m: IcpParams::default().max_distance_m,
+                ..p.icp
+            };
             let a = if self.settling.is_some() || (gated_by_sigma && sigma[2] >= TURNED_FROM_RAD) {
                 // From a pose given with its uncertainty, or after a long step of odometry:
                 // starts every 4 deg across two deviations of heading (a start several
-                // degrees off is what most often leaves ICP in a wrong minimum). From starts
-                // degrees off, walls lie further from their returns than the clutter
-                // trimming at scan rate allows: ICP's default trimming there.
-                let wide = IcpParams {
-                    max_distance_m: IcpParams::default().max_distance_m,
-                    ..p.icp
-                };
+                // degrees off is what most often leaves ICP in a wrong minimum).
                 align_turned(
                     field,
                     points,
@@ -435,6 +635,17 @@ impl Tracker {
                 // turned a few degrees only let clutter the map lacks (boxes by the walls)
                 // pick a wrong one.
                 align_with_prior(field, points, predicted, &p.icp, Some(&prior))
+            };
+            // After a gap in odometry, until the scans pin the pose: also from starts along
+            // the direction the pose is known least, the most likely match kept, and a
+            // rival the scan cannot tell from it noted ([`ALONG_STEP_M`]).
+            let weakest_of_first = scan_information(&a.covariance, sigma).map(|i| weakest(&i));
+            let (a, rival) = match weakest_of_first {
+                Some(along) if self.unpinned && self.settling.is_none() && gated_by_sigma => {
+                    let starts = starts_along(predicted, a.pose.yaw_rad, &along, &track.covariance);
+                    most_likely_along(field, points, a, &starts, &prior, &wide)
+                }
+                _ => (a, None),
             };
             let (max_jump_m, max_turn_rad) = if gated_by_sigma {
                 (
@@ -482,7 +693,14 @@ impl Tracker {
                     // there with no information along it at all. After a gap in the
                     // simulated office such a slide of 0.17 m in one scan, then a doorway
                     // matched from there, left a tracking pose 0.2-0.5 m off for 4 s.
-                    match updated(&a.covariance, sigma, &track.covariance) {
+                    // The scan's information is also no more than its likelihood tells
+                    // ([`told`]): robot r2's drive with a gap every 13 m (`eval localise-sim
+                    // --fleet-index 1 --odometry-gap-every-m 13`) had its first pose after one
+                    // gap pinned 0.47 m off by ICP's information alone, and 39 tracking poses
+                    // 0.3 m off, as r2 in the Compose test had; with it, none.
+                    let known = told(field, points, &a, rival.is_some(), sigma, &track.covariance)
+                        .and_then(|scan| updated(&scan, &track.covariance));
+                    match known {
                         Some((known, gain)) => {
                             track.pose = moved_by(predicted, a.pose, &gain);
                             track.covariance = known;
@@ -549,6 +767,8 @@ impl Tracker {
 
 #[cfg(test)]
 mod tests {
+    use lidarfleet_formats::rosmap::Cell;
+
     use super::*;
     use crate::icp::tests::{corridor, room, scan};
 
@@ -597,6 +817,45 @@ mod tests {
             plane_sigma_m(&track.covariance) < PINNED_SIGMA_M,
             "{track:?}"
         );
+    }
+
+    /// After a gap in odometry in a corridor with a pillar every metre along one wall (as
+    /// alike as the doorways of a long row of offices): a scan fits every pillar's place
+    /// alike, so whichever place ICP reaches, the pose is not pinned, and its covariance
+    /// covers the truth along the corridor.
+    #[test]
+    fn after_a_gap_a_place_the_scan_cannot_tell_from_one_a_metre_along_is_not_pinned() {
+        let mut map = corridor();
+        for k in 2..38 {
+            let x = f64::from(k);
+            map.fill_rect(x, 0.1, x + 0.2, 0.4, Cell::Occupied);
+        }
+        let field = DistanceField::new(&map, 1.0);
+        let pose = |x_m: f64| Pose2 {
+            x_m,
+            y_m: 1.0,
+            yaw_rad: 0.0,
+        };
+        let mut tracker = Tracker::new(TrackerParams::default(), pose(10.0));
+        // Odometry falls 0.6 m short over the gap: the pillars' places 0.4 m behind the
+        // prediction and 0.6 m ahead of it fit alike.
+        let mut truth = pose(18.6);
+        let mut step = Pose2 {
+            x_m: 8.0,
+            ..Pose2::IDENTITY
+        };
+        for k in 0..40 {
+            let track = tracker.update(&field, &scan(&map, truth, 0.005, 10 + k), Some(step));
+            assert_ne!(track.status, LocaliserStatus::Tracking, "{k}: {track:?}");
+            assert!(track.accepted, "{k}: {track:?}");
+            // Along the corridor the covariance covers the truth; across it the pose is held
+            // (to the centimetre a match at the wrong pillars leaves it).
+            let along = (track.pose.x_m - truth.x_m).abs();
+            assert!(along < 3.0 * track.covariance[0].sqrt(), "{k}: {track:?}");
+            assert!((track.pose.y_m - truth.y_m).abs() < 0.02, "{k}: {track:?}");
+            truth.x_m += 0.025;
+            step.x_m = 0.025;
+        }
     }
 
     #[test]
