@@ -29,7 +29,7 @@ use rand_distr::{Distribution, Normal};
 use crate::nodes::localise::covariance_inflation;
 
 mod each_scan;
-mod gaps;
+mod episodes;
 mod growing;
 mod kidnap;
 mod peer;
@@ -131,6 +131,24 @@ pub struct EvalSimArgs {
     /// come back).
     #[arg(long, default_value_t = 16.0)]
     pub odometry_gap_s: f64,
+    /// Every this many metres after the last slip, the wheels slip for `--wheel-slip-s`: the
+    /// odometry the tracker is given goes `--wheel-slip-m` further forward and turns
+    /// `--wheel-slip-deg` further than the robot does, while the scans go on as ever; reports
+    /// how far off the poses from each slip on are, and whether their covariance says so (0:
+    /// no slips).
+    #[arg(long, default_value_t = 0.0)]
+    pub wheel_slip_every_m: f64,
+    /// How long each slip lasts.
+    #[arg(long, default_value_t = 2.0)]
+    pub wheel_slip_s: f64,
+    /// How much further forward odometry says the robot went over a slip than it did
+    /// (negative: less far, wheels that lose the floor over a bump).
+    #[arg(long, default_value_t = 0.5, allow_hyphen_values = true)]
+    pub wheel_slip_m: f64,
+    /// How much further odometry says the robot turned over a slip (one wheel spinning more
+    /// than the other); negative: to the right.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub wheel_slip_deg: f64,
     /// Drive as robot N of the fleet (the sim service's `--fleet-index`): robots share a route
     /// from different starts, so in the built-in office 1 is the Compose test's r2, which starts
     /// at the corridor's east end heading west.

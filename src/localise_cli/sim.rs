@@ -14,7 +14,7 @@ use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
 
-use super::gaps::Gaps;
+use super::episodes::Episodes;
 use super::growing::Growing;
 use super::kidnap::Kidnapping;
 use super::track::print_consistency;
@@ -47,8 +47,12 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         .then(|| Kidnapping::new(&map, &field, &args))
         .transpose()?;
     let mut gaps = (args.odometry_gap_every_m != 0.0)
-        .then(|| Gaps::new(&args))
+        .then(|| Episodes::gaps(&args))
         .transpose()?;
+    let mut slips = (args.wheel_slip_every_m != 0.0)
+        .then(|| Episodes::slips(&args))
+        .transpose()?;
+    let mut stamp_before = None::<u64>;
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut gap_before = false;
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
@@ -86,13 +90,18 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     // In a gap the tracker hears nothing; the next scan's step spans it.
                     let in_gap = gaps
                         .as_mut()
-                        .is_some_and(|g| g.in_gap(stamp_ns, travelled, truth));
-                    let step = match (odom_at_scan, odom_now) {
+                        .is_some_and(|g| g.in_progress(stamp_ns, travelled, truth));
+                    let mut step = match (odom_at_scan, odom_now) {
                         (Some(before), Some(now)) if !args.no_odometry => {
                             Some(before.between(&now))
                         }
                         _ => None,
                     };
+                    if let Some(slips) = slips.as_mut() {
+                        slips.in_progress(stamp_ns, travelled, truth);
+                        let dt_s = stamp_before.map_or(0.0, |b| (stamp_ns - b) as f64 * 1e-9);
+                        step = step.map(|s| slips.slipped(s, dt_s));
+                    }
                     if in_gap {
                         gap_before = true;
                         continue;
@@ -101,6 +110,7 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         tracker.spans_gap();
                     }
                     odom_at_scan = odom_now;
+                    stamp_before = Some(stamp_ns);
                     if let Some(relocalising) = relocalising.as_mut() {
                         let odometry = odom_now.unwrap_or(Pose2::IDENTITY);
                         relocalising.at(travelled, &field, odometry, &points, sim.true_pose(0));
@@ -113,8 +123,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let field = growing.as_ref().map_or(&field, |g| &g.field);
                     let track = tracker.update(field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    if let Some(gaps) = gaps.as_mut() {
-                        gaps.judge(stamp_ns, track.pose, &track.covariance, track.status, truth);
+                    for episodes in gaps.iter_mut().chain(slips.iter_mut()) {
+                        episodes.judge(stamp_ns, track.pose, &track.covariance, track.status, truth);
                     }
                     if let Some(growing) = growing.as_mut().filter(|_| track.accepted) {
                         let stamp_s = scan.header.stamp_ns as f64 * 1e-9;
@@ -199,8 +209,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     if let Some(kidnapping) = &kidnapping {
         kidnapping.report(&mut figures);
     }
-    if let Some(gaps) = &gaps {
-        gaps.report(&mut figures);
+    for episodes in gaps.iter().chain(slips.iter()) {
+        episodes.report(&mut figures);
     }
     if args.json {
         println!("{figures}");

@@ -157,15 +157,52 @@ pub struct Tracker {
     /// metres, yaw in radians); `None` once tracking.
     settling: Option<[f64; 3]>,
     /// After a step of odometry whose prediction may be 0.3 m off (a gap in odometry: a cut
-    /// link, a restarted router), the pose is not pinned until the scans since have pinned it
-    /// ([`PINNED_SIGMA_M`]); meanwhile its covariance is what they have told, and it is not
-    /// published as tracking.
+    /// link, a restarted router), or where odometry and the matches disagree (a slip of the
+    /// wheels; [`DISAGREEING_M`], [`FAR_BETTER_SCANS`]), the pose is not pinned until the scans
+    /// since have pinned it ([`PINNED_SIGMA_M`]); meanwhile its covariance is what they have
+    /// told, and it is not published as tracking.
     unpinned: bool,
     /// Driven (by odometry) since the pose was given, fixed or last pinned: a match's move is
     /// refused as unexplained only past [`UNEXPLAINED_AFTER_M`].
     pinned_m: f64,
     /// The next step spans a gap in the scans ([`Self::spans_gap`]).
     spans_gap: bool,
+    /// How far the accepted poses have moved against odometry since the last check
+    /// ([`DISAGREEING_M`]).
+    disagreement: Disagreement,
+    /// Matches in a row refused only for how far they moved the pose, each fitting many more
+    /// points than the prediction ([`FAR_BETTER_SCANS`]).
+    far_better_in_a_row: u32,
+}
+
+/// How far the tracked poses have moved from odometry's predictions, added up over steps
+/// (x, y in the map frame), and the metres odometry drove over those steps.
+#[derive(Debug, Clone, Copy, Default)]
+struct Disagreement {
+    driven_m: f64,
+    off: [f64; 2],
+}
+
+/// Over each [`DISAGREEMENT_OVER_M`] odometry drives, the tracked poses moving this much
+/// further from odometry's motion (three deviations of odometry's 10 % error) say that
+/// either odometry slipped or the matches hold the pose in a wrong place: the pose is not
+/// pinned along the disagreement until the scans pin it again.
+const DISAGREEING_M: f64 = 0.3;
+const DISAGREEMENT_OVER_M: f64 = 1.0;
+
+/// This many matches in a row that moved the pose further than it may move between two scans
+/// (up to [`FAR_BETTER_MOST_M`]) and fitted a tenth of the scan's points more than the
+/// prediction did say the prediction is off along the move: the pose is not pinned along it
+/// until the scans pin it again.
+const FAR_BETTER_SCANS: u32 = 5;
+const FAR_BETTER_MOST_M: f64 = 1.0;
+
+/// `covariance` (row-major x, y, yaw) widened by a deviation of `(dx, dy)` along that move.
+fn widened_along(covariance: &mut [f64; 9], dx: f64, dy: f64) {
+    covariance[0] += dx * dx;
+    covariance[1] += dx * dy;
+    covariance[3] += dx * dy;
+    covariance[4] += dy * dy;
 }
 
 /// The largest deviation of heading a prediction is matched across (see `Tracker::update`).
@@ -286,13 +323,21 @@ const TELLS_APART: f64 = 0.95;
 /// knows along its weakest direction ([`likelihood_information`]).
 const PROFILE_M: [f64; 3] = [0.1, 0.2, 0.3];
 
-/// The unit direction in the plane (x, y, 0) that the information `scan` knows least.
-fn weakest(scan: &Matrix3<f64>) -> Vector3<f64> {
-    let (a, b, c) = (scan[(0, 0)], scan[(0, 1)], scan[(1, 1)]);
-    // The major axis of the 2 x 2 block is at half the angle of (a - c, 2b); the minor one is
-    // square to it.
+/// The unit direction in the plane (x, y, 0) of the major axis of the symmetric block
+/// `[[a, b], [b, c]]`, and its two eigenvalues, the larger first.
+fn major_axis(a: f64, b: f64, c: f64) -> (Vector3<f64>, f64, f64) {
+    let mean = 0.5 * (a + c);
+    let spread = (0.5 * (a - c)).hypot(b);
+    // The major axis is at half the angle of (a - c, 2b).
     let (sin, cos) = (0.5 * (2.0 * b).atan2(a - c)).sin_cos();
-    Vector3::new(-sin, cos, 0.0)
+    (Vector3::new(cos, sin, 0.0), mean + spread, mean - spread)
+}
+
+/// The unit direction in the plane (x, y, 0) that the information `scan` knows least: square
+/// to its block's major axis.
+fn weakest(scan: &Matrix3<f64>) -> Vector3<f64> {
+    let (major, _, _) = major_axis(scan[(0, 0)], scan[(0, 1)], scan[(1, 1)]);
+    Vector3::new(-major.y, major.x, 0.0)
 }
 
 /// The unit direction in the plane (x, y, 0) that `covariance` (row-major x, y, yaw) knows
@@ -305,11 +350,16 @@ fn weakest(scan: &Matrix3<f64>) -> Vector3<f64> {
 /// more, then constrains a line turned by as much each time; a few such lines cross, and pinned
 /// the pose 1 m off along a corridor of pillars alike (unit test below).
 fn least_known(covariance: &[f64; 9]) -> Option<Vector3<f64>> {
-    let (a, b, c) = (covariance[0], covariance[1], covariance[4]);
-    let mean = 0.5 * (a + c);
-    let spread = (0.5 * (a - c)).hypot(b);
-    let (sin, cos) = (0.5 * (2.0 * b).atan2(a - c)).sin_cos();
-    (mean + spread > 4.0 * (mean - spread).max(0.0)).then(|| Vector3::new(cos, sin, 0.0))
+    let (major, most, least) = major_axis(covariance[0], covariance[1], covariance[4]);
+    (most > 4.0 * least.max(0.0)).then_some(major)
+}
+
+/// While the pose is unpinned after a gap, the direction in the plane the scans are matched
+/// from starts along and their information capped along: the one `carried` (the prediction's
+/// covariance) knows least ([`least_known`]), or, where it knows the plane about alike, the one
+/// the scan `scan` (its information) knows least.
+fn unpinned_along(carried: &[f64; 9], scan: Option<&Matrix3<f64>>) -> Option<Vector3<f64>> {
+    least_known(carried).or_else(|| scan.map(weakest))
 }
 
 /// `pose` moved by `t` along the unit direction `along` in the plane.
@@ -410,20 +460,21 @@ fn likelihood_information(
 }
 
 /// After a gap in odometry, what the scan of the match `a` (pulled by `pulled`) knows: its
-/// information ([`scan_information`]), along the direction in the plane it knows least no
-/// more than its likelihood says ([`likelihood_information`]), or nothing if it fits a
-/// `rival` place along it as well as `a`. Each scan after the gap adds it to what the scans
-/// before told, until the pose is pinned. `None` if the match's covariance does not invert.
+/// information ([`scan_information`]), along `along` ([`unpinned_along`]; where that is
+/// `None`, the direction in the plane the scan knows least) no more than its likelihood says
+/// ([`likelihood_information`]), or nothing if it fits a `rival` place along it as well as
+/// `a`. Each scan after the gap adds it to what the scans before told, until the pose is
+/// pinned. `None` if the match's covariance does not invert.
 fn told(
     field: &DistanceField,
     points: &[[f64; 2]],
     a: &Alignment,
+    along: Option<Vector3<f64>>,
     rival: bool,
     pulled: [f64; 3],
-    carried: &[f64; 9],
 ) -> Option<Matrix3<f64>> {
     let scan = scan_information(&a.covariance, pulled)?;
-    let along = least_known(carried).unwrap_or_else(|| weakest(&scan));
+    let along = along.unwrap_or_else(|| weakest(&scan));
     // A rival lies along that direction (the starts it was found from do): capped along the
     // line between the two instead, the scan's information across the corridor, hundreds of
     // times more, leaks onto the corridor's axis wherever the line is turned from it at all
@@ -498,6 +549,8 @@ impl Tracker {
             unpinned: false,
             pinned_m: 0.0,
             spans_gap: false,
+            disagreement: Disagreement::default(),
+            far_better_in_a_row: 0,
         }
     }
 
@@ -580,6 +633,9 @@ impl Tracker {
         }
         // Whether this scan supports the pose (matched, or fitting the prediction as it is).
         let mut supported = false;
+        // How far off the prediction is, where matches far from it have fitted the scans much
+        // better ([`FAR_BETTER_SCANS`]).
+        let mut far_off = None;
         if points.len() >= p.min_points {
             // How far the prediction may be off, and whether that bounds how far a match may
             // move it (without odometry the wide guess does not: `max_jump_m` does).
@@ -639,9 +695,15 @@ impl Tracker {
             // After a gap in odometry, until the scans pin the pose: also from starts along
             // the direction the pose is known least, the most likely match kept, and a
             // rival the scan cannot tell from it noted ([`ALONG_STEP_M`]).
-            let weakest_of_first = scan_information(&a.covariance, sigma).map(|i| weakest(&i));
-            let (a, rival) = match weakest_of_first {
-                Some(along) if self.unpinned && self.settling.is_none() && gated_by_sigma => {
+            let along = self
+                .unpinned
+                .then(|| {
+                    let scan = scan_information(&a.covariance, sigma);
+                    unpinned_along(&track.covariance, scan.as_ref())
+                })
+                .flatten();
+            let (a, rival) = match along {
+                Some(along) if self.settling.is_none() && gated_by_sigma => {
                     let starts = starts_along(predicted, a.pose.yaw_rad, &along, &track.covariance);
                     most_likely_along(field, points, a, &starts, &prior, &wide)
                 }
@@ -698,7 +760,7 @@ impl Tracker {
                     // --fleet-index 1 --odometry-gap-every-m 13`) had its first pose after one
                     // gap pinned 0.47 m off by ICP's information alone, and 39 tracking poses
                     // 0.3 m off, as r2 in the Compose test had; with it, none.
-                    let known = told(field, points, &a, rival.is_some(), sigma, &track.covariance)
+                    let known = told(field, points, &a, along, rival.is_some(), sigma)
                         .and_then(|scan| updated(&scan, &track.covariance));
                     match known {
                         Some((known, gain)) => {
@@ -725,6 +787,26 @@ impl Tracker {
                 self.settling = None;
             } else if self.settling.is_some() {
                 track.status = LocaliserStatus::Initialising;
+            }
+            // A match refused for its jump alone that fits far more points, scan after scan:
+            // after the wheels went 0.5 m less far than the robot along the simulated office's
+            // corridor, each doorway's scans were matched 0.35 m on with 580 points on walls
+            // against the prediction's 380, refused, and the pose stayed 0.47 m behind.
+            let far_better = !track.accepted
+                && self.settling.is_none()
+                && !self.unpinned
+                && gated_by_sigma
+                && a.score >= p.min_score
+                && (max_jump_m..=FAR_BETTER_MOST_M).contains(&jump)
+                && turn.abs() <= max_turn_rad
+                && a.inliers >= at_prediction + points.len() / 10;
+            self.far_better_in_a_row = if far_better {
+                self.far_better_in_a_row + 1
+            } else {
+                0
+            };
+            if self.far_better_in_a_row >= FAR_BETTER_SCANS {
+                far_off = Some(difference(predicted, a.pose));
             }
             supported = track.accepted || fits_prediction;
             // Neither matched nor fitting the prediction: the pose is odometry's alone, and
@@ -759,9 +841,57 @@ impl Tracker {
             self.pinned_m += odometry_step.map_or(0.0, |s| s.x_m.hypot(s.y_m));
         }
         track.pose.yaw_rad = wrap(track.pose.yaw_rad);
+        if let Some(d) = far_off {
+            widened_along(&mut track.covariance, d.x, d.y);
+            self.unpin(&mut track);
+        }
+        match odometry_step {
+            Some(step) if !self.unpinned && !long_step && self.settling.is_none() => {
+                self.disagree(step, predicted, &mut track);
+            }
+            _ => self.disagreement = Disagreement::default(),
+        }
         self.pose = track.pose;
         self.covariance = track.covariance;
         track
+    }
+
+    /// Adds the step's disagreement between odometry (`step`, which predicted `predicted`)
+    /// and the tracked pose (`track`'s); over each [`DISAGREEMENT_OVER_M`] of odometry, a
+    /// disagreement beyond [`DISAGREEING_M`] unpins the pose, its covariance widened along
+    /// the disagreement by as much. At the simulated office's east end, after the wheels went
+    /// 0.5 m less far than the robot (`eval localise-sim --wheel-slip-every-m 20
+    /// --wheel-slip-m -0.5`), matches held the pose still for 1 m while the robot drove on,
+    /// and for 4 m more on its way back: tracking 2.3 m off; with this, 0.82 m at worst, and
+    /// found again 0.3 s later.
+    fn disagree(&mut self, step: Pose2, predicted: Pose2, track: &mut Track) {
+        let d = &mut self.disagreement;
+        d.driven_m += step.x_m.hypot(step.y_m);
+        d.off[0] += track.pose.x_m - predicted.x_m;
+        d.off[1] += track.pose.y_m - predicted.y_m;
+        if d.driven_m < DISAGREEMENT_OVER_M {
+            return;
+        }
+        let [dx, dy] = d.off;
+        let off = dx.hypot(dy);
+        self.disagreement = Disagreement::default();
+        if off <= DISAGREEING_M {
+            return;
+        }
+        widened_along(&mut track.covariance, dx, dy);
+        self.unpin(track);
+    }
+
+    /// The pose no longer pinned (as after a gap): not published as tracking, and matched as
+    /// after a gap, until the scans pin it.
+    fn unpin(&mut self, track: &mut Track) {
+        self.unpinned = true;
+        self.pinned_m = 0.0;
+        self.disagreement = Disagreement::default();
+        self.far_better_in_a_row = 0;
+        if track.status == LocaliserStatus::Tracking {
+            track.status = LocaliserStatus::Degraded;
+        }
     }
 }
 
@@ -1302,5 +1432,96 @@ mod tests {
             &carried,
             pulled
         ));
+    }
+
+    /// Matches that hold the pose still while odometry drives a metre (a wrong minimum the
+    /// pose was put near by a slip of the wheels) unpin it along the disagreement; matches
+    /// that follow odometry to within its error do not.
+    #[test]
+    fn matches_that_move_the_pose_a_metre_against_odometry_unpin_it() {
+        let start = Pose2 {
+            x_m: 5.0,
+            y_m: 1.0,
+            yaw_rad: 0.0,
+        };
+        let step = Pose2 {
+            x_m: 0.025,
+            y_m: 0.0,
+            yaw_rad: 0.0,
+        };
+        // Each scan's match at `tracked(pose, prediction)`; 45 steps: 1.1 m of odometry.
+        let drive = |tracked: &dyn Fn(Pose2, Pose2) -> Pose2| {
+            let mut tracker = Tracker::new(TrackerParams::default(), start);
+            let mut last = None;
+            for _ in 0..45 {
+                if tracker.unpinned {
+                    break;
+                }
+                let predicted = tracker.pose.compose(&step);
+                let mut track = Track {
+                    pose: tracked(tracker.pose, predicted),
+                    score: 1.0,
+                    covariance: covariance::diagonal([0.02, 0.003, 0.002]),
+                    status: LocaliserStatus::Tracking,
+                    accepted: true,
+                };
+                tracker.disagree(step, predicted, &mut track);
+                tracker.pose = track.pose;
+                last = Some(track);
+            }
+            (tracker.unpinned, last.unwrap())
+        };
+        let (unpinned, track) = drive(&|_, _| start);
+        assert!(unpinned);
+        assert_eq!(track.status, LocaliserStatus::Degraded);
+        // Along the disagreement (x) as uncertain as its size; across it as it was.
+        assert!(track.covariance[0].sqrt() > 0.9, "{track:?}");
+        assert!(track.covariance[4].sqrt() < 0.01, "{track:?}");
+        // Odometry 10 % long (its drift model's one deviation): the matches correct it.
+        let (unpinned, track) = drive(&|pose, predicted| Pose2 {
+            x_m: pose.x_m + (predicted.x_m - pose.x_m) * 0.9,
+            ..predicted
+        });
+        assert!(!unpinned, "{track:?}");
+        assert_eq!(track.status, LocaliserStatus::Tracking);
+    }
+
+    /// The prediction 0.25 m off in a room (odometry slipped), with the pose allowed to move
+    /// no more than 0.15 m between two scans: each scan's match moves it further, and fits many
+    /// more points there. After a few such scans the pose is unpinned along the move, and found
+    /// where the scans put it; never published as tracking while 0.15 m off.
+    #[test]
+    fn matches_refused_for_their_jump_that_fit_far_better_unpin_the_pose() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let truth = Pose2 {
+            x_m: 5.5,
+            y_m: 2.5,
+            yaw_rad: 0.1,
+        };
+        let off = Pose2 {
+            x_m: truth.x_m - 0.25,
+            ..truth
+        };
+        let params = TrackerParams {
+            max_jump_m: 0.15,
+            ..TrackerParams::default()
+        };
+        let mut tracker = Tracker::new(params, off);
+        let mut unpinned_at = None;
+        for k in 0..30 {
+            let track = tracker.update(&field, &scan(&map, truth, 0.005, k), Some(Pose2::IDENTITY));
+            let error = (track.pose.x_m - truth.x_m).hypot(track.pose.y_m - truth.y_m);
+            if track.status == LocaliserStatus::Tracking {
+                assert!(error < 0.15, "{k}: {track:?}");
+            }
+            if tracker.unpinned && unpinned_at.is_none() {
+                unpinned_at = Some(k);
+            }
+        }
+        assert!(unpinned_at.is_some_and(|k| k < 10), "{unpinned_at:?}");
+        let error = (tracker.pose.x_m - truth.x_m).hypot(tracker.pose.y_m - truth.y_m);
+        assert!(error < 0.03, "{:?}", tracker.pose);
+        assert!(!tracker.unpinned);
     }
 }
