@@ -368,7 +368,7 @@ fn set_pose_refuses_bad_options_naming_them() {
 
 #[test]
 fn the_evaluations_refuse_bad_options_naming_them() {
-    let cases: [(&[&str], &str); 12] = [
+    let cases: [(&[&str], &str); 15] = [
         (
             &["localise", "--log", "x", "--global", "--extend-map"],
             "--extend-map",
@@ -410,6 +410,30 @@ fn the_evaluations_refuse_bad_options_naming_them() {
                 "0",
             ],
             "--odometry-gap-s",
+        ),
+        (
+            &["localise-sim", "--wheel-slip-every-m=-20"],
+            "--wheel-slip-every-m",
+        ),
+        (
+            &[
+                "localise-sim",
+                "--wheel-slip-every-m",
+                "20",
+                "--wheel-slip-s",
+                "0",
+            ],
+            "--wheel-slip-s",
+        ),
+        (
+            &[
+                "localise-sim",
+                "--wheel-slip-every-m",
+                "20",
+                "--wheel-slip-m",
+                "nan",
+            ],
+            "--wheel-slip-m",
         ),
     ];
     refused_naming(&["eval"], &cases);
@@ -979,6 +1003,44 @@ fn after_gaps_in_odometry_the_office_is_tracked_again_once_the_scans_pin_it() {
     assert_eq!(figures["gap_lost"], 0, "{figures}");
     assert!((0.5..0.97).contains(&f("gap_tracking_share")), "{figures}");
     assert!(f("gap_nees_within_95") > 0.8, "{figures}");
+}
+
+/// Every 20 m the wheels slip for 2 s. Spinning on one side, odometry turns 15 deg more than
+/// the robot: the walls hold the heading. Losing the floor, odometry goes 0.5 m less far than
+/// the robot: along the corridor no scan can tell until a doorway or the corridor's end, but
+/// then the pose must be found again, not held in a wrong place.
+#[test]
+fn after_the_wheels_slip_the_scans_put_the_pose_back_where_they_can_tell() {
+    let turned = simulated_drive(
+        &[
+            "--wheel-slip-every-m",
+            "20",
+            "--wheel-slip-m",
+            "0",
+            "--wheel-slip-deg",
+            "15",
+        ],
+        "100",
+    );
+    let f = |figures: &serde_json::Value, k: &str| figures[k].as_f64().unwrap();
+    // Measured (forty-fourth session, seeds 1-3): 4 slips, none of the tracking poses from
+    // each slip to 5 s after it 0.3 m off, the worst 3.3-3.7 cm, NEES 3.9-4.0 (94 % within
+    // the 95 % bound).
+    assert!(f(&turned, "slips") >= 4.0, "{turned}");
+    assert_eq!(turned["slip_tracking_wrong"], 0, "{turned}");
+    assert!(f(&turned, "slip_tracking_worst_m") < 0.1, "{turned}");
+    assert!(f(&turned, "slip_nees_within_95") > 0.85, "{turned}");
+    let short = simulated_drive(
+        &["--wheel-slip-every-m", "20", "--wheel-slip-m", "-0.5"],
+        "100",
+    );
+    // Measured (the same): the worst tracking pose 0.82 m off, where matches had held the pose
+    // still at the corridor's east end while the robot drove on, until they had moved it 0.8 m
+    // against odometry's metre; before the tracker unpinned the pose on such a disagreement,
+    // 2.3 m, found again only as the robot drove back past the place it was held at. Never
+    // lost.
+    assert!(f(&short, "slip_tracking_worst_m") < 1.2, "{short}");
+    assert_eq!(short["slip_lost"], 0, "{short}");
 }
 
 /// The Compose test's r2 (robot 1 of the fleet, starting at the corridor's east end) with a

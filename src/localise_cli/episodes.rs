@@ -26,7 +26,10 @@ const JUDGED_NS: u64 = 5_000_000_000;
 enum Kind {
     Gap,
     /// Odometry's speeds over the truth's while the wheels slip.
-    Slip { extra_mps: f64, extra_radps: f64 },
+    Slip {
+        extra_mps: f64,
+        extra_radps: f64,
+    },
 }
 
 pub(super) struct Episodes {
@@ -285,7 +288,10 @@ impl Episodes {
         );
         figure("lost", lost.into());
         figure("first_median_m", quantile(&firsts, 0.5).into());
-        figure("first_worst_m", firsts.last().copied().unwrap_or(0.0).into());
+        figure(
+            "first_worst_m",
+            firsts.last().copied().unwrap_or(0.0).into(),
+        );
         figure("tracking_worst_m", worst.into());
         figure("tracking_wrong", wrong.into());
         figures[format!("{name}s")] = judged.len().into();

@@ -124,7 +124,13 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let track = tracker.update(field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
                     for episodes in gaps.iter_mut().chain(slips.iter_mut()) {
-                        episodes.judge(stamp_ns, track.pose, &track.covariance, track.status, truth);
+                        episodes.judge(
+                            stamp_ns,
+                            track.pose,
+                            &track.covariance,
+                            track.status,
+                            truth,
+                        );
                     }
                     if let Some(growing) = growing.as_mut().filter(|_| track.accepted) {
                         let stamp_s = scan.header.stamp_ns as f64 * 1e-9;
