@@ -159,7 +159,7 @@ impl Kidnapping {
                 }
                 self.next_m = Some(travelled + self.every_m);
             }
-            None => {}
+            Some(Event::Unpinned(_)) | None => {}
         }
         if update.status != LocaliserStatus::Tracking {
             return;

@@ -70,6 +70,7 @@ pub(super) fn eval_track(
     let (mut tracked_m, mut tracked_deg) = (Vec::new(), Vec::new());
     let (mut match_ms, mut search_ms) = (Vec::new(), Vec::new());
     let (mut fixes, mut fixes_wrong, mut lost, mut refused) = (0usize, 0usize, 0usize, 0usize);
+    let mut unpinned = 0usize;
     let mut first_tracked = None;
     // NEES against the reference, for tracked and for degraded poses.
     let (mut nees_tracked, mut nees_degraded) = (Vec::new(), Vec::new());
@@ -150,6 +151,13 @@ pub(super) fn eval_track(
                 lost += 1;
                 println!("lost at scan {k} of {n_test}");
             }
+            Some(Event::Unpinned(why)) => {
+                match_ms.push(ms);
+                unpinned += 1;
+                println!(
+                    "unpinned at scan {k} of {n_test}, {e_m:.2} m from the reference: {why:?}"
+                );
+            }
             None if !localiser.is_relocalising() => match_ms.push(ms),
             None => {}
         }
@@ -197,7 +205,7 @@ pub(super) fn eval_track(
         q(&tracked_m, 0.95),
     );
     println!(
-        "lost {lost} times; {fixes} relocalisations taken, {fixes_wrong} of them wrong, {refused} refused on trial; first tracked at scan {}",
+        "lost {lost} times, unpinned {unpinned} times (odometry and the scans disagreed); {fixes} relocalisations taken, {fixes_wrong} of them wrong, {refused} refused on trial; first tracked at scan {}",
         first_tracked.map_or("-".to_string(), |k| k.to_string())
     );
     println!(
@@ -235,6 +243,7 @@ pub(super) fn eval_track(
             "p95_m": q(&tracked_m, 0.95),
             "median_deg": q(&tracked_deg, 0.5),
             "lost": lost,
+            "unpinned": unpinned,
             "relocalisations": fixes,
             "relocalisations_wrong": fixes_wrong,
             "relocalisations_refused": refused,

@@ -57,7 +57,7 @@ use lidarfleet_localise::icp::COVARIANCE_INFLATION;
 use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, Update};
 use lidarfleet_localise::mapping::{GrowthParams, MapExtension, MapParams, PosedScan};
 use lidarfleet_localise::odometry::OdometryHistory;
-use lidarfleet_localise::tracking::TrackerParams;
+use lidarfleet_localise::tracking::{TrackerParams, Unpinned};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
 use lidarfleet_proto::sensors::WheelOdometry;
@@ -378,6 +378,15 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
         "Global relocalisations that resumed tracking",
         relocalised.clone(),
     );
+    let unpinned: Counter = Counter::default();
+    ctx.metrics.register(
+        "lidarfleet_localise_unpinned",
+        "Times the tracked pose moved against odometry, or matches fitted the scans far better \
+         away from odometry's prediction than at it (a slip of the wheels, or matches holding \
+         the pose in a wrong place): the pose was published as degraded until the scans \
+         pinned it again",
+        unpinned.clone(),
+    );
     let refused: Counter = Counter::default();
     ctx.metrics.register(
         "lidarfleet_localise_relocalisations_refused",
@@ -533,6 +542,23 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
                 )
             }
             Some(Event::Searched(found)) => log_places(found),
+            Some(Event::Unpinned(why)) => {
+                unpinned.inc();
+                let (off_m, how) = match why {
+                    Unpinned::MovedAgainstOdometry { off_m } => (
+                        off_m,
+                        "the tracked pose moved that far from odometry's motion",
+                    ),
+                    Unpinned::FitFarBetter { off_m } => (
+                        off_m,
+                        "matches that far from odometry's prediction fitted far better",
+                    ),
+                };
+                tracing::warn!(
+                    "odometry and the scans disagree by {off_m:.2} m ({how}; the wheels \
+                     slipped?): degraded until the scans pin the pose again"
+                );
+            }
             Some(Event::Relocalised(found)) => {
                 relocalised.inc();
                 tracing::info!(

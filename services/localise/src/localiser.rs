@@ -10,7 +10,7 @@ use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
 
 use crate::field::DistanceField;
 use crate::global::{Confirmation, GlobalMatcher, Links, Relocalisation, ScanWindow};
-use crate::tracking::{Tracker, TrackerParams};
+use crate::tracking::{Tracker, TrackerParams, Unpinned};
 
 /// The covariance given with a pose the localiser does not know.
 pub const UNKNOWN_COVARIANCE: [f64; 9] = [1e6, 0.0, 0.0, 0.0, 1e6, 0.0, 0.0, 0.0, 1e3];
@@ -117,6 +117,9 @@ pub enum Event {
     /// A fix on trial whose next scan the tracker did not accept from it: dropped, and the
     /// search starts again (the search that found it is given).
     Refused(Relocalisation),
+    /// While tracking, odometry and the scans disagreed: the pose is not published as tracking
+    /// until the scans pin it again (see [`Unpinned`]).
+    Unpinned(Unpinned),
 }
 
 #[derive(Debug, Clone)]
@@ -244,10 +247,14 @@ impl Localiser {
                     covariance: track.covariance,
                     status: track.status,
                     poor: !track.accepted,
-                    event: lost.then_some(Event::Lost {
-                        poor_scans,
-                        driven_m,
-                    }),
+                    event: if lost {
+                        Some(Event::Lost {
+                            poor_scans,
+                            driven_m,
+                        })
+                    } else {
+                        track.unpinned.map(Event::Unpinned)
+                    },
                 }
             }
             Mode::Relocalising => self.relocalise(field, matcher, points, odometry),
@@ -485,6 +492,54 @@ mod tests {
         let mut not_told = Localiser::new(LocaliserParams::default(), exactly);
         let update = drive_on(&mut not_told, world, 1, None);
         assert!(update.poor, "{update:?}");
+    }
+
+    /// Odometry slipped 0.25 m (the robot stands still, with matches allowed 0.15 m a scan):
+    /// the tracker's finding that the scans fit far better away from the prediction reaches
+    /// the service as an event (its log line and `lidarfleet_localise_unpinned`), and the pose
+    /// is found again.
+    #[test]
+    fn a_disagreement_between_odometry_and_the_scans_is_told() {
+        let map = room();
+        let field = DistanceField::new(&map, 1.0);
+        let matcher = GlobalMatcher::new(&map, &field, GlobalParams::default());
+        let truth = Pose2 {
+            x_m: 5.5,
+            y_m: 2.5,
+            yaw_rad: 0.1,
+        };
+        let start = Start::At {
+            pose: Pose2 { x_m: 5.25, ..truth },
+            sigma: [0.0; 3],
+        };
+        let params = LocaliserParams {
+            tracker: TrackerParams {
+                max_jump_m: 0.15,
+                ..TrackerParams::default()
+            },
+            ..LocaliserParams::default()
+        };
+        let mut localiser = Localiser::new(params, start).with_odometry(Some(Pose2::IDENTITY));
+        let updates: Vec<Update> = (0..12)
+            .map(|k| {
+                let points = scan(&map, truth, 0.005, k);
+                localiser.update(&field, &matcher, points, Some(Pose2::IDENTITY))
+            })
+            .collect();
+        let told: Vec<&Unpinned> = updates
+            .iter()
+            .filter_map(|u| match &u.event {
+                Some(Event::Unpinned(why)) => Some(why),
+                _ => None,
+            })
+            .collect();
+        assert!(
+            matches!(told[..], [Unpinned::FitFarBetter { off_m }] if (off_m - 0.25).abs() < 0.03),
+            "{told:?}"
+        );
+        let last = updates.last().unwrap();
+        assert_eq!(last.status, LocaliserStatus::Tracking, "{last:?}");
+        assert!(error(last.pose, truth) < 0.03, "{last:?}");
     }
 
     /// Why the service holds back the scans of a gap in odometry (a cut link) rather than

@@ -142,6 +142,19 @@ pub struct Track {
     pub status: LocaliserStatus,
     /// Whether the match was accepted (otherwise the pose is the prediction).
     pub accepted: bool,
+    /// The pose was unpinned with this scan because odometry and the scans disagreed.
+    pub unpinned: Option<Unpinned>,
+}
+
+/// Why odometry and the scans were found to disagree (a slip of the wheels, or matches
+/// holding the pose in a wrong place), and by how far, in metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Unpinned {
+    /// The tracked poses moved this far from odometry's motion over [`DISAGREEMENT_OVER_M`].
+    MovedAgainstOdometry { off_m: f64 },
+    /// [`FAR_BETTER_SCANS`] matches in a row this far from the prediction fitted the scans
+    /// far better than it, each refused for the jump.
+    FitFarBetter { off_m: f64 },
 }
 
 #[derive(Debug, Clone)]
@@ -620,6 +633,7 @@ impl Tracker {
             covariance: covariance::propagate(&self.covariance, self.pose, step, step_sigma),
             status: LocaliserStatus::Degraded,
             accepted: false,
+            unpinned: None,
         };
         let spans_gap = std::mem::take(&mut self.spans_gap);
         let long_step = self.settling.is_none()
@@ -843,7 +857,8 @@ impl Tracker {
         track.pose.yaw_rad = wrap(track.pose.yaw_rad);
         if let Some(d) = far_off {
             widened_along(&mut track.covariance, d.x, d.y);
-            self.unpin(&mut track);
+            let off_m = d.x.hypot(d.y);
+            self.unpin(&mut track, Unpinned::FitFarBetter { off_m });
         }
         match odometry_step {
             Some(step) if !self.unpinned && !long_step && self.settling.is_none() => {
@@ -879,12 +894,13 @@ impl Tracker {
             return;
         }
         widened_along(&mut track.covariance, dx, dy);
-        self.unpin(track);
+        self.unpin(track, Unpinned::MovedAgainstOdometry { off_m: off });
     }
 
     /// The pose no longer pinned (as after a gap): not published as tracking, and matched as
     /// after a gap, until the scans pin it.
-    fn unpin(&mut self, track: &mut Track) {
+    fn unpin(&mut self, track: &mut Track, why: Unpinned) {
+        track.unpinned = Some(why);
         self.unpinned = true;
         self.pinned_m = 0.0;
         self.disagreement = Disagreement::default();
@@ -1464,6 +1480,7 @@ mod tests {
                     covariance: covariance::diagonal([0.02, 0.003, 0.002]),
                     status: LocaliserStatus::Tracking,
                     accepted: true,
+                    unpinned: None,
                 };
                 tracker.disagree(step, predicted, &mut track);
                 tracker.pose = track.pose;
@@ -1474,6 +1491,10 @@ mod tests {
         let (unpinned, track) = drive(&|_, _| start);
         assert!(unpinned);
         assert_eq!(track.status, LocaliserStatus::Degraded);
+        assert!(
+            matches!(track.unpinned, Some(Unpinned::MovedAgainstOdometry { off_m }) if off_m > 0.9),
+            "{track:?}"
+        );
         // Along the disagreement (x) as uncertain as its size; across it as it was.
         assert!(track.covariance[0].sqrt() > 0.9, "{track:?}");
         assert!(track.covariance[4].sqrt() < 0.01, "{track:?}");
