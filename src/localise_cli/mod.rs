@@ -135,7 +135,7 @@ pub struct EvalSimArgs {
     /// odometry the tracker is given goes `--wheel-slip-m` further forward and turns
     /// `--wheel-slip-deg` further than the robot does, while the scans go on as ever; reports
     /// how far off the poses from each slip on are, and whether their covariance says so (0:
-    /// no slips).
+    /// no slips). The tracker alone, as with gaps.
     #[arg(long, default_value_t = 0.0)]
     pub wheel_slip_every_m: f64,
     /// How long each slip lasts.

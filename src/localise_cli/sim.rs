@@ -97,6 +97,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         }
                         _ => None,
                     };
+                    // While the wheels slip, the step the tracker is given goes further than
+                    // the robot did (the other drives here keep the reading as it was).
                     if let Some(slips) = slips.as_mut() {
                         slips.in_progress(stamp_ns, travelled, truth);
                         let dt_s = stamp_before.map_or(0.0, |b| (stamp_ns - b) as f64 * 1e-9);
