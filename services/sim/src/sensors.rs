@@ -73,6 +73,17 @@ fn non_negative(field: &'static str, value: f64) -> Result<(), SimError> {
     }
 }
 
+fn finite(field: &'static str, value: f64) -> Result<(), SimError> {
+    if value.is_finite() {
+        Ok(())
+    } else {
+        Err(SimError::Config {
+            field,
+            reason: format!("{value} must be a number"),
+        })
+    }
+}
+
 fn probability(field: &'static str, value: f64) -> Result<(), SimError> {
     if (0.0..=1.0).contains(&value) {
         Ok(())
@@ -488,6 +499,8 @@ pub struct OdometryConfig {
     pub angular_scale_error: f64,
     pub linear_sigma_mps: f64,
     pub angular_sigma_radps: f64,
+    /// Patches of floor where the wheels slip (none by default).
+    pub slip: Option<WheelSlipConfig>,
 }
 
 impl Default for OdometryConfig {
@@ -498,7 +511,45 @@ impl Default for OdometryConfig {
             angular_scale_error: 0.02,
             linear_sigma_mps: 0.01,
             angular_sigma_radps: 0.01,
+            slip: None,
         }
+    }
+}
+
+/// Every `every_m` driven after the last slip ends, for `length_s`, the wheels spin on a wet
+/// or dusty patch: they report `extra_m` more forward travel (negative: less, wheels that lose
+/// the floor over a bump) and `extra_deg` more turning (one wheel spinning more than the
+/// other) than the robot made, spread evenly over the slip. The IMU feels only the robot.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct WheelSlipConfig {
+    pub every_m: f64,
+    #[serde(default = "WheelSlipConfig::default_length_s")]
+    pub length_s: f64,
+    #[serde(default)]
+    pub extra_m: f64,
+    #[serde(default)]
+    pub extra_deg: f64,
+}
+
+impl WheelSlipConfig {
+    fn default_length_s() -> f64 {
+        2.0
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        positive("odometry.slip.every_m", self.every_m)?;
+        positive("odometry.slip.length_s", self.length_s)?;
+        finite("odometry.slip.extra_m", self.extra_m)?;
+        finite("odometry.slip.extra_deg", self.extra_deg)
+    }
+
+    /// What a slip adds to the wheels' linear and angular speeds while it lasts.
+    pub fn extra_speeds(&self) -> (f64, f64) {
+        (
+            self.extra_m / self.length_s,
+            self.extra_deg.to_radians() / self.length_s,
+        )
     }
 }
 
@@ -506,7 +557,8 @@ impl OdometryConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         positive("odometry.rate_hz", self.rate_hz)?;
         non_negative("odometry.linear_sigma_mps", self.linear_sigma_mps)?;
-        non_negative("odometry.angular_sigma_radps", self.angular_sigma_radps)
+        non_negative("odometry.angular_sigma_radps", self.angular_sigma_radps)?;
+        self.slip.as_ref().map_or(Ok(()), WheelSlipConfig::validate)
     }
 
     /// The speeds the wheels report for true speeds `linear`, `angular`.

@@ -167,6 +167,16 @@ struct SimRobot {
     measured_linear_mps: f64,
     measured_angular_radps: f64,
     schedules: Vec<(Sensor, Schedule)>,
+    /// Metres driven, and where the wheels slip next or till when they slip now
+    /// ([`crate::sensors::WheelSlipConfig`]).
+    driven_m: f64,
+    slip: SlipState,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum SlipState {
+    NextAtM(f64),
+    UntilNs(u64),
 }
 
 /// The simulation of a fleet in one world.
@@ -244,6 +254,10 @@ impl Simulator {
                     measured_linear_mps: 0.0,
                     measured_angular_radps: 0.0,
                     schedules,
+                    driven_m: 0.0,
+                    slip: SlipState::NextAtM(
+                        config.odometry.slip.as_ref().map_or(f64::INFINITY, |s| s.every_m),
+                    ),
                 }
             })
             .collect();
@@ -320,11 +334,28 @@ impl Simulator {
                 let mut rng = self.rng(index, Sensor::OdometryStep, self.steps);
                 let robot = &mut self.robots[index];
                 robot.motion.step(dt);
-                let (v, w) = self.config.odometry.measure(
+                let (mut v, mut w) = self.config.odometry.measure(
                     robot.motion.linear_mps,
                     robot.motion.angular_radps,
                     &mut rng,
                 );
+                robot.driven_m += robot.motion.linear_mps.abs() * dt;
+                if let Some(slip) = &self.config.odometry.slip {
+                    robot.slip = match robot.slip {
+                        SlipState::NextAtM(at) if robot.driven_m >= at => {
+                            SlipState::UntilNs(self.time_ns + (slip.length_s * 1e9) as u64)
+                        }
+                        SlipState::UntilNs(until) if self.time_ns >= until => {
+                            SlipState::NextAtM(robot.driven_m + slip.every_m)
+                        }
+                        state => state,
+                    };
+                    if matches!(robot.slip, SlipState::UntilNs(_)) {
+                        let (extra_mps, extra_radps) = slip.extra_speeds();
+                        v += extra_mps;
+                        w += extra_radps;
+                    }
+                }
                 robot.measured_linear_mps = v;
                 robot.measured_angular_radps = w;
                 integrate(&mut robot.odometry_pose, v, w, dt);
@@ -345,6 +376,7 @@ impl Simulator {
             let dt = self.step_ns as f64 * 1e-9;
             for robot in &mut self.robots {
                 robot.motion.step(dt);
+                robot.driven_m += robot.motion.linear_mps.abs() * dt;
                 integrate(
                     &mut robot.odometry_pose,
                     robot.motion.linear_mps,
@@ -361,6 +393,11 @@ impl Simulator {
             }
         }
         skipped
+    }
+
+    /// Whether robot `index`'s wheels slip now ([`crate::sensors::WheelSlipConfig`]).
+    pub fn slipping(&self, index: usize) -> bool {
+        matches!(self.robots[index].slip, SlipState::UntilNs(_))
     }
 
     /// Wall-clock time of the next physics step.

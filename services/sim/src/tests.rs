@@ -7,7 +7,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::raycast::{Ray, SolidBox};
-use crate::sensors::{CameraConfig, Lidar2dConfig, Lidar3dConfig, Mount};
+use crate::sensors::{
+    CameraConfig, Lidar2dConfig, Lidar3dConfig, Mount, OdometryConfig, WheelSlipConfig,
+};
 use crate::simulator::{Assembled, CloudAssembler};
 use crate::world::{Person, Surface, World};
 use crate::{Event, SimConfig, Simulator};
@@ -312,6 +314,68 @@ fn the_robot_drives_the_corridor_and_odometry_drifts() {
     assert!(
         drift > 1e-3 && drift < 0.3,
         "odometry drift {drift} m over {driven} m"
+    );
+}
+
+#[test]
+fn where_the_wheels_slip_odometry_goes_further_than_the_robot() {
+    let slip = WheelSlipConfig {
+        every_m: 3.0,
+        length_s: 2.0,
+        extra_m: 0.5,
+        extra_deg: 10.0,
+    };
+    let config = SimConfig {
+        lidar3d: None,
+        camera: None,
+        odometry: OdometryConfig {
+            slip: Some(slip),
+            ..OdometryConfig::default()
+        },
+        ..SimConfig::default()
+    };
+    let mut sim = Simulator::new(config, &[RobotId::new("r1").unwrap()], 0).unwrap();
+    let (start, mut odometry) = (sim.true_pose(0), None);
+    let mut slipping = Vec::new();
+    for k in 1..=350u64 {
+        for event in sim.advance(k * 20_000_000) {
+            if let Event::Odometry(o) = event {
+                odometry = Some(o);
+            }
+        }
+        slipping.push(sim.slipping(0));
+    }
+    // Once, from 3 m driven (about 4 s in) for 2 s; the next comes 3 m after it ends.
+    let began = slipping.iter().position(|s| *s).expect("a slip");
+    let ended = began + slipping[began..].iter().position(|s| !*s).unwrap();
+    assert!((150..300).contains(&began), "began at step {began}");
+    assert_eq!(ended - began, 100, "2 s of 20 ms steps");
+    assert!(!slipping[ended..].iter().any(|s| *s), "only one in 7 s");
+    let end = sim.true_pose(0);
+    let driven = (end.x_m - start.x_m).hypot(end.y_m - start.y_m);
+    let o = odometry.unwrap();
+    let odom_driven = o.x_m.hypot(o.y_m);
+    assert!(
+        (odom_driven - driven - 0.5).abs() < 0.15,
+        "odometry {odom_driven} m against {driven} m driven"
+    );
+    let turned = o.yaw_rad.to_degrees() - (end.yaw_rad - start.yaw_rad).to_degrees();
+    assert!((turned - 10.0).abs() < 2.0, "odometry turned {turned} deg more");
+
+    let broken = SimConfig {
+        odometry: OdometryConfig {
+            slip: Some(WheelSlipConfig {
+                every_m: 0.0,
+                ..slip
+            }),
+            ..OdometryConfig::default()
+        },
+        ..SimConfig::default()
+    };
+    let error = Simulator::new(broken, &[RobotId::new("r1").unwrap()], 0).unwrap_err();
+    assert!(
+        error.to_string().contains("odometry.slip.every_m"),
+        "{error}"
     );
 }
 
