@@ -23,6 +23,8 @@
 //! - [`mapping::build`]: occupancy grids from scans with poses, by ray casting.
 //! - [`odometry::OdometryHistory`]: wheel odometry at a scan's stamp, not at its arrival.
 //! - [`scan_match::match_scans`]: the motion between two scans, from odometry's guess.
+//! - [`wheels::WheelCheck`]: wheel odometry checked against the IMU; where the wheels slip,
+//!   the IMU's motion instead.
 
 pub mod covariance;
 pub mod field;
@@ -36,3 +38,4 @@ pub mod odometry;
 pub mod orientation;
 pub mod scan_match;
 pub mod tracking;
+pub mod wheels;

@@ -1,0 +1,640 @@
+//! Wheel odometry checked against the IMU.
+//!
+//! Wheels measure how far they turned, not how far the robot went. On a wet, dusty or polished
+//! patch they spin, and odometry runs ahead of the robot; over a bump they lose the floor, and
+//! it falls behind. Along a featureless corridor no scan can tell: the tracked pose slides
+//! with odometry until a doorway (the simulated office: 0.5 m off for 20 m). An IMU feels only
+//! the robot.
+//!
+//! [`WheelCheck`] keeps the robot's forward speed from the accelerometer, corrected by the
+//! wheels wherever they agree with it: a Kalman filter over the speed and the accelerometer's
+//! bias, so that a bias (or a slope's share of gravity) is learnt from the wheels while they
+//! are right. The gyro's turn rate, less its bias learnt the same way, is compared with the
+//! wheels' over each odometry interval. Where the wheels disagree by more than their noise
+//! and the IMU's explain, they are slipping: the motion is taken from the IMU instead, for up
+//! to [`WheelCheckParams::max_bridge_s`], and what the wheels said is not learnt from.
+//!
+//! The IMU's axes are taken to be the robot's (x forward, z up), as the simulator's are and
+//! as a base-mounted IMU's usually are. Without an IMU, or while it is silent, the wheels'
+//! motion passes through unchanged.
+
+use lidarfleet_proto::localisation::{wrap_angle, Pose2};
+use nalgebra::{Matrix2, Vector2};
+
+/// How far the wheels may be believed from how well they and the IMU agree.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WheelCheckParams {
+    /// The accelerometer's white noise along the robot's x axis (m/s² per √Hz), with what
+    /// pitching and vibration add to it (the simulator's is 0.002; a MEMS part's about 0.002,
+    /// a robot's body about five times that).
+    pub accel_noise: f64,
+    /// How fast the accelerometer's bias wanders (m/s² per √s).
+    pub accel_bias_walk: f64,
+    /// The accelerometer's bias before the wheels have told it (m/s², one deviation).
+    pub accel_bias_sigma: f64,
+    /// The wheels' speed noise: a part at any speed and a share of the speed.
+    pub wheel_sigma_mps: f64,
+    pub wheel_scale_sigma: f64,
+    /// The difference of the gyro's and the wheels' mean turn rates over one odometry
+    /// interval: a part at any rate and a share of the rate.
+    pub turn_sigma_radps: f64,
+    pub turn_scale_sigma: f64,
+    /// Squared deviations beyond which the wheels disagree (chi-squared with one degree of
+    /// freedom: 10.8 is exceeded by noise once in a thousand readings).
+    pub gate: f64,
+    /// How long the gyro's bias is averaged over, from the wheels (s).
+    pub gyro_bias_time_s: f64,
+    /// The gyro's bias is learnt only while the wheels turn slower than this (rad/s): their
+    /// error in turning grows with the turn (a scale error of a few per cent, from the
+    /// wheels' wear and the floor), the gyro's does not, and a bias learnt in a turn would
+    /// take the wheels' error for the gyro's.
+    pub gyro_bias_below_radps: f64,
+    /// The longest the IMU alone is trusted: a slip past it is given up on, and the wheels are
+    /// believed again (an IMU integrated for long drifts as far as slipping wheels).
+    pub max_bridge_s: f64,
+    /// Readings the wheels must disagree in before a slip is told (each one disagreeing is
+    /// taken from the IMU all the same: a lone one is the noise the gate lets through).
+    pub disagreeing_to_tell: u32,
+    /// Readings in a row the wheels must agree in before a slip is over.
+    pub agreeing_to_end: u32,
+    /// An IMU unheard for longer than this (ns) checks nothing until it speaks again.
+    pub imu_timeout_ns: u64,
+}
+
+impl Default for WheelCheckParams {
+    fn default() -> Self {
+        Self {
+            accel_noise: 0.01,
+            accel_bias_walk: 0.001,
+            accel_bias_sigma: 0.05,
+            wheel_sigma_mps: 0.02,
+            wheel_scale_sigma: 0.02,
+            turn_sigma_radps: 0.015,
+            turn_scale_sigma: 0.03,
+            gate: 10.8,
+            gyro_bias_time_s: 20.0,
+            gyro_bias_below_radps: 0.05,
+            max_bridge_s: 5.0,
+            disagreeing_to_tell: 3,
+            agreeing_to_end: 5,
+            imu_timeout_ns: 100_000_000,
+        }
+    }
+}
+
+/// What the check found at one odometry reading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SlipNews {
+    None,
+    /// The wheels began to disagree with the IMU here.
+    Began,
+    /// They agree again: over `lasted_s`, the wheels said `wheels_m` forward and turned
+    /// `wheels_rad`; the motion taken instead went `taken_m` and turned `taken_rad`.
+    Ended(SlipSummary),
+    /// The slip lasted longer than the IMU alone is trusted: the wheels are believed again.
+    GaveUp(SlipSummary),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SlipSummary {
+    pub lasted_s: f64,
+    pub wheels_m: f64,
+    pub taken_m: f64,
+    pub wheels_rad: f64,
+    pub taken_rad: f64,
+}
+
+/// The odometry reading after the check: `pose` is where the robot is in the odometry frame,
+/// the wheels' motion where they agree with the IMU and the IMU's where they do not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Checked {
+    pub pose: Pose2,
+    pub news: SlipNews,
+}
+
+/// The forward speed and the accelerometer's bias, at `stamp_ns`.
+#[derive(Debug, Clone, Copy)]
+struct SpeedFilter {
+    stamp_ns: u64,
+    /// (speed m/s, bias m/s²).
+    x: Vector2<f64>,
+    p: Matrix2<f64>,
+}
+
+impl SpeedFilter {
+    /// Moves the estimate on to `stamp_ns` with the accelerometer reading `forward_mps2`;
+    /// returns how far the robot went meanwhile.
+    fn predict(&mut self, stamp_ns: u64, forward_mps2: f64, params: &WheelCheckParams) -> f64 {
+        let Some(dt) = stamp_ns.checked_sub(self.stamp_ns).map(|d| d as f64 * 1e-9) else {
+            return 0.0;
+        };
+        let before = self.x[0];
+        self.x[0] += (forward_mps2 - self.x[1]) * dt;
+        let f = Matrix2::new(1.0, -dt, 0.0, 1.0);
+        let q = Matrix2::new(
+            params.accel_noise.powi(2) * dt,
+            0.0,
+            0.0,
+            params.accel_bias_walk.powi(2) * dt,
+        );
+        self.p = f * self.p * f.transpose() + q;
+        self.stamp_ns = stamp_ns;
+        0.5 * (before + self.x[0]) * dt
+    }
+
+    /// The squared deviations of a wheel speed from the estimate, given its variance.
+    fn deviations(&self, speed_mps: f64, variance: f64) -> f64 {
+        (speed_mps - self.x[0]).powi(2) / (self.p[(0, 0)] + variance)
+    }
+
+    fn update(&mut self, speed_mps: f64, variance: f64) {
+        let s = self.p[(0, 0)] + variance;
+        let k = self.p.column(0) / s;
+        self.x += k * (speed_mps - self.x[0]);
+        let known = k * self.p.row(0);
+        self.p -= known;
+        // Kept symmetric against rounding.
+        self.p = 0.5 * (self.p + self.p.transpose());
+    }
+}
+
+/// The newest IMU reading.
+#[derive(Debug, Clone, Copy)]
+struct ImuReading {
+    stamp_ns: u64,
+    forward_mps2: f64,
+    yaw_radps: f64,
+}
+
+/// A slip going on.
+#[derive(Debug, Clone, Copy)]
+struct Slip {
+    began_ns: u64,
+    disagreeing: u32,
+    agreeing: u32,
+    told: bool,
+    summary: SlipSummary,
+}
+
+/// Checks each wheel odometry reading against the IMU readings before it (see the module's
+/// documentation).
+#[derive(Debug, Clone)]
+pub struct WheelCheck {
+    params: WheelCheckParams,
+    imu: Option<ImuReading>,
+    filter: Option<SpeedFilter>,
+    gyro_bias_radps: f64,
+    /// Since the last odometry reading: the gyro's turn and the time it covers, and the
+    /// filter's distance.
+    gyro_rad: f64,
+    gyro_s: f64,
+    imu_m: f64,
+    last: Option<(u64, Pose2)>,
+    pose: Pose2,
+    slip: Option<Slip>,
+    slips: u64,
+}
+
+impl WheelCheck {
+    pub fn new(params: WheelCheckParams) -> Self {
+        Self {
+            params,
+            imu: None,
+            filter: None,
+            gyro_bias_radps: 0.0,
+            gyro_rad: 0.0,
+            gyro_s: 0.0,
+            imu_m: 0.0,
+            last: None,
+            pose: Pose2::IDENTITY,
+            slip: None,
+            slips: 0,
+        }
+    }
+
+    /// Slips told so far.
+    pub fn slips(&self) -> u64 {
+        self.slips
+    }
+
+    /// Whether the wheels slip now.
+    pub fn slipping(&self) -> bool {
+        self.slip.is_some()
+    }
+
+    /// Takes an IMU reading: the specific force along the robot's x axis and the turn rate
+    /// about its z axis. One not newer than the last (reordered in transit) or not finite is
+    /// dropped; returns whether it was kept.
+    pub fn imu(&mut self, stamp_ns: u64, forward_mps2: f64, yaw_radps: f64) -> bool {
+        if !(forward_mps2.is_finite() && yaw_radps.is_finite())
+            || self.imu.is_some_and(|i| i.stamp_ns >= stamp_ns)
+        {
+            return false;
+        }
+        if let Some(before) = self.imu.filter(|i| self.fresh(i, stamp_ns)) {
+            let from = self.filter.map_or(before.stamp_ns, |f| f.stamp_ns);
+            let dt = stamp_ns.saturating_sub(from.max(before.stamp_ns)) as f64 * 1e-9;
+            self.gyro_rad += yaw_radps * dt;
+            self.gyro_s += dt;
+            if let Some(filter) = self.filter.as_mut() {
+                self.imu_m += filter.predict(stamp_ns, forward_mps2, &self.params);
+            }
+        } else {
+            // Silent too long: what the filter knew of the speed is stale.
+            self.filter = None;
+        }
+        self.imu = Some(ImuReading {
+            stamp_ns,
+            forward_mps2,
+            yaw_radps,
+        });
+        true
+    }
+
+    fn fresh(&self, imu: &ImuReading, stamp_ns: u64) -> bool {
+        stamp_ns.saturating_sub(imu.stamp_ns) <= self.params.imu_timeout_ns
+    }
+
+    /// Checks an odometry reading: the wheels' pose in their frame and their forward speed.
+    /// One not newer than the last, or not finite, is not a reading (`None`).
+    pub fn odometry(&mut self, stamp_ns: u64, wheels: Pose2, speed_mps: f64) -> Option<Checked> {
+        let finite = [wheels.x_m, wheels.y_m, wheels.yaw_rad, speed_mps]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || self.last.is_some_and(|(s, _)| s >= stamp_ns) {
+            return None;
+        }
+        let Some((last_ns, last_pose)) = self.last.replace((stamp_ns, wheels)) else {
+            self.pose = wheels;
+            self.start_filter(stamp_ns, speed_mps);
+            return Some(Checked {
+                pose: self.pose,
+                news: SlipNews::None,
+            });
+        };
+        let step = last_pose.between(&wheels);
+        let dt = (stamp_ns - last_ns) as f64 * 1e-9;
+        let imu = self.imu.filter(|i| self.fresh(i, stamp_ns));
+        let (Some(imu), Some(mut filter)) = (imu, self.filter) else {
+            // No IMU to check against: the wheels as they are.
+            self.pose = self.pose.compose(&step);
+            self.start_filter(stamp_ns, speed_mps);
+            let news = self.end_slip(SlipNews::GaveUp);
+            return Some(Checked {
+                pose: self.pose,
+                news,
+            });
+        };
+        // Up to this reading, with the IMU's last: the turn from whichever came later, the
+        // last IMU reading or the filter's last step.
+        let rest = stamp_ns.saturating_sub(filter.stamp_ns.max(imu.stamp_ns)) as f64 * 1e-9;
+        self.imu_m += filter.predict(stamp_ns, imu.forward_mps2, &self.params);
+        self.gyro_rad += imu.yaw_radps * rest;
+        self.gyro_s += rest;
+        let (imu_m, gyro_rad, gyro_s) = (
+            std::mem::take(&mut self.imu_m),
+            std::mem::take(&mut self.gyro_rad),
+            std::mem::take(&mut self.gyro_s),
+        );
+        let p = self.params;
+        let speed_variance = p.wheel_sigma_mps.powi(2) + (p.wheel_scale_sigma * speed_mps).powi(2);
+        let forward_agrees = filter.deviations(speed_mps, speed_variance) <= p.gate;
+        let wheel_rate = step.yaw_rad / dt;
+        let gyro_rate = (gyro_s > 0.0).then(|| gyro_rad / gyro_s - self.gyro_bias_radps);
+        let turn_agrees = gyro_rate.is_none_or(|g| {
+            let sigma = p.turn_sigma_radps.hypot(p.turn_scale_sigma * wheel_rate);
+            (wheel_rate - g).powi(2) <= p.gate * sigma * sigma
+        });
+        let news = if forward_agrees && turn_agrees {
+            filter.update(speed_mps, speed_variance);
+            if let Some(g) = gyro_rate.filter(|_| wheel_rate.abs() < p.gyro_bias_below_radps) {
+                let share = (dt / p.gyro_bias_time_s).min(1.0);
+                self.gyro_bias_radps += share * (g - wheel_rate);
+            }
+            self.filter = Some(filter);
+            self.pose = self.pose.compose(&step);
+            match self.slip.as_mut() {
+                Some(slip) => {
+                    slip.agreeing += 1;
+                    Self::add(&mut slip.summary, dt, step, step);
+                    if slip.agreeing >= p.agreeing_to_end {
+                        self.end_slip(SlipNews::Ended)
+                    } else {
+                        SlipNews::None
+                    }
+                }
+                None => SlipNews::None,
+            }
+        } else {
+            let forward_m = if forward_agrees { step.x_m } else { imu_m };
+            let turn_rad = match gyro_rate {
+                Some(g) if !turn_agrees => g * gyro_s,
+                _ => step.yaw_rad,
+            };
+            let taken = Pose2 {
+                x_m: forward_m * (0.5 * turn_rad).cos(),
+                y_m: forward_m * (0.5 * turn_rad).sin(),
+                yaw_rad: turn_rad,
+            };
+            self.pose = self.pose.compose(&taken);
+            self.filter = Some(filter);
+            let slip = self.slip.get_or_insert(Slip {
+                began_ns: last_ns,
+                disagreeing: 0,
+                agreeing: 0,
+                told: false,
+                summary: SlipSummary::default(),
+            });
+            slip.agreeing = 0;
+            slip.disagreeing += 1;
+            Self::add(&mut slip.summary, dt, step, taken);
+            if !slip.told && slip.disagreeing >= p.disagreeing_to_tell {
+                slip.told = true;
+                self.slips += 1;
+                SlipNews::Began
+            } else if (stamp_ns - slip.began_ns) as f64 * 1e-9 > p.max_bridge_s {
+                self.start_filter(stamp_ns, speed_mps);
+                self.end_slip(SlipNews::GaveUp)
+            } else {
+                SlipNews::None
+            }
+        };
+        self.pose.yaw_rad = wrap_angle(self.pose.yaw_rad);
+        Some(Checked {
+            pose: self.pose,
+            news,
+        })
+    }
+
+    fn add(summary: &mut SlipSummary, dt: f64, wheels: Pose2, taken: Pose2) {
+        summary.lasted_s += dt;
+        summary.wheels_m += wheels.x_m.hypot(wheels.y_m);
+        summary.taken_m += taken.x_m.hypot(taken.y_m);
+        summary.wheels_rad += wheels.yaw_rad;
+        summary.taken_rad += taken.yaw_rad;
+    }
+
+    /// The slip going on is over; told as `news` if it was told to begin.
+    fn end_slip(&mut self, news: fn(SlipSummary) -> SlipNews) -> SlipNews {
+        match self.slip.take() {
+            Some(slip) if slip.told => news(slip.summary),
+            _ => SlipNews::None,
+        }
+    }
+
+    /// The speed filter started from the wheels (the bias it had learnt kept).
+    fn start_filter(&mut self, stamp_ns: u64, speed_mps: f64) {
+        let p = self.params;
+        let (bias, bias_variance) = self
+            .filter
+            .map_or((0.0, p.accel_bias_sigma.powi(2)), |f| (f.x[1], f.p[(1, 1)]));
+        let speed_variance = p.wheel_sigma_mps.powi(2) + (p.wheel_scale_sigma * speed_mps).powi(2);
+        self.filter = self
+            .imu
+            .filter(|i| self.fresh(i, stamp_ns))
+            .map(|_| SpeedFilter {
+                stamp_ns,
+                x: Vector2::new(speed_mps, bias),
+                p: Matrix2::new(speed_variance, 0.0, 0.0, bias_variance),
+            });
+        self.imu_m = 0.0;
+        self.gyro_rad = 0.0;
+        self.gyro_s = 0.0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use lidarfleet_proto::RobotId;
+    use lidarfleet_sim::sensors::{OdometryConfig, WheelSlipConfig};
+    use lidarfleet_sim::{Event, SimConfig, Simulator};
+
+    use super::*;
+
+    /// What a drive of the simulated office told.
+    #[derive(Debug, Default)]
+    struct Drive {
+        /// Slips the simulator made, and the check told.
+        made: usize,
+        told: u64,
+        /// Path lengths (m) and turns (rad): the truth's, the wheels', the checked poses'.
+        truth: (f64, f64),
+        wheels: (f64, f64),
+        checked: (f64, f64),
+        /// The most the checked pose moved from the wheels' while they agreed (m).
+        apart_m: f64,
+        ended: Vec<SlipSummary>,
+        /// Whether a slip was still going on at the end.
+        slipping: bool,
+    }
+
+    fn drive(slip: Option<WheelSlipConfig>, seconds: u64, imu: bool) -> Drive {
+        let config = SimConfig {
+            lidar2d: None,
+            lidar3d: None,
+            camera: None,
+            odometry: OdometryConfig {
+                slip,
+                ..OdometryConfig::default()
+            },
+            ..SimConfig::default()
+        };
+        let mut sim = Simulator::new(config, &[RobotId::new("w1").unwrap()], 0).unwrap();
+        let mut check = WheelCheck::new(WheelCheckParams::default());
+        let mut out = Drive::default();
+        let (mut truth, mut wheels, mut checked) = (None::<Pose2>, None::<Pose2>, None::<Pose2>);
+        let add = |length: &mut (f64, f64), before: &mut Option<Pose2>, now: Pose2| {
+            if let Some(b) = before.replace(now) {
+                let step = b.between(&now);
+                length.0 += step.x_m.hypot(step.y_m);
+                length.1 += step.yaw_rad;
+            }
+        };
+        let mut slipping = false;
+        for k in 1..=seconds * 50 {
+            for event in sim.advance(k * 20_000_000) {
+                match event {
+                    Event::Imu(i) if imu => {
+                        let [ax, _, _] = i.linear_acceleration_mps2;
+                        assert!(check.imu(i.header.stamp_ns, ax, i.angular_velocity_radps[2]));
+                    }
+                    Event::Odometry(o) => {
+                        let pose = Pose2 {
+                            x_m: o.x_m,
+                            y_m: o.y_m,
+                            yaw_rad: o.yaw_rad,
+                        };
+                        let c = check
+                            .odometry(o.header.stamp_ns, pose, o.linear_mps)
+                            .unwrap();
+                        if let SlipNews::Ended(summary) = c.news {
+                            out.ended.push(summary);
+                        }
+                        if !check.slipping() && out.made == 0 {
+                            let apart = c.pose.between(&pose);
+                            out.apart_m = out.apart_m.max(apart.x_m.hypot(apart.y_m));
+                        }
+                        add(&mut out.wheels, &mut wheels, pose);
+                        add(&mut out.checked, &mut checked, c.pose);
+                    }
+                    Event::Truth(t) => add(&mut out.truth, &mut truth, t.pose),
+                    _ => {}
+                }
+            }
+            if sim.slipping(0) && !slipping {
+                out.made += 1;
+            }
+            slipping = sim.slipping(0);
+        }
+        out.told = check.slips();
+        out.slipping = check.slipping();
+        out
+    }
+
+    #[test]
+    fn wheels_that_agree_with_the_imu_pass_through_and_no_slip_is_told() {
+        let d = drive(None, 120, true);
+        assert!(d.truth.0 > 80.0, "{d:?}");
+        assert_eq!(d.told, 0, "{d:?}");
+        // Each reading the gate lets through (one in a thousand) is taken from the IMU.
+        assert!(d.apart_m < 0.01, "{d:?}");
+    }
+
+    #[test]
+    fn slipping_wheels_are_told_and_the_imu_carries_the_robot_through() {
+        let slip = WheelSlipConfig {
+            every_m: 10.0,
+            length_s: 2.0,
+            extra_m: 0.5,
+            extra_deg: 0.0,
+        };
+        let d = drive(Some(slip), 100, true);
+        assert!(d.made >= 5, "{d:?}");
+        assert_eq!(d.told as usize, d.made, "{d:?}");
+        assert_eq!(d.ended.len() + usize::from(d.slipping), d.made, "{d:?}");
+        // The wheels' ordinary error is 1 % of the way, and 0.5 m a slip on top.
+        let scale = d.truth.0 * 1.01;
+        assert!(
+            d.wheels.0 - scale > 0.45 * d.ended.len() as f64,
+            "the wheels went {} m, the robot {} m: {d:?}",
+            d.wheels.0,
+            d.truth.0
+        );
+        assert!(
+            (d.checked.0 - scale).abs() < 0.05 * d.made as f64,
+            "checked {} m, the robot {} m: {d:?}",
+            d.checked.0,
+            d.truth.0
+        );
+        for s in &d.ended {
+            assert!(s.wheels_m - s.taken_m > 0.4, "{s:?}");
+        }
+        // Short of the robot: wheels that lose the floor.
+        let d = drive(
+            Some(WheelSlipConfig {
+                extra_m: -0.5,
+                ..slip
+            }),
+            100,
+            true,
+        );
+        assert_eq!(d.told as usize, d.made, "{d:?}");
+        assert!(
+            (d.checked.0 - d.truth.0 * 1.01).abs() < 0.05 * d.made as f64,
+            "{d:?}"
+        );
+    }
+
+    #[test]
+    fn a_wheel_spinning_more_than_the_other_is_told_by_the_gyro() {
+        let slip = WheelSlipConfig {
+            every_m: 10.0,
+            length_s: 2.0,
+            extra_m: 0.0,
+            extra_deg: 15.0,
+        };
+        let d = drive(Some(slip), 100, true);
+        assert!(d.made >= 5, "{d:?}");
+        assert_eq!(d.told as usize, d.made, "{d:?}");
+        let extra = 15f64.to_radians() * d.made as f64;
+        assert!(d.wheels.1 - d.truth.1 > 0.8 * extra, "{d:?}");
+        // The wheels' own 2 % of the turn, and a degree a slip.
+        assert!(
+            (d.checked.1 - d.truth.1).abs()
+                < 0.02 * d.truth.1.abs() + 1f64.to_radians() * d.made as f64,
+            "{d:?}"
+        );
+    }
+
+    #[test]
+    fn without_an_imu_the_wheels_pass_through() {
+        let slip = WheelSlipConfig {
+            every_m: 10.0,
+            length_s: 2.0,
+            extra_m: 0.5,
+            extra_deg: 0.0,
+        };
+        let d = drive(Some(slip), 60, false);
+        assert_eq!(d.told, 0, "{d:?}");
+        assert!((d.checked.0 - d.wheels.0).abs() < 1e-6, "{d:?}");
+    }
+
+    #[test]
+    fn late_or_broken_readings_are_dropped() {
+        let mut check = WheelCheck::new(WheelCheckParams::default());
+        assert!(check.imu(10_000_000, 0.0, 0.0));
+        assert!(!check.imu(10_000_000, 0.0, 0.0), "not newer");
+        assert!(!check.imu(20_000_000, f64::NAN, 0.0), "not finite");
+        assert!(check.imu(20_000_000, 0.0, 0.0));
+        let at = |x_m| Pose2 {
+            x_m,
+            ..Pose2::IDENTITY
+        };
+        assert!(check.odometry(20_000_000, at(0.0), 0.0).is_some());
+        assert!(
+            check.odometry(20_000_000, at(0.0), 0.0).is_none(),
+            "not newer"
+        );
+        assert!(check.odometry(40_000_000, at(f64::INFINITY), 0.0).is_none());
+        assert!(check.imu(30_000_000, 0.0, 0.0));
+        assert!(check.imu(40_000_000, 0.0, 0.0));
+        let c = check.odometry(40_000_000, at(0.0), 0.0).unwrap();
+        assert_eq!((c.pose, c.news), (at(0.0), SlipNews::None));
+    }
+
+    #[test]
+    fn a_robot_pushed_with_its_wheels_still_is_moved_by_the_imu() {
+        // Standing; pushed forward at 1 m/s² for half a second and stopped as fast: 0.25 m
+        // on, while the wheels say nothing.
+        let mut check = WheelCheck::new(WheelCheckParams::default());
+        let mut news = Vec::new();
+        let mut last = None;
+        for k in 0..=300u64 {
+            let stamp = k * 10_000_000;
+            let accel = match k {
+                101..=150 => 1.0,
+                151..=200 => -1.0,
+                _ => 0.0,
+            };
+            check.imu(stamp, accel, 0.0);
+            if k % 2 == 0 {
+                let c = check.odometry(stamp, Pose2::IDENTITY, 0.0).unwrap();
+                if c.news != SlipNews::None {
+                    news.push(c.news);
+                }
+                last = Some(c.pose);
+            }
+        }
+        assert_eq!(news.first(), Some(&SlipNews::Began), "{news:?}");
+        assert!(
+            news.iter()
+                .any(|n| matches!(n, SlipNews::Ended(s) if s.taken_m > 0.2)),
+            "{news:?}"
+        );
+        // Until the push is faster than the wheels' noise explains (a few hundredths of a
+        // metre a second), the wheels are believed: a gradual push is taken from its second
+        // or third reading on, and a few centimetres are lost.
+        let moved = last.unwrap().x_m;
+        assert!((0.2..0.27).contains(&moved), "{moved}");
+    }
+}
