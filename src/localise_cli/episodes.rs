@@ -10,10 +10,13 @@
 //! - A slip (`--wheel-slip-every-m`): for `--wheel-slip-s` the wheels spin on a wet or dusty
 //!   floor, and odometry says the robot went `--wheel-slip-m` further forward and turned
 //!   `--wheel-slip-deg` further than it did (one wheel spinning more than the other); the scans
-//!   go on as ever.
+//!   go on as ever, and the IMU feels the robot alone. The simulator makes the slips
+//!   ([`WheelSlipConfig`]); they are followed here to judge the poses.
 
+use anyhow::Context;
 use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
+use lidarfleet_sim::sensors::WheelSlipConfig;
 
 use super::track::print_consistency;
 use super::{pose_error, quantile, sorted, EvalSimArgs};
@@ -65,6 +68,32 @@ fn schedule(every_m: f64, length_s: f64, every: &str, length: &str) -> anyhow::R
     Ok((every_m, (length_s * 1e9) as u64))
 }
 
+/// The simulator's slips of the wheels from `--wheel-slip-*`, or an error naming the option
+/// (`None` without `--wheel-slip-every-m`).
+pub(super) fn wheel_slip(args: &EvalSimArgs) -> anyhow::Result<Option<WheelSlipConfig>> {
+    if args.wheel_slip_every_m == 0.0 {
+        return Ok(None);
+    }
+    let (every_m, _) = schedule(
+        args.wheel_slip_every_m,
+        args.wheel_slip_s,
+        "--wheel-slip-every-m",
+        "--wheel-slip-s",
+    )?;
+    anyhow::ensure!(
+        args.wheel_slip_m.is_finite() && args.wheel_slip_deg.is_finite(),
+        "--wheel-slip-m and --wheel-slip-deg must be numbers, not {} and {}",
+        args.wheel_slip_m,
+        args.wheel_slip_deg
+    );
+    Ok(Some(WheelSlipConfig {
+        every_m,
+        length_s: args.wheel_slip_s,
+        extra_m: args.wheel_slip_m,
+        extra_deg: args.wheel_slip_deg,
+    }))
+}
+
 impl Episodes {
     pub(super) fn gaps(args: &EvalSimArgs) -> anyhow::Result<Self> {
         let (every_m, length_ns) = schedule(
@@ -76,24 +105,15 @@ impl Episodes {
         Ok(Self::new(Kind::Gap, every_m, length_ns))
     }
 
+    /// The slips the simulator makes, as `wheel_slip` gives them.
     pub(super) fn slips(args: &EvalSimArgs) -> anyhow::Result<Self> {
-        let (every_m, length_ns) = schedule(
-            args.wheel_slip_every_m,
-            args.wheel_slip_s,
-            "--wheel-slip-every-m",
-            "--wheel-slip-s",
-        )?;
-        anyhow::ensure!(
-            args.wheel_slip_m.is_finite() && args.wheel_slip_deg.is_finite(),
-            "--wheel-slip-m and --wheel-slip-deg must be numbers, not {} and {}",
-            args.wheel_slip_m,
-            args.wheel_slip_deg
-        );
+        let slip = wheel_slip(args)?.context("no slips asked for")?;
+        let (extra_mps, extra_radps) = slip.extra_speeds();
         let kind = Kind::Slip {
-            extra_mps: args.wheel_slip_m / args.wheel_slip_s,
-            extra_radps: args.wheel_slip_deg.to_radians() / args.wheel_slip_s,
+            extra_mps,
+            extra_radps,
         };
-        Ok(Self::new(kind, every_m, length_ns))
+        Ok(Self::new(kind, slip.every_m, (slip.length_s * 1e9) as u64))
     }
 
     fn new(kind: Kind, every_m: f64, length_ns: u64) -> Self {
@@ -115,35 +135,29 @@ impl Episodes {
         }
     }
 
-    /// `step` (odometry's motion over `dt_s` seconds, in the robot's frame) as the wheels
-    /// report it if they slip over it ([`Self::in_progress`]).
-    pub(super) fn slipped(&self, step: Pose2, dt_s: f64) -> Pose2 {
-        match self.kind {
-            Kind::Slip {
-                extra_mps,
-                extra_radps,
-            } if self.until_ns.is_some() => Pose2 {
-                x_m: step.x_m + extra_mps * dt_s,
-                yaw_rad: step.yaw_rad + extra_radps * dt_s,
-                ..step
-            },
-            _ => step,
-        }
+    /// Whether the scan at `stamp_ns`, `travelled` metres into the drive with the robot truly
+    /// at `truth`, falls in a gap (not given to the tracker): one begins `every_m` after the
+    /// last one ends.
+    pub(super) fn in_progress(&mut self, stamp_ns: u64, travelled: f64, truth: Pose2) -> bool {
+        let on = match self.until_ns {
+            Some(until) => stamp_ns < until,
+            None => travelled >= self.next_m,
+        };
+        self.follow(on, stamp_ns, travelled, truth);
+        on
     }
 
-    /// Whether the scan at `stamp_ns`, `travelled` metres into the drive with the robot truly
-    /// at `truth`, falls in an episode (a gap's is not given to the tracker).
-    pub(super) fn in_progress(&mut self, stamp_ns: u64, travelled: f64, truth: Pose2) -> bool {
-        match self.until_ns {
-            Some(until) if stamp_ns < until => return true,
-            Some(_) => {
-                // The next episode comes `every_m` after this one ends.
+    /// Follows episodes that something else schedules (the simulator's slips of the wheels):
+    /// whether one goes on at the scan at `stamp_ns`.
+    pub(super) fn follow(&mut self, on: bool, stamp_ns: u64, travelled: f64, truth: Pose2) {
+        match (self.until_ns, on) {
+            (Some(_), false) => {
                 self.until_ns = None;
                 self.next_m = travelled + self.every_m;
                 let episode = self.done.last_mut().expect("an episode that began");
                 episode.driven_m = travelled - episode.driven_m;
             }
-            None if travelled >= self.next_m => {
+            (None, true) => {
                 self.until_ns = Some(stamp_ns + self.length_ns);
                 self.done.push(Episode {
                     ended_ns: stamp_ns + self.length_ns,
@@ -151,11 +165,9 @@ impl Episodes {
                     started_at: truth,
                     poses: Vec::new(),
                 });
-                return true;
             }
-            None => {}
+            _ => {}
         }
-        false
     }
 
     /// The tracker's pose for the scan at `stamp_ns`, against the truth there: judged from an

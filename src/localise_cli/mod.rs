@@ -131,11 +131,11 @@ pub struct EvalSimArgs {
     /// come back).
     #[arg(long, default_value_t = 16.0)]
     pub odometry_gap_s: f64,
-    /// Every this many metres after the last slip, the wheels slip for `--wheel-slip-s`: the
-    /// odometry the tracker is given goes `--wheel-slip-m` further forward and turns
-    /// `--wheel-slip-deg` further than the robot does, while the scans go on as ever; reports
-    /// how far off the poses from each slip on are, and whether their covariance says so (0:
-    /// no slips). The tracker alone, as with gaps.
+    /// Every this many metres after the last slip, the simulated wheels slip for
+    /// `--wheel-slip-s`: odometry goes `--wheel-slip-m` further forward and turns
+    /// `--wheel-slip-deg` further than the robot does, while the scans and the IMU go on as
+    /// ever; reports how far off the poses from each slip on are, and whether their covariance
+    /// says so (0: no slips).
     #[arg(long, default_value_t = 0.0)]
     pub wheel_slip_every_m: f64,
     /// How long each slip lasts.
@@ -158,6 +158,10 @@ pub struct EvalSimArgs {
     /// one walking past a door beside the robot once dragged the pose 0.5 m).
     #[arg(long)]
     pub no_people: bool,
+    /// Predict from the wheels as they are, not checked against the IMU (the `localise`
+    /// service's `--no-imu`): what a robot without an IMU gets where its wheels slip.
+    #[arg(long)]
+    pub no_imu: bool,
     /// After the table, the figures as one JSON object on the last line.
     #[arg(long)]
     pub json: bool,

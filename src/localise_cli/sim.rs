@@ -10,6 +10,7 @@ use lidarfleet_localise::field::{DistanceField, Walls};
 use lidarfleet_localise::global::{Confirmation, GlobalMatcher, GlobalParams, ScanWindow};
 use lidarfleet_localise::mapping::PosedScan;
 use lidarfleet_localise::tracking::{Tracker, TrackerParams};
+use lidarfleet_localise::wheels::{WheelCheck, WheelCheckParams};
 use lidarfleet_preprocess::pushbroom::{PushBroom, PushBroomConfig};
 use lidarfleet_proto::localisation::Pose2;
 use lidarfleet_sim::{Event, SimConfig, Simulator};
@@ -52,7 +53,8 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let mut slips = (args.wheel_slip_every_m != 0.0)
         .then(|| Episodes::slips(&args))
         .transpose()?;
-    let mut stamp_before = None::<u64>;
+    // The wheels checked against the IMU, as the service does.
+    let mut wheels = (!args.no_imu).then(|| WheelCheck::new(WheelCheckParams::default()));
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
     let mut gap_before = false;
     let mut truths: Vec<(u64, Pose2)> = Vec::new();
@@ -66,12 +68,26 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
         let until = sim.time_ns() + step_ns;
         for event in sim.advance(until) {
             match event {
+                Event::Imu(i) => {
+                    if let Some(wheels) = wheels.as_mut() {
+                        let [forward_mps2, _, _] = i.linear_acceleration_mps2;
+                        let [_, _, yaw_radps] = i.angular_velocity_radps;
+                        wheels.imu(i.header.stamp_ns, forward_mps2, yaw_radps);
+                    }
+                }
                 Event::Odometry(o) => {
-                    odom_now = Some(Pose2 {
+                    let pose = Pose2 {
                         x_m: o.x_m,
                         y_m: o.y_m,
                         yaw_rad: o.yaw_rad,
-                    });
+                    };
+                    odom_now = match wheels.as_mut() {
+                        Some(w) => w
+                            .odometry(o.header.stamp_ns, pose, o.linear_mps)
+                            .map(|c| c.pose),
+                        None => Some(pose),
+                    }
+                    .or(odom_now);
                 }
                 Event::Truth(t) => {
                     travelled += (t.pose.x_m - last_truth.x_m).hypot(t.pose.y_m - last_truth.y_m);
@@ -91,18 +107,14 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let in_gap = gaps
                         .as_mut()
                         .is_some_and(|g| g.in_progress(stamp_ns, travelled, truth));
-                    let mut step = match (odom_at_scan, odom_now) {
+                    let step = match (odom_at_scan, odom_now) {
                         (Some(before), Some(now)) if !args.no_odometry => {
                             Some(before.between(&now))
                         }
                         _ => None,
                     };
-                    // While the wheels slip, the step the tracker is given goes further than
-                    // the robot did (the other drives here keep the reading as it was).
                     if let Some(slips) = slips.as_mut() {
-                        slips.in_progress(stamp_ns, travelled, truth);
-                        let dt_s = stamp_before.map_or(0.0, |b| (stamp_ns - b) as f64 * 1e-9);
-                        step = step.map(|s| slips.slipped(s, dt_s));
+                        slips.follow(sim.slipping(0), stamp_ns, travelled, truth);
                     }
                     if in_gap {
                         gap_before = true;
@@ -112,7 +124,6 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                         tracker.spans_gap();
                     }
                     odom_at_scan = odom_now;
-                    stamp_before = Some(stamp_ns);
                     if let Some(relocalising) = relocalising.as_mut() {
                         let odometry = odom_now.unwrap_or(Pose2::IDENTITY);
                         relocalising.at(travelled, &field, odometry, &points, sim.true_pose(0));
@@ -220,6 +231,10 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     for episodes in gaps.iter().chain(slips.iter()) {
         episodes.report(&mut figures);
     }
+    if let Some(wheels) = &wheels {
+        println!("wheel slips the IMU told: {}", wheels.slips());
+        figures["wheel_slips_told"] = wheels.slips().into();
+    }
     if args.json {
         println!("{figures}");
     }
@@ -249,6 +264,7 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
     if args.no_people {
         config.world.people.clear();
     }
+    config.odometry.slip = super::episodes::wheel_slip(args)?;
     // Nothing stops the robot here (no safety), so boxes standing on its route (the built-in
     // office puts one there for the safety demo) would be driven through: they are left out.
     let routes = &config.world.routes;

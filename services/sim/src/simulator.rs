@@ -256,7 +256,11 @@ impl Simulator {
                     schedules,
                     driven_m: 0.0,
                     slip: SlipState::NextAtM(
-                        config.odometry.slip.as_ref().map_or(f64::INFINITY, |s| s.every_m),
+                        config
+                            .odometry
+                            .slip
+                            .as_ref()
+                            .map_or(f64::INFINITY, |s| s.every_m),
                     ),
                 }
             })

@@ -360,7 +360,10 @@ fn where_the_wheels_slip_odometry_goes_further_than_the_robot() {
         "odometry {odom_driven} m against {driven} m driven"
     );
     let turned = o.yaw_rad.to_degrees() - (end.yaw_rad - start.yaw_rad).to_degrees();
-    assert!((turned - 10.0).abs() < 2.0, "odometry turned {turned} deg more");
+    assert!(
+        (turned - 10.0).abs() < 2.0,
+        "odometry turned {turned} deg more"
+    );
 
     let broken = SimConfig {
         odometry: OdometryConfig {
