@@ -496,6 +496,8 @@ struct Setup {
     /// So many seconds after the localiser starts, `lidarfleet set-pose` tells it where the
     /// robot is.
     tell: Vec<(u64, Tell)>,
+    /// The simulator's settings (TOML, `sim --config`), if not its defaults.
+    sim_config: &'static str,
 }
 
 /// What [`Setup::tell`] tells the localiser.
@@ -572,6 +574,12 @@ async fn office_run_scraped(
     };
     let fleet_index = setup.fleet_index.to_string();
     let mut sim_args = vec!["--no-lidar3d", "--no-camera", "--fleet-index", &fleet_index];
+    let sim_config = dir.join("sim.toml");
+    let sim_config = sim_config.to_string_lossy().to_string();
+    if !setup.sim_config.is_empty() {
+        std::fs::write(&sim_config, setup.sim_config).unwrap();
+        sim_args.extend(["--config", &sim_config]);
+    }
     if setup.obey_safety {
         sim_args.push("--obey-safety");
     }
@@ -777,6 +785,35 @@ async fn a_localiser_told_where_the_robot_is_tracks_it_from_there_and_refuses_a_
         1.0,
         "{metrics}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::await_holding_lock)]
+async fn where_the_wheels_slip_the_service_takes_the_imu_and_stays_with_the_robot() {
+    let _serial = common::serial();
+    // Every 8 m the wheels spin for 2 s and say the robot went 0.5 m further than it did,
+    // first heading east along the corridor, where no scan can tell: predicted from the
+    // wheels, the pose went 0.5 m ahead there (with `--no-imu` here: worst 0.53 m, RMSE
+    // 11 cm; with the IMU 4 cm and 1.4 cm).
+    let setup = Setup {
+        sim_config: "[odometry.slip]\nevery_m = 8.0\nlength_s = 2.0\nextra_m = 0.5\n",
+        ..Setup::default()
+    };
+    let (run, metrics) = office_run_scraped(
+        &["--initial-pose", "3.0,6.0,0", "--initial-sigma", "0.05,1"],
+        40,
+        setup,
+    )
+    .await;
+    let (tracked, rmse, worst) = tracking_errors(&run);
+    let slips = common::metric(&metrics, "lidarfleet_localise_wheel_slips_total").unwrap_or(0.0);
+    println!(
+        "{} poses tracked, RMSE {rmse:.3} m, worst {worst:.3} m; {slips} slips told",
+        tracked.len()
+    );
+    assert!(tracked.len() > 500, "{} poses tracked", tracked.len());
+    assert!(slips >= 2.0, "{metrics}");
+    assert!(worst < 0.2 && rmse < 0.05, "RMSE {rmse} m, worst {worst} m");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

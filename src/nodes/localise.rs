@@ -42,6 +42,8 @@
 //! up to 50 ms for it ([`odometry_at`]). Where the robot's odometry has a gap at a scan's
 //! stamp (a cut link, a stalled publisher), the scan is held back, not matched, so that the
 //! next scan with odometry is predicted by the whole motion through the gap ([`OdometryGap`]).
+//! The same task checks each odometry reading against the robot's IMU (`--no-imu`: not): where
+//! the wheels slip, the history holds the IMU's motion instead.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -58,9 +60,10 @@ use lidarfleet_localise::localiser::{Event, Localiser, LocaliserParams, Start, U
 use lidarfleet_localise::mapping::{GrowthParams, MapExtension, MapParams, PosedScan};
 use lidarfleet_localise::odometry::OdometryHistory;
 use lidarfleet_localise::tracking::{TrackerParams, Unpinned};
+use lidarfleet_localise::wheels::{SlipNews, SlipSummary, WheelCheck, WheelCheckParams};
 use lidarfleet_proto::localisation::wrap_angle as wrap;
 use lidarfleet_proto::localisation::{InitialPose, LocaliserStatus, Pose2, PoseEstimate};
-use lidarfleet_proto::sensors::WheelOdometry;
+use lidarfleet_proto::sensors::{Imu, WheelOdometry};
 use lidarfleet_proto::{topics, Frame, Header, RobotId};
 use prometheus_client::metrics::counter::Counter;
 
@@ -177,6 +180,13 @@ pub struct LocaliseArgs {
     /// rebuild, to start from next time or to look at.
     #[arg(long, requires = "extend_map")]
     pub write_extended_map: Option<PathBuf>,
+    /// Take the wheels' odometry as it is, not checked against the robot's IMU
+    /// (`fleet/<robot>/imu`). With the check, where the wheels disagree with the IMU by more
+    /// than their noise explains (spinning on a wet patch, losing the floor over a bump, a
+    /// robot pushed), the motion is taken from the IMU for up to 5 s (`wheels::WheelCheck`;
+    /// the IMU's x axis forward, z up). Without an IMU publishing, the wheels pass through.
+    #[arg(long)]
+    pub no_imu: bool,
 }
 
 /// `--covariance-inflation`: at least 1 (every point independent) and finite.
@@ -364,7 +374,19 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     );
     let mut gap = OdometryGap::default();
     let mut silence = ScanSilence::default();
-    let odometry_task = tokio::spawn(follow_odometry(odometry, history.clone(), reorders));
+    let imu = if args.no_imu {
+        None
+    } else {
+        Some(Subscriber::declare(&ctx.session, &topics::imu(&robot), &ctx.metrics).await?)
+    };
+    let wheels = WheelMetrics::register(&ctx);
+    let odometry_task = tokio::spawn(follow_odometry(
+        odometry,
+        imu,
+        history.clone(),
+        reorders,
+        wheels,
+    ));
     let out = Publisher::declare(&ctx.session, &topics::pose(&robot), &ctx.metrics).await?;
     let poor: Counter = Counter::default();
     ctx.metrics.register(
@@ -917,22 +939,103 @@ fn log_places(found: &Relocalisation) {
     );
 }
 
-/// Keeps `history` up to date with the odometry stream.
+/// What the check of the wheels against the IMU counts.
+struct WheelMetrics {
+    slips: Counter,
+    imu_dropped: Counter,
+}
+
+impl WheelMetrics {
+    fn register(ctx: &NodeContext) -> Self {
+        let slips = Counter::default();
+        ctx.metrics.register(
+            "lidarfleet_localise_wheel_slips",
+            "Times the wheels' odometry disagreed with the IMU beyond their noise (spinning, \
+             losing the floor, the robot pushed): the pose was carried by the IMU meanwhile",
+            slips.clone(),
+        );
+        let imu_dropped = Counter::default();
+        ctx.metrics.register(
+            "lidarfleet_localise_imu_dropped",
+            "IMU readings dropped by the check of the wheels: not newer than one already \
+             received",
+            imu_dropped.clone(),
+        );
+        Self { slips, imu_dropped }
+    }
+}
+
+/// Keeps `history` up to date with the odometry stream, checked against the IMU's where there
+/// is one (`wheels::WheelCheck`).
 async fn follow_odometry(
     mut odometry: Subscriber<WheelOdometry>,
+    mut imu: Option<Subscriber<Imu>>,
     history: Arc<Mutex<OdometryHistory>>,
     reorders: Counter,
+    metrics: WheelMetrics,
 ) -> anyhow::Result<()> {
+    let mut check = WheelCheck::new(WheelCheckParams::default());
     loop {
-        let o = odometry.recv().await?.message;
-        let pose = Pose2 {
+        let o = tokio::select! {
+            received = odometry.recv() => received?.message,
+            received = async { imu.as_mut().expect("polled only with an IMU").recv().await },
+                if imu.is_some() =>
+            {
+                let i = received?.message;
+                let [forward_mps2, _, _] = i.linear_acceleration_mps2;
+                let [_, _, yaw_radps] = i.angular_velocity_radps;
+                if !check.imu(i.header.stamp_ns, forward_mps2, yaw_radps) {
+                    metrics.imu_dropped.inc();
+                }
+                continue;
+            }
+        };
+        let wheels = Pose2 {
             x_m: o.x_m,
             y_m: o.y_m,
             yaw_rad: o.yaw_rad,
         };
-        if !lock(&history)?.push(o.header.stamp_ns, pose) {
+        let Some(checked) = check.odometry(o.header.stamp_ns, wheels, o.linear_mps) else {
+            reorders.inc();
+            continue;
+        };
+        tell_slip(checked.news, &metrics);
+        if !lock(&history)?.push(o.header.stamp_ns, checked.pose) {
             reorders.inc();
         }
+    }
+}
+
+/// Logs what the check of the wheels found, and counts the slips.
+fn tell_slip(news: SlipNews, metrics: &WheelMetrics) {
+    let said = |s: &SlipSummary| {
+        format!(
+            "over {:.1} s the wheels said {:.2} m and {:.1} deg, the IMU {:.2} m and {:.1} deg",
+            s.lasted_s,
+            s.wheels_m,
+            s.wheels_rad.to_degrees(),
+            s.taken_m,
+            s.taken_rad.to_degrees()
+        )
+    };
+    match news {
+        SlipNews::None => {}
+        SlipNews::Began => {
+            metrics.slips.inc();
+            tracing::warn!(
+                "the wheels disagree with the IMU (slipping, or the robot pushed): the IMU \
+                 carries the pose"
+            );
+        }
+        SlipNews::Ended(s) => {
+            tracing::info!("the wheels agree with the IMU again: {}", said(&s));
+        }
+        SlipNews::GaveUp(s) => tracing::warn!(
+            "the wheels still disagree with the IMU after {:.1} s, longer than the IMU alone \
+             is trusted: the wheels are believed again ({})",
+            s.lasted_s,
+            said(&s)
+        ),
     }
 }
 
