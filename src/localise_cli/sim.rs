@@ -70,9 +70,12 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
             match event {
                 Event::Imu(i) => {
                     if let Some(wheels) = wheels.as_mut() {
-                        let [forward_mps2, _, _] = i.linear_acceleration_mps2;
-                        let [_, _, yaw_radps] = i.angular_velocity_radps;
-                        wheels.imu(i.header.stamp_ns, forward_mps2, yaw_radps);
+                        let stamp_ns = i.header.stamp_ns;
+                        wheels.imu(
+                            stamp_ns,
+                            i.linear_acceleration_mps2,
+                            i.angular_velocity_radps,
+                        );
                     }
                 }
                 Event::Odometry(o) => {

@@ -184,7 +184,8 @@ pub struct LocaliseArgs {
     /// (`fleet/<robot>/imu`). With the check, where the wheels disagree with the IMU by more
     /// than their noise explains (spinning on a wet patch, losing the floor over a bump, a
     /// robot pushed), the motion is taken from the IMU for up to 5 s (`wheels::WheelCheck`;
-    /// the IMU's x axis forward, z up). Without an IMU publishing, the wheels pass through.
+    /// the IMU's x axis forward, y left, z up; its pitch rate keeps a ramp from looking like a
+    /// slip). Without an IMU publishing, the wheels pass through.
     #[arg(long)]
     pub no_imu: bool,
 }
@@ -982,9 +983,7 @@ async fn follow_odometry(
                 if imu.is_some() =>
             {
                 let i = received?.message;
-                let [forward_mps2, _, _] = i.linear_acceleration_mps2;
-                let [_, _, yaw_radps] = i.angular_velocity_radps;
-                if !check.imu(i.header.stamp_ns, forward_mps2, yaw_radps) {
+                if !check.imu(i.header.stamp_ns, i.linear_acceleration_mps2, i.angular_velocity_radps) {
                     metrics.imu_dropped.inc();
                 }
                 continue;

@@ -8,8 +8,11 @@
 //!
 //! [`WheelCheck`] keeps the robot's forward speed from the accelerometer, corrected by the
 //! wheels wherever they agree with it: a Kalman filter over the speed and the accelerometer's
-//! bias, so that a bias (or a slope's share of gravity) is learnt from the wheels while they
-//! are right. The gyro's turn rate, less its bias learnt the same way, is compared with the
+//! offset (its bias and the share of gravity a slope puts along the robot), learnt from the
+//! wheels while they are right. The offset follows the pitch gyro as the robot drives onto a
+//! ramp or off it: a 3 degree ramp puts 0.5 m/s² along the robot, which integrated alone would
+//! be taken for a slip within half a second. The pitch gyro's bias is its mean rate while it
+//! reads no pitching (a robot does not keep pitching one way). The gyro's turn rate, less its bias learnt the same way, is compared with the
 //! wheels' over each odometry interval. Where the wheels disagree by more than their noise
 //! and the IMU's explain, they are slipping: the motion is taken from the IMU instead, for up
 //! to [`WheelCheckParams::max_bridge_s`], and what the wheels said is not learnt from.
@@ -20,6 +23,9 @@
 
 use lidarfleet_proto::localisation::{wrap_angle, Pose2};
 use nalgebra::{Matrix2, Vector2};
+
+/// Standard gravity (m/s²).
+const GRAVITY_MPS2: f64 = 9.80665;
 
 /// How far the wheels may be believed from how well they and the IMU agree.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -32,6 +38,14 @@ pub struct WheelCheckParams {
     pub accel_bias_walk: f64,
     /// The accelerometer's bias before the wheels have told it (m/s², one deviation).
     pub accel_bias_sigma: f64,
+    /// The pitch gyro's white noise (rad/s per √Hz).
+    pub pitch_rate_noise: f64,
+    /// The pitch gyro's bias is its mean rate over this long (s) ...
+    pub pitch_bias_time_s: f64,
+    /// ... taken from readings within this of it (rad/s): faster ones are the robot
+    /// pitching, onto a ramp or over a bump, and are not averaged (a ramp's pitch averaged
+    /// away would come back as an offset the wheels must teach again).
+    pub pitch_bias_within_radps: f64,
     /// The wheels' speed noise: a part at any speed and a share of the speed.
     pub wheel_sigma_mps: f64,
     pub wheel_scale_sigma: f64,
@@ -67,6 +81,9 @@ impl Default for WheelCheckParams {
             accel_noise: 0.01,
             accel_bias_walk: 0.001,
             accel_bias_sigma: 0.05,
+            pitch_rate_noise: 0.001,
+            pitch_bias_time_s: 20.0,
+            pitch_bias_within_radps: 0.02,
             wheel_sigma_mps: 0.02,
             wheel_scale_sigma: 0.02,
             turn_sigma_radps: 0.015,
@@ -112,30 +129,45 @@ pub struct Checked {
     pub news: SlipNews,
 }
 
-/// The forward speed and the accelerometer's bias, at `stamp_ns`.
+/// The forward speed and the accelerometer's offset along the robot, at `stamp_ns`.
 #[derive(Debug, Clone, Copy)]
 struct SpeedFilter {
     stamp_ns: u64,
-    /// (speed m/s, bias m/s²).
+    /// (speed m/s, offset m/s²).
     x: Vector2<f64>,
     p: Matrix2<f64>,
 }
 
 impl SpeedFilter {
-    /// Moves the estimate on to `stamp_ns` with the accelerometer reading `forward_mps2`;
-    /// returns how far the robot went meanwhile.
-    fn predict(&mut self, stamp_ns: u64, forward_mps2: f64, params: &WheelCheckParams) -> f64 {
+    /// Moves the estimate on to `stamp_ns` with the IMU's reading `imu`, the robot pitching
+    /// at `pitch_radps` meanwhile; returns how far the robot went.
+    fn predict(
+        &mut self,
+        stamp_ns: u64,
+        imu: &ImuReading,
+        pitch_radps: f64,
+        params: &WheelCheckParams,
+    ) -> f64 {
         let Some(dt) = stamp_ns.checked_sub(self.stamp_ns).map(|d| d as f64 * 1e-9) else {
             return 0.0;
         };
         let before = self.x[0];
-        self.x[0] += (forward_mps2 - self.x[1]) * dt;
+        self.x[0] += (imu.forward_mps2 - self.x[1]) * dt;
+        // Pitching nose up (about the y axis, to the left: a negative rate) turns gravity
+        // towards the robot's front: the offset grows by g per radian.
+        self.x[1] -= GRAVITY_MPS2 * pitch_radps * dt;
         let f = Matrix2::new(1.0, -dt, 0.0, 1.0);
+        // The pitch gyro's noise enters only where its rate was taken.
+        let pitch_noise = if pitch_radps == 0.0 {
+            0.0
+        } else {
+            GRAVITY_MPS2 * params.pitch_rate_noise
+        };
         let q = Matrix2::new(
             params.accel_noise.powi(2) * dt,
             0.0,
             0.0,
-            params.accel_bias_walk.powi(2) * dt,
+            (params.accel_bias_walk.powi(2) + pitch_noise.powi(2)) * dt,
         );
         self.p = f * self.p * f.transpose() + q;
         self.stamp_ns = stamp_ns;
@@ -163,6 +195,7 @@ impl SpeedFilter {
 struct ImuReading {
     stamp_ns: u64,
     forward_mps2: f64,
+    pitch_radps: f64,
     yaw_radps: f64,
 }
 
@@ -184,6 +217,9 @@ pub struct WheelCheck {
     imu: Option<ImuReading>,
     filter: Option<SpeedFilter>,
     gyro_bias_radps: f64,
+    /// The pitch gyro's bias, and how long it has been averaged over (s).
+    pitch_bias_radps: f64,
+    pitch_bias_s: f64,
     /// Since the last odometry reading: the gyro's turn and the time it covers, and the
     /// filter's distance.
     gyro_rad: f64,
@@ -202,6 +238,8 @@ impl WheelCheck {
             imu: None,
             filter: None,
             gyro_bias_radps: 0.0,
+            pitch_bias_radps: 0.0,
+            pitch_bias_s: 0.0,
             gyro_rad: 0.0,
             gyro_s: 0.0,
             imu_m: 0.0,
@@ -222,33 +260,61 @@ impl WheelCheck {
         self.slip.is_some()
     }
 
-    /// Takes an IMU reading: the specific force along the robot's x axis and the turn rate
-    /// about its z axis. One not newer than the last (reordered in transit) or not finite is
-    /// dropped; returns whether it was kept.
-    pub fn imu(&mut self, stamp_ns: u64, forward_mps2: f64, yaw_radps: f64) -> bool {
-        if !(forward_mps2.is_finite() && yaw_radps.is_finite())
+    /// Takes an IMU reading: the specific force and the angular rate about the robot's axes
+    /// (x forward, y left, z up). One not newer than the last (reordered in transit) or not
+    /// finite is dropped; returns whether it was kept.
+    pub fn imu(
+        &mut self,
+        stamp_ns: u64,
+        specific_force_mps2: [f64; 3],
+        angular_velocity_radps: [f64; 3],
+    ) -> bool {
+        let [forward_mps2, _, _] = specific_force_mps2;
+        let [_, pitch_radps, yaw_radps] = angular_velocity_radps;
+        if ![forward_mps2, pitch_radps, yaw_radps]
+            .iter()
+            .all(|v| v.is_finite())
             || self.imu.is_some_and(|i| i.stamp_ns >= stamp_ns)
         {
             return false;
         }
+        let reading = ImuReading {
+            stamp_ns,
+            forward_mps2,
+            pitch_radps,
+            yaw_radps,
+        };
         if let Some(before) = self.imu.filter(|i| self.fresh(i, stamp_ns)) {
             let from = self.filter.map_or(before.stamp_ns, |f| f.stamp_ns);
             let dt = stamp_ns.saturating_sub(from.max(before.stamp_ns)) as f64 * 1e-9;
             self.gyro_rad += yaw_radps * dt;
             self.gyro_s += dt;
+            let pitch_radps = self.pitch_rate(&reading, dt);
             if let Some(filter) = self.filter.as_mut() {
-                self.imu_m += filter.predict(stamp_ns, forward_mps2, &self.params);
+                self.imu_m += filter.predict(stamp_ns, &reading, pitch_radps, &self.params);
             }
         } else {
             // Silent too long: what the filter knew of the speed is stale.
             self.filter = None;
         }
-        self.imu = Some(ImuReading {
-            stamp_ns,
-            forward_mps2,
-            yaw_radps,
-        });
+        self.imu = Some(reading);
         true
+    }
+
+    /// The robot's pitch rate from the gyro's reading over the `dt_s` before it, less its
+    /// bias, which is learnt here from readings with no pitching in them.
+    fn pitch_rate(&mut self, imu: &ImuReading, dt_s: f64) -> f64 {
+        let p = self.params;
+        let rate = imu.pitch_radps - self.pitch_bias_radps;
+        if rate.abs() < p.pitch_bias_within_radps {
+            // A running mean until the time is full, then an exponential one.
+            self.pitch_bias_s = (self.pitch_bias_s + dt_s).min(p.pitch_bias_time_s);
+            if self.pitch_bias_s > 0.0 {
+                self.pitch_bias_radps += dt_s / self.pitch_bias_s * rate;
+            }
+            return 0.0;
+        }
+        rate
     }
 
     fn fresh(&self, imu: &ImuReading, stamp_ns: u64) -> bool {
@@ -288,7 +354,8 @@ impl WheelCheck {
         // Up to this reading, with the IMU's last: the turn from whichever came later, the
         // last IMU reading or the filter's last step.
         let rest = stamp_ns.saturating_sub(filter.stamp_ns.max(imu.stamp_ns)) as f64 * 1e-9;
-        self.imu_m += filter.predict(stamp_ns, imu.forward_mps2, &self.params);
+        // The pitch was taken with the IMU's reading, over the interval before it.
+        self.imu_m += filter.predict(stamp_ns, &imu, 0.0, &self.params);
         self.gyro_rad += imu.yaw_radps * rest;
         self.gyro_s += rest;
         let (imu_m, gyro_rad, gyro_s) = (
@@ -382,10 +449,10 @@ impl WheelCheck {
         }
     }
 
-    /// The speed filter started from the wheels (the bias it had learnt kept).
+    /// The speed filter started from the wheels (the offset it had learnt kept).
     fn start_filter(&mut self, stamp_ns: u64, speed_mps: f64) {
         let p = self.params;
-        let (bias, bias_variance) = self
+        let (offset, offset_variance) = self
             .filter
             .map_or((0.0, p.accel_bias_sigma.powi(2)), |f| (f.x[1], f.p[(1, 1)]));
         let speed_variance = p.wheel_sigma_mps.powi(2) + (p.wheel_scale_sigma * speed_mps).powi(2);
@@ -394,8 +461,8 @@ impl WheelCheck {
             .filter(|i| self.fresh(i, stamp_ns))
             .map(|_| SpeedFilter {
                 stamp_ns,
-                x: Vector2::new(speed_mps, bias),
-                p: Matrix2::new(speed_variance, 0.0, 0.0, bias_variance),
+                x: Vector2::new(speed_mps, offset),
+                p: Matrix2::new(speed_variance, 0.0, 0.0, offset_variance),
             });
         self.imu_m = 0.0;
         self.gyro_rad = 0.0;
@@ -455,8 +522,11 @@ mod tests {
             for event in sim.advance(k * 20_000_000) {
                 match event {
                     Event::Imu(i) if imu => {
-                        let [ax, _, _] = i.linear_acceleration_mps2;
-                        assert!(check.imu(i.header.stamp_ns, ax, i.angular_velocity_radps[2]));
+                        assert!(check.imu(
+                            i.header.stamp_ns,
+                            i.linear_acceleration_mps2,
+                            i.angular_velocity_radps
+                        ));
                     }
                     Event::Odometry(o) => {
                         let pose = Pose2 {
@@ -582,10 +652,16 @@ mod tests {
     #[test]
     fn late_or_broken_readings_are_dropped() {
         let mut check = WheelCheck::new(WheelCheckParams::default());
-        assert!(check.imu(10_000_000, 0.0, 0.0));
-        assert!(!check.imu(10_000_000, 0.0, 0.0), "not newer");
-        assert!(!check.imu(20_000_000, f64::NAN, 0.0), "not finite");
-        assert!(check.imu(20_000_000, 0.0, 0.0));
+        assert!(check.imu(10_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]));
+        assert!(
+            !check.imu(10_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+            "not newer"
+        );
+        assert!(
+            !check.imu(20_000_000, [f64::NAN, 0.0, 0.0], [0.0, 0.0, 0.0]),
+            "not finite"
+        );
+        assert!(check.imu(20_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]));
         let at = |x_m| Pose2 {
             x_m,
             ..Pose2::IDENTITY
@@ -596,8 +672,8 @@ mod tests {
             "not newer"
         );
         assert!(check.odometry(40_000_000, at(f64::INFINITY), 0.0).is_none());
-        assert!(check.imu(30_000_000, 0.0, 0.0));
-        assert!(check.imu(40_000_000, 0.0, 0.0));
+        assert!(check.imu(30_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]));
+        assert!(check.imu(40_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]));
         let c = check.odometry(40_000_000, at(0.0), 0.0).unwrap();
         assert_eq!((c.pose, c.news), (at(0.0), SlipNews::None));
     }
@@ -616,7 +692,7 @@ mod tests {
                 151..=200 => -1.0,
                 _ => 0.0,
             };
-            check.imu(stamp, accel, 0.0);
+            check.imu(stamp, [accel, 0.0, 0.0], [0.0, 0.0, 0.0]);
             if k % 2 == 0 {
                 let c = check.odometry(stamp, Pose2::IDENTITY, 0.0).unwrap();
                 if c.news != SlipNews::None {
@@ -635,6 +711,78 @@ mod tests {
         // metre a second), the wheels are believed: a gradual push is taken from its second
         // or third reading on, and a few centimetres are lost.
         let moved = last.unwrap().x_m;
-        assert!((0.2..0.27).contains(&moved), "{moved}");
+        assert!((0.2..0.27).contains(&moved), "{moved} {news:?}");
+    }
+
+    /// What a drive at 1 m/s over a ramp told: slips told, the checked and the wheels'
+    /// distances.
+    fn over_a_ramp(pitch_gyro: bool, slip: bool) -> (u64, f64, f64) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let noise = |sigma: f64| Normal::new(0.0, sigma).unwrap();
+        let (accel, gyro, wheel) = (noise(0.02), noise(0.003), noise(0.01));
+        // Level for 20 s, up 2.9 degrees over a second, on the ramp for 19 s, down as fast,
+        // level again: an accelerometer 0.05 m/s² off and a pitch gyro 0.003 rad/s off.
+        let pitch = |t: f64| 0.05 * ((t - 20.0).clamp(0.0, 1.0) - (t - 40.0).clamp(0.0, 1.0));
+        let pitch_rate = |t: f64| {
+            0.05 * (f64::from(u8::from((20.0..21.0).contains(&t)))
+                - f64::from(u8::from((40.0..41.0).contains(&t))))
+        };
+        let mut check = WheelCheck::new(WheelCheckParams::default());
+        let (mut wheels_m, mut checked) = (0.0, Pose2::IDENTITY);
+        for k in 0..=6000u64 {
+            let t = k as f64 * 0.01;
+            let stamp = k * 10_000_000;
+            let forward = GRAVITY_MPS2 * pitch(t).sin() + 0.05 + accel.sample(&mut rng);
+            let rate = if pitch_gyro {
+                -pitch_rate(t) + 0.003 + gyro.sample(&mut rng)
+            } else {
+                0.0
+            };
+            assert!(check.imu(stamp, [forward, 0.0, GRAVITY_MPS2], [0.0, rate, 0.0]));
+            if k % 2 == 0 {
+                // The wheels spin 0.25 m/s faster than the robot for 2 s on the ramp.
+                let speed = 1.0
+                    + if slip && (30.0..32.0).contains(&t) {
+                        0.25
+                    } else {
+                        0.0
+                    };
+                let measured = speed + wheel.sample(&mut rng);
+                if k > 0 {
+                    wheels_m += measured * 0.02;
+                }
+                let at = Pose2 {
+                    x_m: wheels_m,
+                    ..Pose2::IDENTITY
+                };
+                checked = check.odometry(stamp, at, measured).unwrap().pose;
+            }
+        }
+        (check.slips(), checked.x_m, wheels_m)
+    }
+
+    #[test]
+    fn a_ramp_is_not_taken_for_a_slip_and_a_slip_on_it_is() {
+        // The robot drove 60 m.
+        let (told, checked_m, wheels_m) = over_a_ramp(true, false);
+        assert_eq!(told, 0, "checked {checked_m} m, wheels {wheels_m} m");
+        assert!(
+            (checked_m - wheels_m).abs() < 0.02,
+            "{checked_m} against {wheels_m}"
+        );
+        let (told, checked_m, wheels_m) = over_a_ramp(true, true);
+        println!(
+            "a slip on the ramp: {told} told, checked {checked_m:.3} m, wheels {wheels_m:.3} m"
+        );
+        assert_eq!(told, 1, "checked {checked_m} m, wheels {wheels_m} m");
+        assert!((wheels_m - 60.5).abs() < 0.05, "{wheels_m}");
+        assert!((checked_m - 60.0).abs() < 0.1, "{checked_m}");
+        // Without the pitch gyro, the ramp's share of gravity is taken for the wheels
+        // slipping.
+        let (told, checked_m, wheels_m) = over_a_ramp(false, false);
+        println!("without the pitch gyro: {told} slips told, checked {checked_m:.2} m");
+        assert!(told > 0, "checked {checked_m} m, wheels {wheels_m} m");
     }
 }
