@@ -581,6 +581,9 @@ pub struct ImuConfig {
     /// Standard deviation of vertical acceleration at 1 m/s (surface and wheels).
     pub vibration_sigma_mps2_at_1mps: f64,
     pub accelerometer_sigma_mps2: f64,
+    /// The accelerometer's bias on each axis (m/s²): none by default, so that a swept
+    /// LiDAR's levelling from gravity is exact; a MEMS part's is a few hundredths.
+    pub accelerometer_bias_mps2: [f64; 3],
     pub gyro_sigma_radps: f64,
     pub gyro_bias_radps: f64,
 }
@@ -591,6 +594,7 @@ impl Default for ImuConfig {
             rate_hz: 100.0,
             vibration_sigma_mps2_at_1mps: 0.4,
             accelerometer_sigma_mps2: 0.02,
+            accelerometer_bias_mps2: [0.0; 3],
             gyro_sigma_radps: 0.003,
             gyro_bias_radps: 0.001,
         }
@@ -611,6 +615,10 @@ impl ImuConfig {
             "imu.accelerometer_sigma_mps2",
             self.accelerometer_sigma_mps2,
         )?;
+        for bias in self.accelerometer_bias_mps2 {
+            finite("imu.accelerometer_bias_mps2", bias)?;
+        }
+        finite("imu.gyro_bias_radps", self.gyro_bias_radps)?;
         non_negative("imu.gyro_sigma_radps", self.gyro_sigma_radps)
     }
 
@@ -626,11 +634,12 @@ impl ImuConfig {
         let accel = normal(self.accelerometer_sigma_mps2);
         let vibration = normal(self.vibration_sigma_mps2_at_1mps * linear_mps.abs());
         let gyro = normal(self.gyro_sigma_radps);
+        let [bias_x, bias_y, bias_z] = self.accelerometer_bias_mps2;
         (
             [
-                forward_mps2 + accel.sample(rng),
-                linear_mps * angular_radps + accel.sample(rng),
-                GRAVITY_MPS2 + vibration.sample(rng) + accel.sample(rng),
+                forward_mps2 + bias_x + accel.sample(rng),
+                linear_mps * angular_radps + bias_y + accel.sample(rng),
+                GRAVITY_MPS2 + bias_z + vibration.sample(rng) + accel.sample(rng),
             ],
             [
                 gyro.sample(rng),

@@ -8,7 +8,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::raycast::{Ray, SolidBox};
 use crate::sensors::{
-    CameraConfig, Lidar2dConfig, Lidar3dConfig, Mount, OdometryConfig, WheelSlipConfig,
+    CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, Mount, OdometryConfig, WheelSlipConfig,
+    GRAVITY_MPS2,
 };
 use crate::simulator::{Assembled, CloudAssembler};
 use crate::world::{Person, Surface, World};
@@ -380,6 +381,29 @@ fn where_the_wheels_slip_odometry_goes_further_than_the_robot() {
         error.to_string().contains("odometry.slip.every_m"),
         "{error}"
     );
+}
+
+#[test]
+fn an_accelerometer_bias_is_added_on_each_axis_and_must_be_a_number() {
+    let imu = ImuConfig {
+        vibration_sigma_mps2_at_1mps: 0.0,
+        accelerometer_sigma_mps2: 0.0,
+        accelerometer_bias_mps2: [0.1, -0.2, 0.3],
+        gyro_sigma_radps: 0.0,
+        ..ImuConfig::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (force, _) = imu.measure(0.5, 1.0, 0.2, &mut rng);
+    let expected = [0.6, 0.0, GRAVITY_MPS2 + 0.3];
+    for (got, want) in force.iter().zip(expected) {
+        assert!((got - want).abs() < 1e-12, "{force:?}");
+    }
+    let broken = ImuConfig {
+        accelerometer_bias_mps2: [0.0, f64::NAN, 0.0],
+        ..ImuConfig::default()
+    };
+    let error = broken.validate().unwrap_err().to_string();
+    assert!(error.contains("imu.accelerometer_bias_mps2"), "{error}");
 }
 
 #[test]
