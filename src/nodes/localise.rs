@@ -184,10 +184,30 @@ pub struct LocaliseArgs {
     /// (`fleet/<robot>/imu`). With the check, where the wheels disagree with the IMU by more
     /// than their noise explains (spinning on a wet patch, losing the floor over a bump, a
     /// robot pushed), the motion is taken from the IMU for up to 5 s (`wheels::WheelCheck`;
-    /// the IMU's x axis forward, y left, z up; its pitch rate keeps a ramp from looking like a
-    /// slip). Without an IMU publishing, the wheels pass through.
+    /// its axes turned into the robot's by `--imu-mount-deg`; its pitch rate keeps a ramp from
+    /// looking like a slip). Without an IMU publishing, the wheels pass through.
     #[arg(long)]
     pub no_imu: bool,
+    /// How the IMU is mounted on the robot: roll,pitch,yaw_deg (about x, then y, then z) that
+    /// turn its axes into the robot's (x forward, y left, z up). `0,0,90` for an IMU whose x
+    /// axis points to the robot's left, `180,0,0` for one mounted upside down.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,0,0"
+    )]
+    pub imu_mount_deg: Vec<f64>,
+}
+
+/// `--imu-mount-deg`: three finite angles, in radians.
+fn imu_mount(degrees: &[f64]) -> anyhow::Result<[f64; 3]> {
+    match degrees {
+        [roll, pitch, yaw] if degrees.iter().all(|d| d.is_finite()) => {
+            Ok([roll.to_radians(), pitch.to_radians(), yaw.to_radians()])
+        }
+        other => anyhow::bail!("--imu-mount-deg wants roll,pitch,yaw_deg, got {other:?}"),
+    }
 }
 
 /// `--covariance-inflation`: at least 1 (every point independent) and finite.
@@ -214,6 +234,10 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     );
     let map = OccupancyMap::load(&args.map)
         .with_context(|| format!("loading the map {}", args.map.display()))?;
+    let wheel_check = WheelCheckParams {
+        imu_mount_rpy_rad: imu_mount(&args.imu_mount_deg)?,
+        ..WheelCheckParams::default()
+    };
     anyhow::ensure!(
         args.min_confidence > 0.0 && args.min_confidence <= 1.0,
         "--min-confidence must be in (0, 1], got {}",
@@ -384,6 +408,7 @@ pub async fn run(ctx: NodeContext, args: LocaliseArgs) -> anyhow::Result<()> {
     let odometry_task = tokio::spawn(follow_odometry(
         odometry,
         imu,
+        wheel_check,
         history.clone(),
         reorders,
         wheels,
@@ -971,11 +996,12 @@ impl WheelMetrics {
 async fn follow_odometry(
     mut odometry: Subscriber<WheelOdometry>,
     mut imu: Option<Subscriber<Imu>>,
+    wheel_check: WheelCheckParams,
     history: Arc<Mutex<OdometryHistory>>,
     reorders: Counter,
     metrics: WheelMetrics,
 ) -> anyhow::Result<()> {
-    let mut check = WheelCheck::new(WheelCheckParams::default());
+    let mut check = WheelCheck::new(wheel_check);
     loop {
         let o = tokio::select! {
             received = odometry.recv() => received?.message,
@@ -1209,6 +1235,23 @@ mod tests {
                 yaw_rad: 7.0,
             },
             sigma,
+        }
+    }
+
+    #[test]
+    fn an_imu_mount_is_three_finite_angles() {
+        let mount = imu_mount(&[180.0, 0.0, -90.0]).unwrap();
+        assert_eq!(
+            mount,
+            [std::f64::consts::PI, 0.0, -std::f64::consts::FRAC_PI_2]
+        );
+        for bad in [
+            &[0.0, 90.0][..],
+            &[0.0, 0.0, f64::NAN],
+            &[1.0, 2.0, 3.0, 4.0],
+        ] {
+            let error = imu_mount(bad).unwrap_err().to_string();
+            assert!(error.contains("--imu-mount-deg"), "{error}");
         }
     }
 

@@ -17,12 +17,12 @@
 //! and the IMU's explain, they are slipping: the motion is taken from the IMU instead, for up
 //! to [`WheelCheckParams::max_bridge_s`], and what the wheels said is not learnt from.
 //!
-//! The IMU's axes are taken to be the robot's (x forward, z up), as the simulator's are and
-//! as a base-mounted IMU's usually are. Without an IMU, or while it is silent, the wheels'
+//! The IMU's readings are turned into the robot's axes (x forward, y left, z up) by its
+//! mounting ([`WheelCheckParams::imu_mount_rpy_rad`]; none by default, as the simulator's). Without an IMU, or while it is silent, the wheels'
 //! motion passes through unchanged.
 
 use lidarfleet_proto::localisation::{wrap_angle, Pose2};
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::{Matrix2, Rotation3, Vector2, Vector3};
 
 /// Standard gravity (m/s²).
 const GRAVITY_MPS2: f64 = 9.80665;
@@ -73,6 +73,10 @@ pub struct WheelCheckParams {
     pub agreeing_to_end: u32,
     /// An IMU unheard for longer than this (ns) checks nothing until it speaks again.
     pub imu_timeout_ns: u64,
+    /// How the IMU is mounted on the robot: the roll, pitch and yaw (rad, applied about x,
+    /// then y, then z) that turn its axes into the robot's. An IMU whose x axis points to the
+    /// robot's left is (0, 0, π/2); one mounted upside down, x still forward, (π, 0, 0).
+    pub imu_mount_rpy_rad: [f64; 3],
 }
 
 impl Default for WheelCheckParams {
@@ -95,6 +99,7 @@ impl Default for WheelCheckParams {
             disagreeing_to_tell: 3,
             agreeing_to_end: 5,
             imu_timeout_ns: 100_000_000,
+            imu_mount_rpy_rad: [0.0; 3],
         }
     }
 }
@@ -214,6 +219,8 @@ struct Slip {
 #[derive(Debug, Clone)]
 pub struct WheelCheck {
     params: WheelCheckParams,
+    /// From the IMU's axes to the robot's.
+    mount: Rotation3<f64>,
     imu: Option<ImuReading>,
     filter: Option<SpeedFilter>,
     gyro_bias_radps: f64,
@@ -233,8 +240,10 @@ pub struct WheelCheck {
 
 impl WheelCheck {
     pub fn new(params: WheelCheckParams) -> Self {
+        let [roll, pitch, yaw] = params.imu_mount_rpy_rad;
         Self {
             params,
+            mount: Rotation3::from_euler_angles(roll, pitch, yaw),
             imu: None,
             filter: None,
             gyro_bias_radps: 0.0,
@@ -260,17 +269,21 @@ impl WheelCheck {
         self.slip.is_some()
     }
 
-    /// Takes an IMU reading: the specific force and the angular rate about the robot's axes
-    /// (x forward, y left, z up). One not newer than the last (reordered in transit) or not
-    /// finite is dropped; returns whether it was kept.
+    /// Takes an IMU reading: the specific force and the angular rate about the IMU's axes.
+    /// One not newer than the last (reordered in transit) or not finite is dropped; returns
+    /// whether it was kept.
     pub fn imu(
         &mut self,
         stamp_ns: u64,
         specific_force_mps2: [f64; 3],
         angular_velocity_radps: [f64; 3],
     ) -> bool {
-        let [forward_mps2, _, _] = specific_force_mps2;
-        let [_, pitch_radps, yaw_radps] = angular_velocity_radps;
+        let on_robot = |v: [f64; 3]| self.mount * Vector3::from(v);
+        let (force, rate) = (
+            on_robot(specific_force_mps2),
+            on_robot(angular_velocity_radps),
+        );
+        let (forward_mps2, pitch_radps, yaw_radps) = (force.x, rate.y, rate.z);
         if ![forward_mps2, pitch_radps, yaw_radps]
             .iter()
             .all(|v| v.is_finite())
@@ -473,7 +486,7 @@ impl WheelCheck {
 #[cfg(test)]
 mod tests {
     use lidarfleet_proto::RobotId;
-    use lidarfleet_sim::sensors::{OdometryConfig, WheelSlipConfig};
+    use lidarfleet_sim::sensors::{ImuConfig, OdometryConfig, WheelSlipConfig};
     use lidarfleet_sim::{Event, SimConfig, Simulator};
 
     use super::*;
@@ -496,6 +509,15 @@ mod tests {
     }
 
     fn drive(slip: Option<WheelSlipConfig>, seconds: u64, imu: bool) -> Drive {
+        drive_with(slip, ImuConfig::default(), seconds, imu)
+    }
+
+    fn drive_with(
+        slip: Option<WheelSlipConfig>,
+        imu_config: ImuConfig,
+        seconds: u64,
+        imu: bool,
+    ) -> Drive {
         let config = SimConfig {
             lidar2d: None,
             lidar3d: None,
@@ -504,6 +526,7 @@ mod tests {
                 slip,
                 ..OdometryConfig::default()
             },
+            imu: imu_config,
             ..SimConfig::default()
         };
         let mut sim = Simulator::new(config, &[RobotId::new("w1").unwrap()], 0).unwrap();
@@ -599,6 +622,21 @@ mod tests {
         for s in &d.ended {
             assert!(s.wheels_m - s.taken_m > 0.4, "{s:?}");
         }
+        // An accelerometer biased as a MEMS part is: learnt from the wheels, the same.
+        let biased = ImuConfig {
+            accelerometer_bias_mps2: [0.08, -0.05, 0.1],
+            ..ImuConfig::default()
+        };
+        let d = drive_with(None, biased.clone(), 100, true);
+        assert_eq!(d.told, 0, "{d:?}");
+        let d = drive_with(Some(slip), biased, 100, true);
+        assert_eq!(d.told as usize, d.made, "{d:?}");
+        assert!(
+            (d.checked.0 - d.truth.0 * 1.01).abs() < 0.05 * d.made as f64,
+            "checked {} m, the robot {} m: {d:?}",
+            d.checked.0,
+            d.truth.0
+        );
         // Short of the robot: wheels that lose the floor.
         let d = drive(
             Some(WheelSlipConfig {
@@ -784,5 +822,52 @@ mod tests {
         let (told, checked_m, wheels_m) = over_a_ramp(false, false);
         println!("without the pitch gyro: {told} slips told, checked {checked_m:.2} m");
         assert!(told > 0, "checked {checked_m} m, wheels {wheels_m} m");
+    }
+
+    /// Slips told over 20 s of driving (speeding up to 1 m/s, on, slowing down, turning)
+    /// with the IMU mounted `mount` (roll, pitch, yaw) on the robot and the check told
+    /// `told_mount`.
+    fn mounted(mount: [f64; 3], told_mount: [f64; 3]) -> u64 {
+        let [roll, pitch, yaw] = mount;
+        let to_imu = Rotation3::from_euler_angles(roll, pitch, yaw).inverse();
+        let mut check = WheelCheck::new(WheelCheckParams {
+            imu_mount_rpy_rad: told_mount,
+            ..WheelCheckParams::default()
+        });
+        let (mut speed, mut pose) = (0.0_f64, Pose2::IDENTITY);
+        for k in 0..=2000u64 {
+            let t = k as f64 * 0.01;
+            let accel = match t {
+                t if (2.0..4.0).contains(&t) => 0.5,
+                t if (14.0..16.0).contains(&t) => -0.5,
+                _ => 0.0,
+            };
+            let turn = if (8.0..10.0).contains(&t) { 0.5 } else { 0.0 };
+            let force = to_imu * Vector3::new(accel, speed * turn, GRAVITY_MPS2);
+            let rate = to_imu * Vector3::new(0.0, 0.0, turn);
+            check.imu(k * 10_000_000, force.into(), rate.into());
+            if k % 2 == 0 {
+                check.odometry(k * 10_000_000, pose, speed).unwrap();
+            }
+            // The wheels' pose and speed for the next 10 ms.
+            pose = pose.compose(&Pose2 {
+                x_m: speed * 0.01,
+                y_m: 0.0,
+                yaw_rad: turn * 0.01,
+            });
+            speed += accel * 0.01;
+        }
+        check.slips()
+    }
+
+    #[test]
+    fn an_imu_mounted_turned_is_read_in_the_robots_axes() {
+        // x to the robot's left, upside down: as it is told, nothing disagrees.
+        let mount = [std::f64::consts::PI, 0.0, std::f64::consts::FRAC_PI_2];
+        assert_eq!(mounted([0.0; 3], [0.0; 3]), 0);
+        assert_eq!(mounted(mount, mount), 0);
+        // Read as if aligned, the robot's speeding up is not felt, and its turns are felt
+        // backwards: slips are told.
+        assert!(mounted(mount, [0.0; 3]) > 0);
     }
 }
