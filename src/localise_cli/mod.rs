@@ -162,6 +162,15 @@ pub struct EvalSimArgs {
     /// service's `--no-imu`): what a robot without an IMU gets where its wheels slip.
     #[arg(long)]
     pub no_imu: bool,
+    /// The simulated accelerometer's bias, x,y,z in m/s² (none by default; a MEMS part's is
+    /// a few hundredths), for the check of the wheels to learn.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,0,0"
+    )]
+    pub imu_accel_bias_mps2: Vec<f64>,
     /// After the table, the figures as one JSON object on the last line.
     #[arg(long)]
     pub json: bool,

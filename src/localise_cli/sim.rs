@@ -268,6 +268,10 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
         config.world.people.clear();
     }
     config.odometry.slip = super::episodes::wheel_slip(args)?;
+    config.imu.accelerometer_bias_mps2 = match args.imu_accel_bias_mps2[..] {
+        [x, y, z] => [x, y, z],
+        ref other => anyhow::bail!("--imu-accel-bias-mps2 wants x,y,z, got {other:?}"),
+    };
     // Nothing stops the robot here (no safety), so boxes standing on its route (the built-in
     // office puts one there for the safety demo) would be driven through: they are left out.
     let routes = &config.world.routes;
