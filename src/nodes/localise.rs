@@ -183,7 +183,8 @@ pub struct LocaliseArgs {
     /// Take the wheels' odometry as it is, not checked against the robot's IMU
     /// (`fleet/<robot>/imu`). With the check, where the wheels disagree with the IMU by more
     /// than their noise explains (spinning on a wet patch, losing the floor over a bump, a
-    /// robot pushed), the motion is taken from the IMU for up to 5 s (`wheels::WheelCheck`;
+    /// robot pushed), the motion is taken from the IMU for up to 5 s or 1 m of disagreement,
+    /// past which the wheels' account is taken for all of it (`wheels::WheelCheck`;
     /// its axes turned into the robot's by `--imu-mount-deg`; its pitch rate keeps a ramp from
     /// looking like a slip). Without an IMU publishing, the wheels pass through.
     #[arg(long)]
@@ -1056,8 +1057,8 @@ fn tell_slip(news: SlipNews, metrics: &WheelMetrics) {
             tracing::info!("the wheels agree with the IMU again: {}", said(&s));
         }
         SlipNews::GaveUp(s) => tracing::warn!(
-            "the wheels still disagree with the IMU after {:.1} s, longer than the IMU alone \
-             is trusted: the wheels are believed again ({})",
+            "the wheels still disagree with the IMU after {:.1} s, further or longer than the \
+             IMU alone is trusted: the wheels' account is taken for all of it ({})",
             s.lasted_s,
             said(&s)
         ),

@@ -36,7 +36,9 @@ pub struct WheelCheckParams {
     pub accel_noise: f64,
     /// How fast the accelerometer's bias wanders (m/s² per √s).
     pub accel_bias_walk: f64,
-    /// The accelerometer's bias before the wheels have told it (m/s², one deviation).
+    /// The accelerometer's offset before the wheels have told it (m/s², one deviation): a
+    /// part's bias and a mount tilted a degree or two. Also how far it may have moved when a
+    /// slip is given up on.
     pub accel_bias_sigma: f64,
     /// The pitch gyro's white noise (rad/s per √Hz).
     pub pitch_rate_noise: f64,
@@ -63,9 +65,14 @@ pub struct WheelCheckParams {
     /// wheels' wear and the floor), the gyro's does not, and a bias learnt in a turn would
     /// take the wheels' error for the gyro's.
     pub gyro_bias_below_radps: f64,
-    /// The longest the IMU alone is trusted: a slip past it is given up on, and the wheels are
-    /// believed again (an IMU integrated for long drifts as far as slipping wheels).
+    /// The longest the IMU alone is trusted, and the furthest its account of a slip may go
+    /// from the wheels' (m): a slip past either is given up on, and the wheels' account
+    /// taken for the whole of it. An IMU integrated for long drifts as far as slipping
+    /// wheels, and one whose offset is not yet learnt (a tilted mount, a biased part) looks
+    /// like wheels that slip ever further: where the two disagree that long or far, the wheels
+    /// are the likelier right, and the check is never worse than none.
     pub max_bridge_s: f64,
+    pub max_bridge_m: f64,
     /// Readings the wheels must disagree in before a slip is told (each one disagreeing is
     /// taken from the IMU all the same: a lone one is the noise the gate lets through).
     pub disagreeing_to_tell: u32,
@@ -84,7 +91,7 @@ impl Default for WheelCheckParams {
         Self {
             accel_noise: 0.01,
             accel_bias_walk: 0.001,
-            accel_bias_sigma: 0.05,
+            accel_bias_sigma: 0.3,
             pitch_rate_noise: 0.001,
             pitch_bias_time_s: 20.0,
             pitch_bias_within_radps: 0.02,
@@ -96,6 +103,7 @@ impl Default for WheelCheckParams {
             gyro_bias_time_s: 20.0,
             gyro_bias_below_radps: 0.05,
             max_bridge_s: 5.0,
+            max_bridge_m: 1.0,
             disagreeing_to_tell: 3,
             agreeing_to_end: 5,
             imu_timeout_ns: 100_000_000,
@@ -113,7 +121,8 @@ pub enum SlipNews {
     /// They agree again: over `lasted_s`, the wheels said `wheels_m` forward and turned
     /// `wheels_rad`; the motion taken instead went `taken_m` and turned `taken_rad`.
     Ended(SlipSummary),
-    /// The slip lasted longer than the IMU alone is trusted: the wheels are believed again.
+    /// The slip lasted longer, or went further from the wheels, than the IMU alone is
+    /// trusted: the wheels' account is taken for the whole of it.
     GaveUp(SlipSummary),
 }
 
@@ -208,6 +217,8 @@ struct ImuReading {
 #[derive(Debug, Clone, Copy)]
 struct Slip {
     began_ns: u64,
+    /// The checked pose before the slip, moved on by the wheels since.
+    wheels: Pose2,
     disagreeing: u32,
     agreeing: u32,
     told: bool,
@@ -396,6 +407,7 @@ impl WheelCheck {
             match self.slip.as_mut() {
                 Some(slip) => {
                     slip.agreeing += 1;
+                    slip.wheels = slip.wheels.compose(&step);
                     Self::add(&mut slip.summary, dt, step, step);
                     if slip.agreeing >= p.agreeing_to_end {
                         self.end_slip(SlipNews::Ended)
@@ -416,10 +428,12 @@ impl WheelCheck {
                 y_m: forward_m * (0.5 * turn_rad).sin(),
                 yaw_rad: turn_rad,
             };
+            let before = self.pose;
             self.pose = self.pose.compose(&taken);
             self.filter = Some(filter);
             let slip = self.slip.get_or_insert(Slip {
                 began_ns: last_ns,
+                wheels: before,
                 disagreeing: 0,
                 agreeing: 0,
                 told: false,
@@ -427,13 +441,21 @@ impl WheelCheck {
             });
             slip.agreeing = 0;
             slip.disagreeing += 1;
+            slip.wheels = slip.wheels.compose(&step);
             Self::add(&mut slip.summary, dt, step, taken);
+            let too_long = (stamp_ns - slip.began_ns) as f64 * 1e-9 > p.max_bridge_s;
+            let too_far = (slip.summary.taken_m - slip.summary.wheels_m).abs() > p.max_bridge_m;
             if !slip.told && slip.disagreeing >= p.disagreeing_to_tell {
                 slip.told = true;
                 self.slips += 1;
                 SlipNews::Began
-            } else if (stamp_ns - slip.began_ns) as f64 * 1e-9 > p.max_bridge_s {
+            } else if too_long || too_far {
+                // The wheels' account for the whole of it, and the offset learnt afresh.
+                self.pose = slip.wheels;
                 self.start_filter(stamp_ns, speed_mps);
+                if let Some(filter) = self.filter.as_mut() {
+                    filter.p[(1, 1)] = filter.p[(1, 1)].max(p.accel_bias_sigma.powi(2));
+                }
                 self.end_slip(SlipNews::GaveUp)
             } else {
                 SlipNews::None
@@ -622,13 +644,21 @@ mod tests {
         for s in &d.ended {
             assert!(s.wheels_m - s.taken_m > 0.4, "{s:?}");
         }
-        // An accelerometer biased as a MEMS part is: learnt from the wheels, the same.
+        // An accelerometer biased as a MEMS part is: learnt from the wheels, the same. And
+        // one mounted tilted by 6 degrees (1 m/s² along the robot): learnt as fast.
         let biased = ImuConfig {
             accelerometer_bias_mps2: [0.08, -0.05, 0.1],
             ..ImuConfig::default()
         };
-        let d = drive_with(None, biased.clone(), 100, true);
-        assert_eq!(d.told, 0, "{d:?}");
+        for bias in [0.08, 1.0] {
+            let config = ImuConfig {
+                accelerometer_bias_mps2: [bias, 0.0, 0.0],
+                ..ImuConfig::default()
+            };
+            let d = drive_with(None, config, 100, true);
+            assert_eq!(d.told, 0, "{d:?}");
+            assert!(d.apart_m < 0.01, "{d:?}");
+        }
         let d = drive_with(Some(slip), biased, 100, true);
         assert_eq!(d.told as usize, d.made, "{d:?}");
         assert!(
@@ -869,5 +899,43 @@ mod tests {
         // Read as if aligned, the robot's speeding up is not felt, and its turns are felt
         // backwards: slips are told.
         assert!(mounted(mount, [0.0; 3]) > 0);
+    }
+
+    #[test]
+    fn an_imu_that_disagrees_too_far_is_given_up_on_for_the_wheels() {
+        // 40 s at 1 m/s; 20 s in, the accelerometer's offset jumps by 0.8 m/s² (knocked on
+        // its mount), which looks like the wheels falling behind ever faster.
+        let mut check = WheelCheck::new(WheelCheckParams::default());
+        let mut news = Vec::new();
+        let (mut wheels_m, mut checked) = (0.0, Pose2::IDENTITY);
+        for k in 0..=4000u64 {
+            let stamp = k * 10_000_000;
+            let offset = if k >= 2000 { 0.8 } else { 0.0 };
+            assert!(check.imu(stamp, [offset, 0.0, GRAVITY_MPS2], [0.0; 3]));
+            if k % 2 == 0 {
+                if k > 0 {
+                    wheels_m += 0.02;
+                }
+                let at = Pose2 {
+                    x_m: wheels_m,
+                    ..Pose2::IDENTITY
+                };
+                let c = check.odometry(stamp, at, 1.0).unwrap();
+                if c.news != SlipNews::None {
+                    news.push(c.news);
+                }
+                checked = c.pose;
+            }
+        }
+        assert!(
+            matches!(news[..], [SlipNews::Began, SlipNews::GaveUp(s)] if s.lasted_s < 2.0),
+            "{news:?}"
+        );
+        // The wheels' account for the whole of it, and the new offset learnt after.
+        assert!(
+            (checked.x_m - wheels_m).abs() < 1e-9,
+            "{checked:?} against {wheels_m} m"
+        );
+        assert!(!check.slipping());
     }
 }
