@@ -322,10 +322,13 @@ fn the_fleet_runs_is_scraped_and_recovers_from_a_crash_and_a_router_restart() {
     // r1 localises itself; r2's localiser runs on the base station (compose.yaml).
     an_operator_on_the_base_tells_a_robot_where_it_is("r1", "r1");
     an_operator_on_the_base_tells_a_robot_where_it_is("r2", "base");
+    both_localisers_check_the_wheels_against_the_imu();
     a_crashed_preprocess_stops_the_robot_until_it_is_restarted();
     every_process_reconnects_after_the_router_restarts();
     a_robot_cut_off_for_30_s_stays_safe_and_its_lossless_stream_arrives_complete();
     a_robot_localised_on_the_base_is_tracked_again_after_its_link_is_cut();
+    // And after the crash, the router's restart and the cuts.
+    both_localisers_check_the_wheels_against_the_imu();
 }
 
 /// Figures (docs/BENCHMARKS.md): from acquisition on a robot to receipt by a base-station
@@ -446,6 +449,32 @@ fn an_operator_on_the_base_tells_a_robot_where_it_is(robot: &str, host: &str) {
             "{robot}'s localiser on {host} did not count it: {taken:?}"
         );
         std::thread::sleep(Duration::from_secs(3));
+    }
+}
+
+/// Each localiser hears its robot's IMU (r2's through the router, on the base), to check the
+/// wheels with; the simulated wheels do not slip here, so a slip told is printed.
+fn both_localisers_check_the_wheels_against_the_imu() {
+    for robot in ["r1", "r2"] {
+        let localiser = format!(
+            "and on (instance) lidarfleet_process_info{{process=\"localise\", robot=\"{robot}\"}}"
+        );
+        let heard = query(&format!(
+            "lidarfleet_messages_in_total{{stream=\"fleet/{robot}/imu\"}} {localiser}"
+        ));
+        let slips = query(&format!(
+            "lidarfleet_localise_wheel_slips_total {localiser}"
+        ));
+        let values = |v: &[(serde_json::Value, f64)]| v.iter().map(|(_, v)| *v).collect::<Vec<_>>();
+        println!(
+            "{robot}'s localiser: IMU readings {:?}, wheel slips told {:?}",
+            values(&heard),
+            values(&slips)
+        );
+        assert!(
+            heard.iter().any(|(_, v)| *v > 100.0),
+            "{robot}'s localiser hears no IMU: {heard:?}"
+        );
     }
 }
 
