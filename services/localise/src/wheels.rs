@@ -938,4 +938,29 @@ mod tests {
         );
         assert!(!check.slipping());
     }
+
+    #[test]
+    fn an_accelerometer_shaken_by_the_robots_body_still_tells_slips_and_only_slips() {
+        // 0.3 m/s² of noise a reading, fifteen times the simulator's: a robot's body shaking
+        // the IMU on a rough floor (at 0.5 one slip in 100 s is told falsely, 4 cm).
+        let shaken = ImuConfig {
+            accelerometer_sigma_mps2: 0.3,
+            ..ImuConfig::default()
+        };
+        let d = drive_with(None, shaken.clone(), 100, true);
+        assert_eq!(d.told, 0, "{d:?}");
+        assert!(d.apart_m < 0.01, "{d:?}");
+        let slip = WheelSlipConfig {
+            every_m: 10.0,
+            length_s: 2.0,
+            extra_m: 0.5,
+            extra_deg: 0.0,
+        };
+        let d = drive_with(Some(slip), shaken, 100, true);
+        assert_eq!(d.told as usize, d.made, "{d:?}");
+        assert!(
+            (d.checked.0 - d.truth.0 * 1.01).abs() < 0.05 * d.made as f64,
+            "{d:?}"
+        );
+    }
 }
