@@ -12,14 +12,19 @@
 //! wheels while they are right. The offset follows the pitch gyro as the robot drives onto a
 //! ramp or off it: a 3 degree ramp puts 0.5 m/s² along the robot, which integrated alone would
 //! be taken for a slip within half a second. The pitch gyro's bias is its mean rate while it
-//! reads no pitching (a robot does not keep pitching one way). The gyro's turn rate, less its bias learnt the same way, is compared with the
-//! wheels' over each odometry interval. Where the wheels disagree by more than their noise
-//! and the IMU's explain, they are slipping: the motion is taken from the IMU instead, for up
-//! to [`WheelCheckParams::max_bridge_s`], and what the wheels said is not learnt from.
+//! reads no pitching (a robot does not keep pitching one way). The yaw gyro's rate, less a
+//! bias learnt from the wheels while they drive straight, is compared with the wheels' turn
+//! over each odometry interval.
+//!
+//! Where the wheels disagree by more than their noise and the IMU's explain, they are
+//! slipping: the motion is taken from the IMU instead, and what the wheels said is not learnt
+//! from. A disagreement longer than [`WheelCheckParams::max_bridge_s`] or further than
+//! [`WheelCheckParams::max_bridge_m`] is given up on, and the wheels' account taken for the
+//! whole of it: the check is never worse than none.
 //!
 //! The IMU's readings are turned into the robot's axes (x forward, y left, z up) by its
-//! mounting ([`WheelCheckParams::imu_mount_rpy_rad`]; none by default, as the simulator's). Without an IMU, or while it is silent, the wheels'
-//! motion passes through unchanged.
+//! mounting ([`WheelCheckParams::imu_mount_rpy_rad`]; none by default, as the simulator's).
+//! Without an IMU, or while it is silent, the wheels' motion passes through unchanged.
 
 use lidarfleet_proto::localisation::{wrap_angle, Pose2};
 use nalgebra::{Matrix2, Rotation3, Vector2, Vector3};
