@@ -553,6 +553,42 @@ impl WheelSlipConfig {
     }
 }
 
+/// Every `every_m` driven after the last push ends, someone pushes the robot (or carries it
+/// a short way) `distance_m` further along its heading than its wheels take it, over
+/// `length_s`, speeding it up evenly for half of it and slowing it down for the rest. The
+/// IMU feels it; the wheels do not.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PushConfig {
+    pub every_m: f64,
+    #[serde(default = "PushConfig::default_length_s")]
+    pub length_s: f64,
+    pub distance_m: f64,
+}
+
+impl PushConfig {
+    fn default_length_s() -> f64 {
+        1.0
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        positive("push.every_m", self.every_m)?;
+        positive("push.length_s", self.length_s)?;
+        finite("push.distance_m", self.distance_m)
+    }
+
+    /// The push's speed and acceleration along the robot's heading `since_s` into it.
+    pub fn at(&self, since_s: f64) -> (f64, f64) {
+        let half = 0.5 * self.length_s;
+        let accel = self.distance_m / (half * half);
+        if since_s < half {
+            (accel * since_s, accel)
+        } else {
+            (accel * (self.length_s - since_s).max(0.0), -accel)
+        }
+    }
+}
+
 impl OdometryConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         positive("odometry.rate_hz", self.rate_hz)?;

@@ -24,7 +24,9 @@ use serde::Deserialize;
 
 use crate::motion::{integrate, DriveLimits, RouteFollower};
 use crate::raycast::SolidBox;
-use crate::sensors::{CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, OdometryConfig};
+use crate::sensors::{
+    CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, OdometryConfig, PushConfig,
+};
 use crate::world::{World, WorldConfig};
 use crate::SimError;
 
@@ -42,6 +44,8 @@ pub struct SimConfig {
     pub lidar3d: Option<Lidar3dConfig>,
     pub odometry: OdometryConfig,
     pub imu: ImuConfig,
+    /// Pushes that move the robot further than its wheels turn (none by default).
+    pub push: Option<PushConfig>,
     pub camera: Option<CameraConfig>,
     /// Ground truth rate.
     pub truth_hz: f64,
@@ -62,6 +66,7 @@ impl Default for SimConfig {
             lidar3d: Some(Lidar3dConfig::default()),
             odometry: OdometryConfig::default(),
             imu: ImuConfig::default(),
+            push: None,
             camera: Some(CameraConfig::default()),
             truth_hz: 50.0,
             first_robot_index: 0,
@@ -90,6 +95,9 @@ impl SimConfig {
             });
         }
         self.world.validate()?;
+        if let Some(c) = &self.push {
+            c.validate()?;
+        }
         if let Some(c) = &self.lidar2d {
             c.validate()?;
         }
@@ -171,12 +179,34 @@ struct SimRobot {
     /// ([`crate::sensors::WheelSlipConfig`]).
     driven_m: f64,
     slip: SlipState,
+    /// The same for pushes ([`PushConfig`]), and the push's acceleration now (which the IMU
+    /// feels on top of the drive's).
+    push: SlipState,
+    push_accel_mps2: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
 enum SlipState {
     NextAtM(f64),
     UntilNs(u64),
+}
+
+/// An episode's state after a step to `now_ns`, `driven_m` into the drive: one begins when
+/// the drive reaches where it is due, lasts `length_s`, and the next is due `every_m` after.
+fn next_episode(
+    state: SlipState,
+    driven_m: f64,
+    now_ns: u64,
+    every_m: f64,
+    length_s: f64,
+) -> SlipState {
+    match state {
+        SlipState::NextAtM(at) if driven_m >= at => {
+            SlipState::UntilNs(now_ns + (length_s * 1e9) as u64)
+        }
+        SlipState::UntilNs(until) if now_ns >= until => SlipState::NextAtM(driven_m + every_m),
+        state => state,
+    }
 }
 
 /// The simulation of a fleet in one world.
@@ -262,6 +292,10 @@ impl Simulator {
                             .as_ref()
                             .map_or(f64::INFINITY, |s| s.every_m),
                     ),
+                    push: SlipState::NextAtM(
+                        config.push.as_ref().map_or(f64::INFINITY, |p| p.every_m),
+                    ),
+                    push_accel_mps2: 0.0,
                 }
             })
             .collect();
@@ -338,6 +372,25 @@ impl Simulator {
                 let mut rng = self.rng(index, Sensor::OdometryStep, self.steps);
                 let robot = &mut self.robots[index];
                 robot.motion.step(dt);
+                robot.push_accel_mps2 = 0.0;
+                if let Some(push) = &self.config.push {
+                    robot.push = next_episode(
+                        robot.push,
+                        robot.driven_m,
+                        self.time_ns,
+                        push.every_m,
+                        push.length_s,
+                    );
+                    if let SlipState::UntilNs(until) = robot.push {
+                        // Mid-step, so that the speed is the acceleration's integral.
+                        let since_s = push.length_s - (until - self.time_ns) as f64 * 1e-9;
+                        let (speed, accel) = push.at((since_s - 0.5 * dt).max(0.0));
+                        let pose = &mut robot.motion.pose;
+                        pose.x_m += speed * dt * pose.yaw_rad.cos();
+                        pose.y_m += speed * dt * pose.yaw_rad.sin();
+                        robot.push_accel_mps2 = accel;
+                    }
+                }
                 let (mut v, mut w) = self.config.odometry.measure(
                     robot.motion.linear_mps,
                     robot.motion.angular_radps,
@@ -345,15 +398,13 @@ impl Simulator {
                 );
                 robot.driven_m += robot.motion.linear_mps.abs() * dt;
                 if let Some(slip) = &self.config.odometry.slip {
-                    robot.slip = match robot.slip {
-                        SlipState::NextAtM(at) if robot.driven_m >= at => {
-                            SlipState::UntilNs(self.time_ns + (slip.length_s * 1e9) as u64)
-                        }
-                        SlipState::UntilNs(until) if self.time_ns >= until => {
-                            SlipState::NextAtM(robot.driven_m + slip.every_m)
-                        }
-                        state => state,
-                    };
+                    robot.slip = next_episode(
+                        robot.slip,
+                        robot.driven_m,
+                        self.time_ns,
+                        slip.every_m,
+                        slip.length_s,
+                    );
                     if matches!(robot.slip, SlipState::UntilNs(_)) {
                         let (extra_mps, extra_radps) = slip.extra_speeds();
                         v += extra_mps;
@@ -402,6 +453,11 @@ impl Simulator {
     /// Whether robot `index`'s wheels slip now ([`crate::sensors::WheelSlipConfig`]).
     pub fn slipping(&self, index: usize) -> bool {
         matches!(self.robots[index].slip, SlipState::UntilNs(_))
+    }
+
+    /// Whether robot `index` is being pushed now ([`PushConfig`]).
+    pub fn pushed(&self, index: usize) -> bool {
+        matches!(self.robots[index].push, SlipState::UntilNs(_))
     }
 
     /// Wall-clock time of the next physics step.
@@ -497,7 +553,7 @@ impl Simulator {
             Sensor::Imu => {
                 let m = &robot.motion;
                 let (linear_acceleration_mps2, angular_velocity_radps) = self.config.imu.measure(
-                    m.forward_accel_mps2,
+                    m.forward_accel_mps2 + robot.push_accel_mps2,
                     m.linear_mps,
                     m.angular_radps,
                     &mut rng,

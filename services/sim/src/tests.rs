@@ -8,8 +8,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::raycast::{Ray, SolidBox};
 use crate::sensors::{
-    CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, Mount, OdometryConfig, WheelSlipConfig,
-    GRAVITY_MPS2,
+    CameraConfig, ImuConfig, Lidar2dConfig, Lidar3dConfig, Mount, OdometryConfig, PushConfig,
+    WheelSlipConfig, GRAVITY_MPS2,
 };
 use crate::simulator::{Assembled, CloudAssembler};
 use crate::world::{Person, Surface, World};
@@ -381,6 +381,67 @@ fn where_the_wheels_slip_odometry_goes_further_than_the_robot() {
         error.to_string().contains("odometry.slip.every_m"),
         "{error}"
     );
+}
+
+#[test]
+fn a_pushed_robot_goes_further_than_its_wheels_and_its_imu_feels_it() {
+    let push = PushConfig {
+        every_m: 3.0,
+        length_s: 1.0,
+        distance_m: 0.4,
+    };
+    let config = SimConfig {
+        lidar2d: None,
+        lidar3d: None,
+        camera: None,
+        push: Some(push),
+        ..SimConfig::default()
+    };
+    let mut sim = Simulator::new(config, &[RobotId::new("r1").unwrap()], 0).unwrap();
+    let (start, mut odometry) = (sim.true_pose(0), None);
+    let (mut pushed, mut felt_mps, mut felt_peak) = (Vec::new(), 0.0_f64, 0.0_f64);
+    let mut imu_before = None::<u64>;
+    for k in 1..=300u64 {
+        for event in sim.advance(k * 20_000_000) {
+            match event {
+                Event::Odometry(o) => odometry = Some(o),
+                // The IMU's forward acceleration integrated while pushed (the drive's own is
+                // nothing at its cruising speed).
+                Event::Imu(i) if sim.pushed(0) => {
+                    let dt = imu_before.map_or(0.0, |b| (i.header.stamp_ns - b) as f64 * 1e-9);
+                    felt_mps += i.linear_acceleration_mps2[0] * dt;
+                    felt_peak = felt_peak.max(felt_mps);
+                    imu_before = Some(i.header.stamp_ns);
+                }
+                _ => {}
+            }
+        }
+        pushed.push(sim.pushed(0));
+    }
+    let began = pushed.iter().position(|p| *p).expect("a push");
+    let ended = began + pushed[began..].iter().position(|p| !*p).unwrap();
+    assert_eq!(ended - began, 50, "1 s of 20 ms steps");
+    let end = sim.true_pose(0);
+    let driven = (end.x_m - start.x_m).hypot(end.y_m - start.y_m);
+    let o = odometry.unwrap();
+    let odom_driven = o.x_m.hypot(o.y_m);
+    assert!(
+        (driven - odom_driven - 0.4).abs() < 0.1,
+        "driven {driven} m against odometry's {odom_driven} m"
+    );
+    // Sped up by 0.8 m/s at the push's middle and slowed down again.
+    assert!((felt_peak - 0.8).abs() < 0.1, "{felt_peak} m/s");
+    assert!(felt_mps.abs() < 0.1, "{felt_mps} m/s");
+
+    let broken = SimConfig {
+        push: Some(PushConfig {
+            distance_m: f64::NAN,
+            ..push
+        }),
+        ..SimConfig::default()
+    };
+    let error = Simulator::new(broken, &[RobotId::new("r1").unwrap()], 0).unwrap_err();
+    assert!(error.to_string().contains("push.distance_m"), "{error}");
 }
 
 #[test]
