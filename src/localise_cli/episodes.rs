@@ -16,7 +16,7 @@
 use anyhow::Context;
 use lidarfleet_localise::covariance::{self, Consistency};
 use lidarfleet_proto::localisation::{LocaliserStatus, Pose2};
-use lidarfleet_sim::sensors::WheelSlipConfig;
+use lidarfleet_sim::sensors::{PushConfig, WheelSlipConfig};
 
 use super::track::print_consistency;
 use super::{pose_error, quantile, sorted, EvalSimArgs};
@@ -32,6 +32,10 @@ enum Kind {
     Slip {
         extra_mps: f64,
         extra_radps: f64,
+    },
+    /// The robot pushed so far further than its wheels take it.
+    Push {
+        distance_m: f64,
     },
 }
 
@@ -94,6 +98,25 @@ pub(super) fn wheel_slip(args: &EvalSimArgs) -> anyhow::Result<Option<WheelSlipC
     }))
 }
 
+/// The simulator's pushes from `--push-*`, or an error naming the option (`None` without
+/// `--push-every-m`).
+pub(super) fn push(args: &EvalSimArgs) -> anyhow::Result<Option<PushConfig>> {
+    if args.push_every_m == 0.0 {
+        return Ok(None);
+    }
+    let (every_m, _) = schedule(args.push_every_m, args.push_s, "--push-every-m", "--push-s")?;
+    anyhow::ensure!(
+        args.push_m.is_finite(),
+        "--push-m must be a number, not {}",
+        args.push_m
+    );
+    Ok(Some(PushConfig {
+        every_m,
+        length_s: args.push_s,
+        distance_m: args.push_m,
+    }))
+}
+
 impl Episodes {
     pub(super) fn gaps(args: &EvalSimArgs) -> anyhow::Result<Self> {
         let (every_m, length_ns) = schedule(
@@ -116,6 +139,15 @@ impl Episodes {
         Ok(Self::new(kind, slip.every_m, (slip.length_s * 1e9) as u64))
     }
 
+    /// The pushes the simulator makes, as `push` gives them.
+    pub(super) fn pushes(args: &EvalSimArgs) -> anyhow::Result<Self> {
+        let push = push(args)?.context("no pushes asked for")?;
+        let kind = Kind::Push {
+            distance_m: push.distance_m,
+        };
+        Ok(Self::new(kind, push.every_m, (push.length_s * 1e9) as u64))
+    }
+
     fn new(kind: Kind, every_m: f64, length_ns: u64) -> Self {
         Self {
             kind,
@@ -132,6 +164,7 @@ impl Episodes {
         match self.kind {
             Kind::Gap => "gap",
             Kind::Slip { .. } => "slip",
+            Kind::Push { .. } => "push",
         }
     }
 
@@ -205,11 +238,18 @@ impl Episodes {
                 extra_mps * seconds,
                 (extra_radps * seconds).to_degrees()
             ),
+            Kind::Push { distance_m } => format!(
+                "pushes of {seconds:.1} s, the robot {distance_m:.2} m further than its wheels"
+            ),
         }
     }
 
     pub(super) fn report(&self, figures: &mut serde_json::Value) {
         let name = self.name();
+        let plural = match self.kind {
+            Kind::Push { .. } => "pushes".to_string(),
+            _ => format!("{name}s"),
+        };
         let judged: Vec<&Episode> = self.done.iter().filter(|e| !e.poses.is_empty()).collect();
         if judged.is_empty() {
             println!("no {name} was driven through");
@@ -286,7 +326,7 @@ impl Episodes {
             .iter()
             .filter(|e| e.poses.iter().any(|p| p.3 == LocaliserStatus::Lost))
             .count();
-        println!("{name}s in or after which the tracker said it was lost: {lost}");
+        println!("{plural} in or after which the tracker said it was lost: {lost}");
         let mut figure = |key: &str, value: serde_json::Value| {
             figures[format!("{name}_{key}")] = value;
         };
@@ -306,6 +346,6 @@ impl Episodes {
         );
         figure("tracking_worst_m", worst.into());
         figure("tracking_wrong", wrong.into());
-        figures[format!("{name}s")] = judged.len().into();
+        figures[plural] = judged.len().into();
     }
 }

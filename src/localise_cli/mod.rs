@@ -149,6 +149,18 @@ pub struct EvalSimArgs {
     /// than the other); negative: to the right.
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub wheel_slip_deg: f64,
+    /// Every this many metres after the last push, someone pushes the simulated robot
+    /// `--push-m` further along its heading than its wheels take it, over `--push-s`
+    /// (speeding it up, then slowing it down): the wheels do not feel it, the IMU does;
+    /// reports the poses from each push on, as for slips (0: no pushes).
+    #[arg(long, default_value_t = 0.0)]
+    pub push_every_m: f64,
+    /// How far each push moves the robot (negative: backwards).
+    #[arg(long, default_value_t = 0.4, allow_hyphen_values = true)]
+    pub push_m: f64,
+    /// How long each push lasts.
+    #[arg(long, default_value_t = 1.0)]
+    pub push_s: f64,
     /// Drive as robot N of the fleet (the sim service's `--fleet-index`): robots share a route
     /// from different starts, so in the built-in office 1 is the Compose test's r2, which starts
     /// at the corridor's east end heading west.

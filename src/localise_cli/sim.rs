@@ -53,6 +53,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     let mut slips = (args.wheel_slip_every_m != 0.0)
         .then(|| Episodes::slips(&args))
         .transpose()?;
+    let mut pushes = (args.push_every_m != 0.0)
+        .then(|| Episodes::pushes(&args))
+        .transpose()?;
     // The wheels checked against the IMU, as the service does.
     let mut wheels = (!args.no_imu).then(|| WheelCheck::new(WheelCheckParams::default()));
     let (mut odom_now, mut odom_at_scan) = (None::<Pose2>, None::<Pose2>);
@@ -119,6 +122,9 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     if let Some(slips) = slips.as_mut() {
                         slips.follow(sim.slipping(0), stamp_ns, travelled, truth);
                     }
+                    if let Some(pushes) = pushes.as_mut() {
+                        pushes.follow(sim.pushed(0), stamp_ns, travelled, truth);
+                    }
                     if in_gap {
                         gap_before = true;
                         continue;
@@ -139,7 +145,11 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
                     let field = growing.as_ref().map_or(&field, |g| &g.field);
                     let track = tracker.update(field, &points, step);
                     times_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    for episodes in gaps.iter_mut().chain(slips.iter_mut()) {
+                    for episodes in gaps
+                        .iter_mut()
+                        .chain(slips.iter_mut())
+                        .chain(pushes.iter_mut())
+                    {
                         episodes.judge(
                             stamp_ns,
                             track.pose,
@@ -231,7 +241,7 @@ pub fn eval_localise_sim(args: EvalSimArgs) -> anyhow::Result<()> {
     if let Some(kidnapping) = &kidnapping {
         kidnapping.report(&mut figures);
     }
-    for episodes in gaps.iter().chain(slips.iter()) {
+    for episodes in gaps.iter().chain(slips.iter()).chain(pushes.iter()) {
         episodes.report(&mut figures);
     }
     if let Some(wheels) = &wheels {
@@ -268,6 +278,7 @@ fn sim_config(args: &EvalSimArgs) -> anyhow::Result<SimConfig> {
         config.world.people.clear();
     }
     config.odometry.slip = super::episodes::wheel_slip(args)?;
+    config.push = super::episodes::push(args)?;
     config.imu.accelerometer_bias_mps2 = match args.imu_accel_bias_mps2[..] {
         [x, y, z] => [x, y, z],
         ref other => anyhow::bail!("--imu-accel-bias-mps2 wants x,y,z, got {other:?}"),
