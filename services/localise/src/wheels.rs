@@ -159,12 +159,12 @@ struct SpeedFilter {
 
 impl SpeedFilter {
     /// Moves the estimate on to `stamp_ns` with the IMU's reading `imu`, the robot pitching
-    /// at `pitch_radps` meanwhile; returns how far the robot went.
+    /// at `pitch_radps` meanwhile (`None`: not pitching); returns how far the robot went.
     fn predict(
         &mut self,
         stamp_ns: u64,
         imu: &ImuReading,
-        pitch_radps: f64,
+        pitch_radps: Option<f64>,
         params: &WheelCheckParams,
     ) -> f64 {
         let Some(dt) = stamp_ns.checked_sub(self.stamp_ns).map(|d| d as f64 * 1e-9) else {
@@ -174,14 +174,12 @@ impl SpeedFilter {
         self.x[0] += (imu.forward_mps2 - self.x[1]) * dt;
         // Pitching nose up (about the y axis, to the left: a negative rate) turns gravity
         // towards the robot's front: the offset grows by g per radian.
-        self.x[1] -= GRAVITY_MPS2 * pitch_radps * dt;
-        let f = Matrix2::new(1.0, -dt, 0.0, 1.0);
         // The pitch gyro's noise enters only where its rate was taken.
-        let pitch_noise = if pitch_radps == 0.0 {
-            0.0
-        } else {
+        let pitch_noise = pitch_radps.map_or(0.0, |rate| {
+            self.x[1] -= GRAVITY_MPS2 * rate * dt;
             GRAVITY_MPS2 * params.pitch_rate_noise
-        };
+        });
+        let f = Matrix2::new(1.0, -dt, 0.0, 1.0);
         let q = Matrix2::new(
             params.accel_noise.powi(2) * dt,
             0.0,
@@ -331,8 +329,8 @@ impl WheelCheck {
     }
 
     /// The robot's pitch rate from the gyro's reading over the `dt_s` before it, less its
-    /// bias, which is learnt here from readings with no pitching in them.
-    fn pitch_rate(&mut self, imu: &ImuReading, dt_s: f64) -> f64 {
+    /// bias, which is learnt here from readings with no pitching in them (`None`).
+    fn pitch_rate(&mut self, imu: &ImuReading, dt_s: f64) -> Option<f64> {
         let p = self.params;
         let rate = imu.pitch_radps - self.pitch_bias_radps;
         if rate.abs() < p.pitch_bias_within_radps {
@@ -341,9 +339,9 @@ impl WheelCheck {
             if self.pitch_bias_s > 0.0 {
                 self.pitch_bias_radps += dt_s / self.pitch_bias_s * rate;
             }
-            return 0.0;
+            return None;
         }
-        rate
+        Some(rate)
     }
 
     fn fresh(&self, imu: &ImuReading, stamp_ns: u64) -> bool {
@@ -384,7 +382,7 @@ impl WheelCheck {
         // last IMU reading or the filter's last step.
         let rest = stamp_ns.saturating_sub(filter.stamp_ns.max(imu.stamp_ns)) as f64 * 1e-9;
         // The pitch was taken with the IMU's reading, over the interval before it.
-        self.imu_m += filter.predict(stamp_ns, &imu, 0.0, &self.params);
+        self.imu_m += filter.predict(stamp_ns, &imu, None, &self.params);
         self.gyro_rad += imu.yaw_radps * rest;
         self.gyro_s += rest;
         let (imu_m, gyro_rad, gyro_s) = (

@@ -178,15 +178,17 @@ struct SimRobot {
     /// Metres driven, and where the wheels slip next or till when they slip now
     /// ([`crate::sensors::WheelSlipConfig`]).
     driven_m: f64,
-    slip: SlipState,
+    slip: Episode,
     /// The same for pushes ([`PushConfig`]), and the push's acceleration now (which the IMU
     /// feels on top of the drive's).
-    push: SlipState,
+    push: Episode,
     push_accel_mps2: f64,
 }
 
+/// A slip of the wheels or a push: due when the drive reaches so many metres, or going on
+/// until a time.
 #[derive(Debug, Clone, Copy)]
-enum SlipState {
+enum Episode {
     NextAtM(f64),
     UntilNs(u64),
 }
@@ -194,17 +196,17 @@ enum SlipState {
 /// An episode's state after a step to `now_ns`, `driven_m` into the drive: one begins when
 /// the drive reaches where it is due, lasts `length_s`, and the next is due `every_m` after.
 fn next_episode(
-    state: SlipState,
+    state: Episode,
     driven_m: f64,
     now_ns: u64,
     every_m: f64,
     length_s: f64,
-) -> SlipState {
+) -> Episode {
     match state {
-        SlipState::NextAtM(at) if driven_m >= at => {
-            SlipState::UntilNs(now_ns + (length_s * 1e9) as u64)
+        Episode::NextAtM(at) if driven_m >= at => {
+            Episode::UntilNs(now_ns + (length_s * 1e9) as u64)
         }
-        SlipState::UntilNs(until) if now_ns >= until => SlipState::NextAtM(driven_m + every_m),
+        Episode::UntilNs(until) if now_ns >= until => Episode::NextAtM(driven_m + every_m),
         state => state,
     }
 }
@@ -285,14 +287,14 @@ impl Simulator {
                     measured_angular_radps: 0.0,
                     schedules,
                     driven_m: 0.0,
-                    slip: SlipState::NextAtM(
+                    slip: Episode::NextAtM(
                         config
                             .odometry
                             .slip
                             .as_ref()
                             .map_or(f64::INFINITY, |s| s.every_m),
                     ),
-                    push: SlipState::NextAtM(
+                    push: Episode::NextAtM(
                         config.push.as_ref().map_or(f64::INFINITY, |p| p.every_m),
                     ),
                     push_accel_mps2: 0.0,
@@ -381,7 +383,7 @@ impl Simulator {
                         push.every_m,
                         push.length_s,
                     );
-                    if let SlipState::UntilNs(until) = robot.push {
+                    if let Episode::UntilNs(until) = robot.push {
                         // Mid-step, so that the speed is the acceleration's integral.
                         let since_s = push.length_s - (until - self.time_ns) as f64 * 1e-9;
                         let (speed, accel) = push.at((since_s - 0.5 * dt).max(0.0));
@@ -405,7 +407,7 @@ impl Simulator {
                         slip.every_m,
                         slip.length_s,
                     );
-                    if matches!(robot.slip, SlipState::UntilNs(_)) {
+                    if matches!(robot.slip, Episode::UntilNs(_)) {
                         let (extra_mps, extra_radps) = slip.extra_speeds();
                         v += extra_mps;
                         w += extra_radps;
@@ -452,12 +454,12 @@ impl Simulator {
 
     /// Whether robot `index`'s wheels slip now ([`crate::sensors::WheelSlipConfig`]).
     pub fn slipping(&self, index: usize) -> bool {
-        matches!(self.robots[index].slip, SlipState::UntilNs(_))
+        matches!(self.robots[index].slip, Episode::UntilNs(_))
     }
 
     /// Whether robot `index` is being pushed now ([`PushConfig`]).
     pub fn pushed(&self, index: usize) -> bool {
-        matches!(self.robots[index].push, SlipState::UntilNs(_))
+        matches!(self.robots[index].push, Episode::UntilNs(_))
     }
 
     /// Wall-clock time of the next physics step.
